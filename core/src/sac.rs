@@ -1,0 +1,546 @@
+//! The SAC student with the TS2C intervention-minimisation penalty, readable top to bottom.
+//!
+//! One [`Sac::update`] is one gradient step in Stable-Baselines3's order:
+//! alpha, then both critics, then the actor against the *updated* critics, then
+//! Polyak averaging of both targets. The critic target is the paper's
+//! `y' = r - lambda * T(s') + gamma (1 - d) [min Qtarget(s', a') - alpha log pi(a'|s')]`
+//! (`ts2c-paper.tex`, eq. `loss-q`); lambda = 0 gives plain SAC.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::adam::{Adam, AdamConfig};
+use crate::batch::{Batch, concat_rows};
+use crate::error::{Error, Result};
+use crate::mlp::{Mlp, MlpCache, MlpShape};
+use crate::policy::{PolicyCache, PolicyConfig, SquashedGaussian};
+use crate::real::Real;
+
+/// Every SAC hyper-parameter, with the paper's defaults.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct SacConfig {
+    /// Hidden widths of actor and critics. Default [256, 256].
+    pub hidden: Vec<usize>,
+    /// Discount gamma. Default 0.99.
+    pub gamma: f64,
+    /// Polyak rate tau of the target critics. Default 0.005.
+    pub tau: f64,
+    /// Minibatch size. Default 256.
+    pub batch_size: usize,
+    /// Actor learning rate. Default 1e-4 (the paper's table; SB3 uses 3e-4).
+    pub actor_lr: f64,
+    /// Critic learning rate. Default 1e-4.
+    pub critic_lr: f64,
+    /// Learning rate of log alpha. Default 1e-4.
+    pub alpha_lr: f64,
+    /// Adam betas and epsilon (the lr fields above override its `lr`).
+    pub adam: AdamConfig,
+    /// Initial entropy temperature alpha. Default 1.0 (SB3's "auto").
+    pub initial_alpha: f64,
+    /// Learn alpha towards the target entropy. Default true.
+    pub auto_alpha: bool,
+    /// Target entropy; `None` means `-act_dim`. Default None.
+    pub target_entropy: Option<f64>,
+    /// Intervention-minimisation penalty lambda on `takeover(s')`. Default 1 (paper); 0 turns it off.
+    pub intervention_penalty: f64,
+    /// Policy clamp bounds.
+    pub policy: PolicyConfig,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![256, 256],
+            gamma: 0.99,
+            tau: 0.005,
+            batch_size: 256,
+            actor_lr: 1e-4,
+            critic_lr: 1e-4,
+            alpha_lr: 1e-4,
+            adam: AdamConfig::default(),
+            initial_alpha: 1.0,
+            auto_alpha: true,
+            target_entropy: None,
+            intervention_penalty: 1.0,
+            policy: PolicyConfig::default(),
+        }
+    }
+}
+
+impl SacConfig {
+    /// Checks ranges.
+    ///
+    /// # Errors
+    /// [`Error::InvalidConfig`] naming the offending field.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |msg: &str| Err(Error::InvalidConfig(format!("sac: {msg}")));
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return bad("gamma must be in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.tau) {
+            return bad("tau must be in [0, 1]");
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size must be positive");
+        }
+        if [self.actor_lr, self.critic_lr, self.alpha_lr].iter().any(|lr| !(*lr > 0.0)) {
+            return bad("learning rates must be positive");
+        }
+        if !(self.initial_alpha > 0.0) {
+            return bad("initial_alpha must be positive");
+        }
+        if !self.intervention_penalty.is_finite() {
+            return bad("intervention_penalty must be finite");
+        }
+        Ok(())
+    }
+
+    fn adam(&self, lr: f64) -> AdamConfig {
+        AdamConfig { lr, ..self.adam }
+    }
+}
+
+/// What one update measured, for logs and metrics.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct SacStats {
+    /// `0.5 (mse(Q1, y') + mse(Q2, y'))`.
+    pub critic_loss: f64,
+    /// `mean(alpha log pi(a|s) - min Q(s, a))`, a ~ pi, updated critics.
+    pub actor_loss: f64,
+    /// `-mean(log_alpha (log pi + target_entropy))`.
+    pub alpha_loss: f64,
+    /// alpha used in this update (before its own step).
+    pub alpha: f64,
+    /// Policy entropy estimate `-mean(log pi(a|s))`.
+    pub entropy: f64,
+    /// Mean of both critics on the batch's (s, a) before the step.
+    pub mean_q: f64,
+}
+
+/// The per-sample soft Bellman target with the intervention penalty
+/// (`ts2c-paper.tex`, eq. `loss-q`): `(r - lambda T(s')) + ((1 - d) gamma) (min_q' - alpha logp')`,
+/// in SB3's order of operations.
+#[allow(clippy::too_many_arguments)]
+pub fn soft_q_target<T: Real>(
+    reward: T,
+    takeover_next: T,
+    terminated: T,
+    min_q_next: T,
+    log_prob_next: T,
+    alpha: T,
+    gamma: T,
+    lambda: T,
+) -> T {
+    (reward - lambda * takeover_next) + ((T::one() - terminated) * gamma) * (min_q_next - alpha * log_prob_next)
+}
+
+/// Mean squared error `mean((q - y)^2)`; the twin-critic loss is half the sum over both critics.
+pub fn mse<T: Real>(q: &[T], y: &[T]) -> f64 {
+    let sum: f64 = q.iter().zip(y).map(|(q, y)| (*q - *y).to_f64_lossy().powi(2)).sum();
+    sum / q.len() as f64
+}
+
+/// SAC's actor loss `mean(alpha log pi - min Q)` (`ts2c-paper.tex`, eq. `loss-pi`).
+pub fn actor_loss<T: Real>(log_prob: &[T], min_q: &[T], alpha: T) -> f64 {
+    let sum: f64 = log_prob
+        .iter()
+        .zip(min_q)
+        .map(|(lp, q)| (alpha * *lp - *q).to_f64_lossy())
+        .sum();
+    sum / log_prob.len() as f64
+}
+
+/// SAC's temperature loss `-mean(log_alpha (log pi + target_entropy))` and its gradient in log_alpha.
+pub fn alpha_loss<T: Real>(log_alpha: T, log_prob: &[T], target_entropy: T) -> (f64, T) {
+    let n = T::of(log_prob.len() as f64);
+    let mean_term = log_prob.iter().map(|lp| *lp + target_entropy).sum::<T>() / n;
+    let loss = -(log_prob.iter().map(|lp| log_alpha * (*lp + target_entropy)).sum::<T>() / n);
+    (loss.to_f64_lossy(), -mean_term)
+}
+
+/// Polyak averaging in torch's order: `target = target (1 - tau) + tau source`.
+pub fn polyak_update<T: Real>(target: &mut [T], source: &[T], tau: f64) {
+    let keep = T::of(1.0 - tau);
+    let tau = T::of(tau);
+    for (t, s) in target.iter_mut().zip(source) {
+        *t = *t * keep + tau * *s;
+    }
+}
+
+/// One critic with its target, optimiser and working buffers, so the twins
+/// can be stepped on two threads with no shared mutable state.
+#[derive(Clone, Debug)]
+pub struct Critic<T> {
+    /// The online Q-network `Q(concat(s, a))`.
+    pub net: Mlp<T>,
+    /// Its Polyak-averaged target.
+    pub target: Mlp<T>,
+    /// Its optimiser.
+    pub opt: Adam<T>,
+    cache: MlpCache<T>,
+    target_cache: MlpCache<T>,
+    grads: Vec<T>,
+    d_q: Vec<T>,
+    d_action: Vec<T>,
+}
+
+impl<T: Real> Critic<T> {
+    fn new(net: Mlp<T>, adam: AdamConfig) -> Self {
+        let n = net.params().len();
+        Self {
+            target: net.clone(),
+            net,
+            opt: Adam::new(adam, n),
+            cache: MlpCache::default(),
+            target_cache: MlpCache::default(),
+            grads: vec![T::zero(); n],
+            d_q: Vec::new(),
+            d_action: Vec::new(),
+        }
+    }
+
+    /// Gradient of the critic loss in this critic's parameters (last computed).
+    pub fn grads(&self) -> &[T] {
+        &self.grads
+    }
+
+    fn target_q(&mut self, obs: &[T], act: &[T], obs_dim: usize, act_dim: usize, batch: usize) -> &[T] {
+        let input = self.target_cache.input_mut(self.target.shape(), batch);
+        concat_rows(input, obs, obs_dim, act, act_dim, batch);
+        self.target.forward_cached(&mut self.target_cache)
+    }
+
+    fn q(&mut self, obs: &[T], act: &[T], obs_dim: usize, act_dim: usize, batch: usize) -> &[T] {
+        let input = self.cache.input_mut(self.net.shape(), batch);
+        concat_rows(input, obs, obs_dim, act, act_dim, batch);
+        self.net.forward_cached(&mut self.cache)
+    }
+
+    /// MSE to `y` and its gradient scaled by 1/2 (the twin loss is the mean of both MSEs).
+    fn loss_and_grads(&mut self, batch: &Batch<T>, y: &[T]) -> (f64, f64) {
+        let q = self.q(&batch.obs, &batch.action, batch.obs_dim, batch.act_dim, batch.size).to_vec();
+        let n = T::of(batch.size as f64);
+        self.d_q.clear();
+        self.d_q.extend(q.iter().zip(y).map(|(q, y)| (*q - *y) / n));
+        let d_q = std::mem::take(&mut self.d_q);
+        self.net.backward(&mut self.cache, &d_q, Some(&mut self.grads), None);
+        self.d_q = d_q;
+        let mean_q = q.iter().map(|v| v.to_f64_lossy()).sum::<f64>() / q.len() as f64;
+        (mse(&q, y), mean_q)
+    }
+
+    /// `dQ/da` for rows where `select` is set, scaled by `scale` (zero elsewhere).
+    fn action_grad(&mut self, select: &[bool], scale: T, obs_dim: usize, act_dim: usize) {
+        self.d_q.clear();
+        self.d_q.extend(select.iter().map(|s| if *s { scale } else { T::zero() }));
+        self.d_action.resize(select.len() * act_dim, T::zero());
+        let d_q = std::mem::take(&mut self.d_q);
+        self.net.backward(
+            &mut self.cache,
+            &d_q,
+            None,
+            Some((&mut self.d_action, obs_dim..obs_dim + act_dim)),
+        );
+        self.d_q = d_q;
+    }
+}
+
+/// The SAC student: actor, twin critics with targets, temperature, and their optimisers.
+#[derive(Clone, Debug)]
+pub struct Sac<T> {
+    /// Hyper-parameters.
+    pub config: SacConfig,
+    /// The policy being trained.
+    pub actor: SquashedGaussian<T>,
+    /// The actor's optimiser.
+    pub actor_opt: Adam<T>,
+    /// Twin critics.
+    pub critics: [Critic<T>; 2],
+    /// log of the entropy temperature alpha.
+    pub log_alpha: T,
+    /// The optimiser of `log_alpha`.
+    pub alpha_opt: Adam<T>,
+    /// Gradient updates done so far.
+    pub updates: u64,
+    /// Noise source of the reparameterised samples.
+    pub rng: ChaCha8Rng,
+    obs_dim: usize,
+    act_dim: usize,
+    actor_grads: Vec<T>,
+    pi: PolicyCache<T>,
+    next: PolicyCache<T>,
+    y: Vec<T>,
+    noise_pi: Vec<T>,
+    noise_next: Vec<T>,
+}
+
+/// Values the critic half of an update computed, kept for tests and stats.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct CriticStep {
+    /// The target `y'` per sample.
+    pub y: Vec<f64>,
+    /// `0.5 (mse1 + mse2)`.
+    pub loss: f64,
+    /// Mean of both critics' Q(s, a).
+    pub mean_q: f64,
+}
+
+impl<T: Real> Sac<T> {
+    /// A fresh student for `obs_dim -> act_dim`; `seed` fixes the init and the noise.
+    ///
+    /// # Errors
+    /// [`Error::InvalidConfig`] when the config is out of range.
+    pub fn new(obs_dim: usize, act_dim: usize, config: SacConfig, seed: u64) -> Result<Self> {
+        config.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let actor = SquashedGaussian::new(obs_dim, act_dim, &config.hidden, config.policy, &mut rng)?;
+        let critic_shape = MlpShape::new(obs_dim + act_dim, &config.hidden, 1)?;
+        let critics = [(); 2].map(|_| Critic::new(Mlp::new(critic_shape.clone(), &mut rng), config.adam(config.critic_lr)));
+        Ok(Self::from_parts(actor, critics, T::of(config.initial_alpha.ln()), config, rng))
+    }
+
+    /// Assembles a student from given nets (checkpoint restore, reference tests).
+    /// The targets start as copies of the critics.
+    pub fn from_parts(
+        actor: SquashedGaussian<T>,
+        critics: [Critic<T>; 2],
+        log_alpha: T,
+        config: SacConfig,
+        rng: ChaCha8Rng,
+    ) -> Self {
+        let obs_dim = actor.obs_dim();
+        let act_dim = actor.act_dim();
+        let n = actor.net.params().len();
+        Self {
+            actor_opt: Adam::new(config.adam(config.actor_lr), n),
+            alpha_opt: Adam::new(config.adam(config.alpha_lr), 1),
+            actor_grads: vec![T::zero(); n],
+            actor,
+            critics,
+            log_alpha,
+            updates: 0,
+            rng,
+            obs_dim,
+            act_dim,
+            pi: PolicyCache::default(),
+            next: PolicyCache::default(),
+            y: Vec::new(),
+            noise_pi: Vec::new(),
+            noise_next: Vec::new(),
+            config,
+        }
+    }
+
+    /// A critic over the given online and target nets, with fresh Adam state.
+    pub fn critic(net: Mlp<T>, target: Mlp<T>, config: &SacConfig) -> Critic<T> {
+        let mut c = Critic::new(net, config.adam(config.critic_lr));
+        c.target = target;
+        c
+    }
+
+    /// Observation width.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// Action width.
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
+    /// Current temperature `exp(log_alpha)`.
+    pub fn alpha(&self) -> T {
+        self.log_alpha.exp()
+    }
+
+    /// Target entropy (default `-act_dim`).
+    pub fn target_entropy(&self) -> f64 {
+        self.config.target_entropy.unwrap_or(-(self.act_dim as f64))
+    }
+
+    /// One gradient step on `batch`, drawing the reparameterisation noise from `self.rng`.
+    ///
+    /// # Errors
+    /// [`Error::Shape`] when the batch does not match the nets' dimensions.
+    pub fn update(&mut self, batch: &Batch<T>) -> Result<SacStats> {
+        let n = batch.size * self.act_dim;
+        let mut noise_pi = std::mem::take(&mut self.noise_pi);
+        let mut noise_next = std::mem::take(&mut self.noise_next);
+        fill_standard_normal(&mut self.rng, &mut noise_pi, n);
+        fill_standard_normal(&mut self.rng, &mut noise_next, n);
+        let stats = self.update_with_noise(batch, &noise_pi, &noise_next);
+        self.noise_pi = noise_pi;
+        self.noise_next = noise_next;
+        stats
+    }
+
+    /// One gradient step with given noise for the actor's sample at `s` and at `s'`
+    /// (SB3's order; reproducible against the reference file).
+    ///
+    /// # Errors
+    /// [`Error::Shape`] when the batch or noise does not match the nets' dimensions.
+    pub fn update_with_noise(&mut self, batch: &Batch<T>, noise_pi: &[T], noise_next: &[T]) -> Result<SacStats> {
+        self.check_batch(batch, noise_pi, noise_next)?;
+        // 1. Sample a ~ pi(.|s) and a' ~ pi(.|s') on two threads.
+        let (actor, pi, next) = (&self.actor, &mut self.pi, &mut self.next);
+        rayon::join(
+            || actor.sample_with_noise(&batch.obs, batch.size, noise_pi, pi),
+            || actor.sample_with_noise(&batch.next_obs, batch.size, noise_next, next),
+        );
+        // 2. Temperature: alpha for this update is the pre-step value.
+        let alpha = self.alpha();
+        let target_entropy = T::of(self.target_entropy());
+        let (alpha_loss_value, d_log_alpha) = alpha_loss(self.log_alpha, self.pi.log_prob(), target_entropy);
+        if self.config.auto_alpha {
+            let mut p = [self.log_alpha];
+            self.alpha_opt.step(&mut p, &[d_log_alpha]);
+            self.log_alpha = p[0];
+        }
+        // 3-4. Target and critic step.
+        let critic = self.critic_loss_and_grads(batch, alpha);
+        let [c1, c2] = &mut self.critics;
+        rayon::join(|| c1.opt.step(c1.net.params_mut(), &c1.grads), || c2.opt.step(c2.net.params_mut(), &c2.grads));
+        // 5. Actor against the updated critics.
+        let actor_loss_value = self.actor_loss_and_grads(batch, alpha);
+        let (actor, opt, grads) = (&mut self.actor, &mut self.actor_opt, &self.actor_grads);
+        let [c1, c2] = &mut self.critics;
+        let tau = self.config.tau;
+        rayon::join(
+            || opt.step(actor.net.params_mut(), grads),
+            || {
+                // 6. Polyak averaging of both targets toward the updated critics.
+                polyak_update(c1.target.params_mut(), c1.net.params(), tau);
+                polyak_update(c2.target.params_mut(), c2.net.params(), tau);
+            },
+        );
+        self.updates += 1;
+        let entropy = -self.pi.log_prob().iter().map(|v| v.to_f64_lossy()).sum::<f64>() / batch.size as f64;
+        Ok(SacStats {
+            critic_loss: critic.loss,
+            actor_loss: actor_loss_value,
+            alpha_loss: alpha_loss_value,
+            alpha: alpha.to_f64_lossy(),
+            entropy,
+            mean_q: critic.mean_q,
+        })
+    }
+
+    fn check_batch(&self, batch: &Batch<T>, noise_pi: &[T], noise_next: &[T]) -> Result<()> {
+        batch.validate()?;
+        if batch.obs_dim != self.obs_dim || batch.act_dim != self.act_dim {
+            return Err(Error::Shape(format!(
+                "batch is obs {} / act {}, the student is obs {} / act {}",
+                batch.obs_dim, batch.act_dim, self.obs_dim, self.act_dim
+            )));
+        }
+        let n = batch.size * self.act_dim;
+        if noise_pi.len() != n || noise_next.len() != n {
+            return Err(Error::Shape(format!("noise must have {n} values")));
+        }
+        Ok(())
+    }
+
+    /// The critic target `y'` from the sample at `s'` already in the next-state
+    /// cache, and both critics' loss gradients (no optimiser step).
+    fn critic_loss_and_grads(&mut self, batch: &Batch<T>, alpha: T) -> CriticStep {
+        let (od, ad, b) = (self.obs_dim, self.act_dim, batch.size);
+        let next_action = self.next.action();
+        let [c1, c2] = &mut self.critics;
+        rayon::join(
+            || {
+                c1.target_q(&batch.next_obs, next_action, od, ad, b);
+            },
+            || {
+                c2.target_q(&batch.next_obs, next_action, od, ad, b);
+            },
+        );
+        let (gamma, lambda) = (T::of(self.config.gamma), T::of(self.config.intervention_penalty));
+        self.y.clear();
+        let (q1, q2) = (c1.target_cache.output(), c2.target_cache.output());
+        for i in 0..b {
+            let min_q = q1[i].min(q2[i]);
+            self.y.push(soft_q_target(
+                batch.reward[i],
+                batch.takeover_next[i],
+                batch.terminated[i],
+                min_q,
+                self.next.log_prob()[i],
+                alpha,
+                gamma,
+                lambda,
+            ));
+        }
+        let y = &self.y;
+        let ((mse1, mq1), (mse2, mq2)) = rayon::join(|| c1.loss_and_grads(batch, y), || c2.loss_and_grads(batch, y));
+        CriticStep {
+            y: y.iter().map(|v| v.to_f64_lossy()).collect(),
+            loss: 0.5 * (mse1 + mse2),
+            mean_q: 0.5 * (mq1 + mq2),
+        }
+    }
+
+    /// Actor loss for the sample at `s` in the policy cache, with the current
+    /// critics, and its gradient into the actor's gradient buffer (no step).
+    fn actor_loss_and_grads(&mut self, batch: &Batch<T>, alpha: T) -> f64 {
+        let (od, ad, b) = (self.obs_dim, self.act_dim, batch.size);
+        let a_pi = self.pi.action();
+        let [c1, c2] = &mut self.critics;
+        rayon::join(
+            || {
+                c1.q(&batch.obs, a_pi, od, ad, b);
+            },
+            || {
+                c2.q(&batch.obs, a_pi, od, ad, b);
+            },
+        );
+        let (q1, q2) = (c1.cache.output(), c2.cache.output());
+        // torch.min picks the first critic on ties.
+        let pick1: Vec<bool> = q1.iter().zip(q2).map(|(a, b)| a <= b).collect();
+        let pick2: Vec<bool> = pick1.iter().map(|p| !p).collect();
+        let min_q: Vec<T> = q1.iter().zip(q2).map(|(a, b)| a.min(*b)).collect();
+        let loss = actor_loss(self.pi.log_prob(), &min_q, alpha);
+        let scale = -T::one() / T::of(b as f64);
+        rayon::join(
+            || c1.action_grad(&pick1, scale, od, ad),
+            || c2.action_grad(&pick2, scale, od, ad),
+        );
+        let d_action: Vec<T> = c1.d_action.iter().zip(&c2.d_action).map(|(x, y)| *x + *y).collect();
+        let d_log_prob = vec![alpha / T::of(b as f64); b];
+        self.actor.backward(&mut self.pi, &d_action, &d_log_prob, &mut self.actor_grads);
+        loss
+    }
+
+    /// Gradient of the last actor loss in the actor's parameters.
+    pub fn actor_grads(&self) -> &[T] {
+        &self.actor_grads
+    }
+
+    /// Building block for reference tests: target, critic loss and gradients for
+    /// `batch` with the given noise at `s'`, at the current weights, no step.
+    ///
+    /// # Errors
+    /// [`Error::Shape`] on mismatched dimensions.
+    pub fn critic_loss_at(&mut self, batch: &Batch<T>, noise_next: &[T]) -> Result<CriticStep> {
+        self.check_batch(batch, noise_next, noise_next)?;
+        self.actor.sample_with_noise(&batch.next_obs, batch.size, noise_next, &mut self.next);
+        Ok(self.critic_loss_and_grads(batch, self.alpha()))
+    }
+
+    /// Building block for reference tests: actor loss and gradient for `batch`
+    /// with the given noise at `s`, at the current weights, no step.
+    ///
+    /// # Errors
+    /// [`Error::Shape`] on mismatched dimensions.
+    pub fn actor_loss_at(&mut self, batch: &Batch<T>, noise_pi: &[T]) -> Result<f64> {
+        self.check_batch(batch, noise_pi, noise_pi)?;
+        self.actor.sample_with_noise(&batch.obs, batch.size, noise_pi, &mut self.pi);
+        Ok(self.actor_loss_and_grads(batch, self.alpha()))
+    }
+}
+
+/// Fills `buf` with `n` standard-normal draws.
+pub(crate) fn fill_standard_normal<T: Real>(rng: &mut impl rand::Rng, buf: &mut Vec<T>, n: usize) {
+    buf.clear();
+    buf.extend((0..n).map(|_| T::of(rng.sample::<f64, _>(rand_distr::StandardNormal))));
+}
