@@ -11,7 +11,9 @@
 
 pub mod adam;
 pub mod batch;
+pub mod ensemble;
 pub mod error;
+pub mod intervention;
 mod linalg;
 pub mod mlp;
 pub mod policy;
@@ -20,7 +22,9 @@ pub mod sac;
 
 pub use adam::{Adam, AdamConfig};
 pub use batch::Batch;
+pub use ensemble::{EnsembleConfig, EnsembleValues, NextAction, QEnsemble};
 pub use error::{Error, Result};
+pub use intervention::{Branch, Decision, DecisionQuery, InterventionRule, RuleConfig};
 pub use mlp::{Mlp, MlpCache, MlpShape};
 pub use policy::{PolicyCache, PolicyConfig, SquashedGaussian};
 pub use real::Real;

@@ -43,7 +43,7 @@ pub fn run(threads: usize) {
     let mut opt = AdamConfig::new().init();
     let x = Tensor::<2>::random([BATCH, OBS_ACT], Distribution::Uniform(-1.0, 1.0), &device);
     let tgt = Tensor::<2>::random([BATCH, 1], Distribution::Uniform(-1.0, 1.0), &device);
-    let l0: f32 = mse(model.forward(x.clone()), tgt.clone()).into_scalar().elem();
+    let l0: f32 = mse(model.forward(x.clone()), tgt.clone()).into_scalar::<f32>();
     let mut slot = Some(model);
     let t = throughput(&mut || {
         let m = slot.take().unwrap();
@@ -52,7 +52,7 @@ pub fn run(threads: usize) {
         slot = Some(opt.step(LR, m, grads));
     });
     model = slot.take().unwrap();
-    let l1: f32 = mse(model.forward(x.clone()), tgt.clone()).into_scalar().elem();
+    let l1: f32 = mse(model.forward(x.clone()), tgt.clone()).into_scalar::<f32>();
     eprintln!("[burn] train loss {l0} -> {l1}");
     assert!(l1 < l0);
     emit_train("burn", "flex+autodiff", threads, &t);
@@ -89,7 +89,7 @@ pub fn run(threads: usize) {
     for (i, m) in ens.iter().enumerate() {
         let yl = m.forward(xs.clone());
         let yi: Tensor<2> = yb.clone().slice([i..i + 1]).squeeze_dim(0);
-        let d: f32 = (yi - yl).abs().max().into_scalar().elem();
+        let d: f32 = (yi - yl).abs().max().into_scalar::<f32>();
         assert!(d < 1e-4, "burn bmm mismatch member {i}: {d}");
     }
     let l = latency(&mut || {

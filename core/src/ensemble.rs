@@ -1,0 +1,404 @@
+//! The teacher's Q-ensemble: N critics with their own init, Adam and target net,
+//! all regressing to one shared target (`ts2c-paper.tex`, eq. `td`).
+//!
+//! `y = r + gamma (1 - d) mean_j Qtarget_j(s', a')`, with `a'` the teacher's
+//! action at `s'` plus clipped Gaussian noise, or the recorded next action when
+//! the teacher cannot be queried (a human). Members are trained and evaluated in
+//! parallel; one [`QEnsemble::evaluate`] call answers a whole batch of (s, a)
+//! pairs with per-member values, their mean and variance.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use rayon::prelude::*;
+
+use crate::adam::{Adam, AdamConfig};
+use crate::batch::{Batch, concat_rows};
+use crate::error::{Error, Result};
+use crate::mlp::{Mlp, MlpCache, MlpShape};
+use crate::real::Real;
+use crate::sac::polyak_update;
+
+/// Hyper-parameters of the teacher Q-ensemble.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct EnsembleConfig {
+    /// Number of members N. Default 10 (the paper's table).
+    pub members: usize,
+    /// Hidden widths of each member. Default [256, 256].
+    pub hidden: Vec<usize>,
+    /// Discount gamma. Default 0.99.
+    pub gamma: f64,
+    /// Polyak rate of the member targets. Default 0.005.
+    pub tau: f64,
+    /// Adam settings of each member (lr default 1e-4).
+    pub adam: AdamConfig,
+    /// Std of the Gaussian noise added to the teacher's action at `s'`. Default 0.5
+    /// (the paper's table; the authors' public command uses 0.3).
+    pub target_noise_std: f64,
+    /// Minibatch size of an ensemble update. Default 256.
+    pub batch_size: usize,
+}
+
+impl Default for EnsembleConfig {
+    fn default() -> Self {
+        Self {
+            members: 10,
+            hidden: vec![256, 256],
+            gamma: 0.99,
+            tau: 0.005,
+            adam: AdamConfig::default(),
+            target_noise_std: 0.5,
+            batch_size: 256,
+        }
+    }
+}
+
+/// Where the next action `a'` of the ensemble target comes from.
+pub enum NextAction<'a, T> {
+    /// Ask the teacher at `s'`: the callback writes `[batch, act_dim]` actions for
+    /// `[batch, obs_dim]` observations; the ensemble adds its noise and clips to [-1, 1].
+    Teacher(&'a mut dyn FnMut(&[T], usize, &mut [T])),
+    /// Use these recorded actions as they are (`[batch, act_dim]`).
+    Recorded(&'a [T]),
+}
+
+/// Per-member values for a batch of (s, a) pairs and their statistics across members.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EnsembleValues {
+    /// Number of members.
+    pub members: usize,
+    /// Number of (s, a) pairs.
+    pub batch: usize,
+    /// `Q_i(s_b, a_b)` at `[i * batch + b]`.
+    pub per_member: Vec<f64>,
+    /// `mean_i Q_i(s_b, a_b)`, `[batch]`.
+    pub mean: Vec<f64>,
+    /// `var_i Q_i(s_b, a_b)` (population variance, ddof 0), `[batch]`.
+    pub var: Vec<f64>,
+}
+
+impl EnsembleValues {
+    /// Member `i`'s values, `[batch]`.
+    pub fn member(&self, i: usize) -> &[f64] {
+        &self.per_member[i * self.batch..(i + 1) * self.batch]
+    }
+}
+
+/// What one ensemble update measured.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct EnsembleStats {
+    /// Mean over members of `mse(Q_i(s, a), y)`.
+    pub loss: f64,
+    /// Mean over members and batch of `Q_i(s, a)` before the step.
+    pub mean_q: f64,
+}
+
+/// One member: online net, target, optimiser and working buffers.
+#[derive(Clone, Debug)]
+pub struct Member<T> {
+    /// The online critic.
+    pub net: Mlp<T>,
+    /// Its Polyak-averaged target.
+    pub target: Mlp<T>,
+    /// Its optimiser.
+    pub opt: Adam<T>,
+    cache: MlpCache<T>,
+    grads: Vec<T>,
+    d_q: Vec<T>,
+}
+
+/// The teacher Q-ensemble.
+#[derive(Clone, Debug)]
+pub struct QEnsemble<T> {
+    /// Hyper-parameters.
+    pub config: EnsembleConfig,
+    /// The members.
+    pub members: Vec<Member<T>>,
+    /// Updates done so far.
+    pub updates: u64,
+    /// Noise source of the target actions.
+    pub rng: ChaCha8Rng,
+    obs_dim: usize,
+    act_dim: usize,
+    next_action: Vec<T>,
+    y: Vec<T>,
+}
+
+impl<T: Real> Member<T> {
+    fn q(&mut self, net_is_target: bool, obs: &[T], act: &[T], dims: (usize, usize), batch: usize) -> &[T] {
+        let net = if net_is_target { &self.target } else { &self.net };
+        let input = self.cache.input_mut(net.shape(), batch);
+        concat_rows(input, obs, dims.0, act, dims.1, batch);
+        net.forward_cached(&mut self.cache)
+    }
+}
+
+impl<T: Real> QEnsemble<T> {
+    /// A fresh ensemble for `obs_dim + act_dim` inputs; `seed` fixes every member's init.
+    ///
+    /// # Errors
+    /// [`Error::InvalidConfig`] on zero members or a bad width.
+    pub fn new(obs_dim: usize, act_dim: usize, config: EnsembleConfig, seed: u64) -> Result<Self> {
+        if config.members == 0 {
+            return Err(Error::InvalidConfig("ensemble needs at least one member".into()));
+        }
+        if !(config.target_noise_std >= 0.0) || !(0.0..=1.0).contains(&config.gamma) {
+            return Err(Error::InvalidConfig(format!("bad ensemble config {config:?}")));
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let shape = MlpShape::new(obs_dim + act_dim, &config.hidden, 1)?;
+        let members = (0..config.members)
+            .map(|_| {
+                let net = Mlp::new(shape.clone(), &mut rng);
+                let n = net.params().len();
+                Member {
+                    target: net.clone(),
+                    net,
+                    opt: Adam::new(config.adam, n),
+                    cache: MlpCache::default(),
+                    grads: vec![T::zero(); n],
+                    d_q: Vec::new(),
+                }
+            })
+            .collect();
+        Ok(Self {
+            config,
+            members,
+            updates: 0,
+            rng,
+            obs_dim,
+            act_dim,
+            next_action: Vec::new(),
+            y: Vec::new(),
+        })
+    }
+
+    /// Observation width.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// Action width.
+    pub fn act_dim(&self) -> usize {
+        self.act_dim
+    }
+
+    /// Evaluates every member on `batch` pairs `(obs[b], act[b])` in one parallel pass.
+    ///
+    /// # Errors
+    /// [`Error::Shape`] when `obs` or `act` is not `batch` rows of the right width.
+    pub fn evaluate(&mut self, obs: &[T], act: &[T], batch: usize, out: &mut EnsembleValues) -> Result<()> {
+        if obs.len() != batch * self.obs_dim || act.len() != batch * self.act_dim {
+            return Err(Error::Shape(format!(
+                "ensemble query of {batch} pairs needs {} obs and {} action values, got {} and {}",
+                batch * self.obs_dim,
+                batch * self.act_dim,
+                obs.len(),
+                act.len()
+            )));
+        }
+        let n = self.members.len();
+        let dims = (self.obs_dim, self.act_dim);
+        out.members = n;
+        out.batch = batch;
+        out.per_member.resize(n * batch, 0.0);
+        self.members
+            .par_iter_mut()
+            .zip(out.per_member.par_chunks_mut(batch.max(1)))
+            .for_each(|(m, dst)| {
+                let q = m.q(false, obs, act, dims, batch);
+                for (d, v) in dst.iter_mut().zip(q) {
+                    *d = v.to_f64_lossy();
+                }
+            });
+        out.mean.clear();
+        out.var.clear();
+        for b in 0..batch {
+            let mean = (0..n).map(|i| out.per_member[i * batch + b]).sum::<f64>() / n as f64;
+            let var = (0..n).map(|i| (out.per_member[i * batch + b] - mean).powi(2)).sum::<f64>() / n as f64;
+            out.mean.push(mean);
+            out.var.push(var);
+        }
+        Ok(())
+    }
+
+    /// The shared target `y = r + ((1 - d) gamma) mean_j Qtarget_j(s', a')` for `batch`,
+    /// with `a'` from `next` (noised and clipped when it comes from the teacher).
+    ///
+    /// # Errors
+    /// [`Error::Shape`] when the batch or recorded actions have the wrong size.
+    pub fn target(&mut self, batch: &Batch<T>, next: NextAction<'_, T>) -> Result<&[T]> {
+        batch.validate()?;
+        if batch.obs_dim != self.obs_dim || batch.act_dim != self.act_dim {
+            return Err(Error::Shape(format!(
+                "batch is obs {} / act {}, the ensemble is obs {} / act {}",
+                batch.obs_dim, batch.act_dim, self.obs_dim, self.act_dim
+            )));
+        }
+        let n_act = batch.size * self.act_dim;
+        self.next_action.resize(n_act, T::zero());
+        match next {
+            NextAction::Teacher(teacher) => {
+                teacher(&batch.next_obs, batch.size, &mut self.next_action);
+                let std = self.config.target_noise_std;
+                for a in &mut self.next_action {
+                    let noise: f64 = self.rng.sample(StandardNormal);
+                    *a = (*a + T::of(std * noise)).max(-T::one()).min(T::one());
+                }
+            }
+            NextAction::Recorded(actions) => {
+                if actions.len() != n_act {
+                    return Err(Error::Shape(format!(
+                        "recorded next actions: {} values, expected {n_act}",
+                        actions.len()
+                    )));
+                }
+                self.next_action.copy_from_slice(actions);
+            }
+        }
+        let dims = (self.obs_dim, self.act_dim);
+        let (next_obs, next_action, size) = (&batch.next_obs, &self.next_action, batch.size);
+        self.members.par_iter_mut().for_each(|m| {
+            m.q(true, next_obs, next_action, dims, size);
+        });
+        let n = T::of(self.members.len() as f64);
+        let gamma = T::of(self.config.gamma);
+        self.y.clear();
+        for b in 0..size {
+            let mean_next = self.members.iter().map(|m| m.cache.output()[b]).sum::<T>() / n;
+            self.y
+                .push(batch.reward[b] + ((T::one() - batch.terminated[b]) * gamma) * mean_next);
+        }
+        Ok(&self.y)
+    }
+
+    /// One update of every member toward the shared target, then Polyak averaging.
+    ///
+    /// # Errors
+    /// [`Error::Shape`] when the batch or recorded actions have the wrong size.
+    pub fn update(&mut self, batch: &Batch<T>, next: NextAction<'_, T>) -> Result<EnsembleStats> {
+        self.target(batch, next)?;
+        let dims = (self.obs_dim, self.act_dim);
+        let (y, tau) = (&self.y, self.config.tau);
+        let per_member: Vec<(f64, f64)> = self
+            .members
+            .par_iter_mut()
+            .map(|m| {
+                let q = m.q(false, &batch.obs, &batch.action, dims, batch.size).to_vec();
+                let scale = T::of(2.0 / batch.size as f64);
+                m.d_q.clear();
+                m.d_q.extend(q.iter().zip(y).map(|(q, y)| (*q - *y) * scale));
+                let d_q = std::mem::take(&mut m.d_q);
+                m.net.backward(&mut m.cache, &d_q, Some(&mut m.grads), None);
+                m.d_q = d_q;
+                m.opt.step(m.net.params_mut(), &m.grads);
+                polyak_update(m.target.params_mut(), m.net.params(), tau);
+                let mean_q = q.iter().map(|v| v.to_f64_lossy()).sum::<f64>() / q.len() as f64;
+                (crate::sac::mse(&q, y), mean_q)
+            })
+            .collect();
+        self.updates += 1;
+        let n = per_member.len() as f64;
+        Ok(EnsembleStats {
+            loss: per_member.iter().map(|p| p.0).sum::<f64>() / n,
+            mean_q: per_member.iter().map(|p| p.1).sum::<f64>() / n,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny_batch() -> Batch<f64> {
+        Batch {
+            size: 2,
+            obs_dim: 1,
+            act_dim: 1,
+            obs: vec![0.5, -0.5],
+            action: vec![0.2, -0.1],
+            reward: vec![1.0, -2.0],
+            cost: vec![0.0, 0.0],
+            next_obs: vec![0.1, 0.3],
+            terminated: vec![0.0, 1.0],
+            takeover_next: vec![0.0, 0.0],
+        }
+    }
+
+    #[test]
+    fn target_is_reward_plus_discounted_member_mean() {
+        let config = EnsembleConfig {
+            members: 3,
+            hidden: vec![4],
+            target_noise_std: 0.0,
+            ..EnsembleConfig::default()
+        };
+        let mut ens: QEnsemble<f64> = QEnsemble::new(1, 1, config, 5).unwrap();
+        let batch = tiny_batch();
+        let recorded = [0.7, -0.4];
+        // Hand computation: evaluate each target net on (s', a') directly.
+        let mut cache = MlpCache::default();
+        let mean_next: f64 = ens
+            .members
+            .iter()
+            .map(|m| m.target.forward(&[0.1, 0.7], 1, &mut cache)[0])
+            .sum::<f64>()
+            / 3.0;
+        let y = ens.target(&batch, NextAction::Recorded(&recorded)).unwrap().to_vec();
+        assert!((y[0] - (1.0 + 0.99 * mean_next)).abs() < 1e-12);
+        assert!((y[1] - -2.0).abs() < 1e-12, "terminal: y = r");
+        // The teacher path with zero noise asks the callback and clips to [-1, 1].
+        let mut asked = 0;
+        let mut teacher = |_obs: &[f64], n: usize, out: &mut [f64]| {
+            asked += n;
+            out.copy_from_slice(&[0.7, -3.0]);
+        };
+        let y2 = ens.target(&batch, NextAction::Teacher(&mut teacher)).unwrap().to_vec();
+        assert_eq!(asked, 2);
+        assert!((y2[0] - y[0]).abs() < 1e-12);
+    }
+
+    #[test]
+    fn evaluate_reports_member_mean_and_variance() {
+        let config = EnsembleConfig {
+            members: 4,
+            hidden: vec![3],
+            ..EnsembleConfig::default()
+        };
+        let mut ens: QEnsemble<f64> = QEnsemble::new(2, 1, config, 1).unwrap();
+        let obs = [0.1, 0.2, -0.3, 0.4];
+        let act = [0.5, -0.5];
+        let mut v = EnsembleValues::default();
+        ens.evaluate(&obs, &act, 2, &mut v).unwrap();
+        let mut cache = MlpCache::default();
+        for b in 0..2 {
+            let input = [obs[2 * b], obs[2 * b + 1], act[b]];
+            let q: Vec<f64> = ens.members.iter().map(|m| m.net.forward(&input, 1, &mut cache)[0]).collect();
+            let mean = q.iter().sum::<f64>() / 4.0;
+            let var = q.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 4.0;
+            assert!((v.mean[b] - mean).abs() < 1e-12 && (v.var[b] - var).abs() < 1e-12);
+            assert!((v.member(2)[b] - q[2]).abs() < 1e-12);
+        }
+        assert!(ens.evaluate(&obs, &act[..1], 2, &mut v).is_err());
+    }
+
+    #[test]
+    fn members_learn_a_constant_target() {
+        let config = EnsembleConfig {
+            members: 2,
+            hidden: vec![8],
+            gamma: 0.0,
+            adam: AdamConfig { lr: 1e-2, ..AdamConfig::default() },
+            ..EnsembleConfig::default()
+        };
+        let mut ens: QEnsemble<f64> = QEnsemble::new(1, 1, config, 2).unwrap();
+        let batch = tiny_batch();
+        let first = ens.update(&batch, NextAction::Recorded(&[0.0, 0.0])).unwrap().loss;
+        let mut last = first;
+        for _ in 0..300 {
+            last = ens.update(&batch, NextAction::Recorded(&[0.0, 0.0])).unwrap().loss;
+        }
+        assert!(last < 1e-3 * first.max(1.0), "loss {first} -> {last}");
+    }
+}

@@ -1,0 +1,450 @@
+//! Intervention rules: given states, the student's and the teacher's actions,
+//! decide per state whether the teacher takes over.
+//!
+//! All rules sit behind [`InterventionRule`], return a [`Decision`] per state
+//! with the branch that fired and the statistics behind it, and query the
+//! teacher Q-ensemble at most once per call (all pairs in one batched pass).
+
+use rand::Rng;
+use rand_distr::StandardNormal;
+
+use crate::ensemble::{EnsembleValues, QEnsemble};
+use crate::error::{Error, Result};
+use crate::real::Real;
+
+/// Which rule, with its thresholds.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum RuleConfig {
+    /// TS2C value-based rule (`ts2c-paper.tex`, eq. `ts2c_to`).
+    Ts2c {
+        /// Threshold on the mean value gap. Default 1.2 (paper).
+        eps1: f64,
+        /// Threshold on the ensemble variance of the student's value. Default 2.5 (paper).
+        eps2: f64,
+        /// K samples per policy to estimate the expectations; 0 uses the proposed actions. Default 0.
+        samples: usize,
+    },
+    /// EGPO-like action-based rule.
+    Action {
+        /// Takeover when the teacher's density of the student's action is below `1 - free_level`. Default 0.95.
+        free_level: f64,
+        /// Std used for a deterministic teacher. Default 0.2.
+        teacher_std: f64,
+    },
+    /// Importance Advising: range of Q over sampled teacher actions.
+    Importance {
+        /// Threshold on `max - min` of Q. Default 2.8 (paper).
+        eps: f64,
+        /// Teacher actions sampled per state. Default 10.
+        samples: usize,
+    },
+    /// Plain SAC: the teacher never takes over.
+    None,
+    /// The teacher always drives.
+    Always,
+}
+
+impl RuleConfig {
+    /// The TS2C rule with the paper's thresholds.
+    pub fn ts2c() -> Self {
+        Self::Ts2c { eps1: 1.2, eps2: 2.5, samples: 0 }
+    }
+
+    /// The action rule with EGPO's free level.
+    pub fn action() -> Self {
+        Self::Action { free_level: 0.95, teacher_std: 0.2 }
+    }
+
+    /// Importance Advising with the paper's threshold.
+    pub fn importance() -> Self {
+        Self::Importance { eps: 2.8, samples: 10 }
+    }
+
+    /// Teacher actions per state the caller must sample into [`DecisionQuery::teacher_samples`]
+    /// (and student ones into `student_samples` for TS2C); 0 means none.
+    pub fn samples(&self) -> usize {
+        match self {
+            Self::Ts2c { samples, .. } | Self::Importance { samples, .. } => *samples,
+            _ => 0,
+        }
+    }
+
+    /// Builds the rule.
+    ///
+    /// # Errors
+    /// [`Error::InvalidConfig`] on a negative or non-finite threshold.
+    pub fn build<T: Real>(&self) -> Result<Box<dyn InterventionRule<T>>> {
+        let finite = |x: f64, name: &str| {
+            if x.is_finite() {
+                Ok(())
+            } else {
+                Err(Error::InvalidConfig(format!("{name} must be finite")))
+            }
+        };
+        Ok(match *self {
+            Self::Ts2c { eps1, eps2, samples } => {
+                finite(eps1, "eps1")?;
+                finite(eps2, "eps2")?;
+                Box::new(Ts2cRule { eps1, eps2, samples, values: EnsembleValues::default(), pairs: Pairs::default() })
+            }
+            Self::Action { free_level, teacher_std } => {
+                if !(0.0..1.0).contains(&free_level) || !(teacher_std > 0.0) {
+                    return Err(Error::InvalidConfig("action rule: free_level in [0, 1), teacher_std > 0".into()));
+                }
+                Box::new(ActionRule { free_level, teacher_std })
+            }
+            Self::Importance { eps, samples } => {
+                finite(eps, "eps")?;
+                if samples < 2 {
+                    return Err(Error::InvalidConfig("importance rule needs at least 2 samples".into()));
+                }
+                Box::new(ImportanceRule { eps, samples, values: EnsembleValues::default(), pairs: Pairs::default() })
+            }
+            Self::None => Box::new(NeverRule),
+            Self::Always => Box::new(AlwaysRule),
+        })
+    }
+}
+
+/// One batch of states to decide on. Row-major: `[batch, obs_dim]`, `[batch, act_dim]`,
+/// samples `[batch, K, act_dim]`.
+#[derive(Clone, Copy, Debug)]
+pub struct DecisionQuery<'a, T> {
+    /// States in the batch.
+    pub batch: usize,
+    /// Observations.
+    pub obs: &'a [T],
+    /// The student's proposed actions.
+    pub student_action: &'a [T],
+    /// The teacher's proposed actions.
+    pub teacher_action: &'a [T],
+    /// K samples from the student's policy per state, when the rule uses them.
+    pub student_samples: Option<&'a [T]>,
+    /// K samples from the teacher's policy per state, when the rule uses them.
+    pub teacher_samples: Option<&'a [T]>,
+    /// The teacher's per-dimension std, for stochastic teachers (action rule).
+    pub teacher_std: Option<&'a [T]>,
+}
+
+/// Which test decided a state.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Branch {
+    /// The student kept control.
+    Student,
+    /// TS2C: the mean value gap exceeded eps1.
+    ValueGap,
+    /// TS2C: the ensemble variance of the student's value exceeded eps2.
+    Uncertainty,
+    /// Action rule: the student's action is unlikely under the teacher.
+    ActionUnlikely,
+    /// Importance Advising: the range of Q over teacher actions exceeded eps.
+    ValueRange,
+    /// The `always` rule.
+    Always,
+}
+
+/// A takeover flag with the diagnostics behind it; fields a rule does not compute are `None`.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct Decision {
+    /// Whether the teacher takes over.
+    pub takeover: bool,
+    /// The branch that decided.
+    pub branch: Branch,
+    /// `mean_i[Q_i(s, a_t) - Q_i(s, a_s)]`.
+    pub mean_dq: Option<f64>,
+    /// `mean_i Q_i(s, a_t)`.
+    pub q_teacher_mean: Option<f64>,
+    /// `mean_i Q_i(s, a_s)`.
+    pub q_student_mean: Option<f64>,
+    /// `var_i Q_i(s, a_s)`.
+    pub q_student_var: Option<f64>,
+    /// `max - min` of the ensemble-mean Q over sampled teacher actions.
+    pub q_range: Option<f64>,
+    /// Teacher's density of the student's action.
+    pub action_density: Option<f64>,
+}
+
+impl Decision {
+    fn plain(takeover: bool, branch: Branch) -> Self {
+        Self {
+            takeover,
+            branch,
+            mean_dq: None,
+            q_teacher_mean: None,
+            q_student_mean: None,
+            q_student_var: None,
+            q_range: None,
+            action_density: None,
+        }
+    }
+}
+
+/// An intervention function `T(s)`.
+pub trait InterventionRule<T: Real>: Send {
+    /// Short name (`ts2c`, `action`, `importance`, `none`, `always`).
+    fn name(&self) -> &'static str;
+
+    /// Decides every state of `query`, replacing the contents of `out`.
+    ///
+    /// # Errors
+    /// [`Error::Shape`] when the query's slices do not match its batch and the
+    /// ensemble's dimensions, or samples the rule needs are missing.
+    fn decide(&mut self, ensemble: &mut QEnsemble<T>, query: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()>;
+}
+
+fn check_query<T: Real>(q: &DecisionQuery<'_, T>, obs_dim: usize, act_dim: usize) -> Result<()> {
+    let expect = |name: &str, got: usize, want: usize| {
+        if got == want {
+            Ok(())
+        } else {
+            Err(Error::Shape(format!("{name}: {got} values, expected {want}")))
+        }
+    };
+    expect("obs", q.obs.len(), q.batch * obs_dim)?;
+    expect("student_action", q.student_action.len(), q.batch * act_dim)?;
+    expect("teacher_action", q.teacher_action.len(), q.batch * act_dim)?;
+    if let Some(std) = q.teacher_std {
+        expect("teacher_std", std.len(), q.batch * act_dim)?;
+    }
+    Ok(())
+}
+
+/// How many samples per state a sample buffer holds.
+fn samples_per_state<T>(buf: &[T], batch: usize, act_dim: usize, name: &str) -> Result<usize>
+{
+    let per_state = batch * act_dim;
+    if per_state == 0 || buf.is_empty() || buf.len() % per_state != 0 {
+        return Err(Error::Shape(format!(
+            "{name}: {} values is not a whole number of samples for {batch} states",
+            buf.len()
+        )));
+    }
+    Ok(buf.len() / per_state)
+}
+
+/// (s, a) pairs assembled for one batched ensemble pass.
+#[derive(Clone, Debug, Default)]
+struct Pairs<T> {
+    obs: Vec<T>,
+    act: Vec<T>,
+}
+
+impl<T: Real> Pairs<T> {
+    fn clear(&mut self) {
+        self.obs.clear();
+        self.act.clear();
+    }
+
+    /// Appends `k` pairs (s_b, actions[b, j]) for every state b.
+    fn push_group(&mut self, obs: &[T], obs_dim: usize, actions: &[T], act_dim: usize, batch: usize, k: usize) {
+        for b in 0..batch {
+            for j in 0..k {
+                self.obs.extend_from_slice(&obs[b * obs_dim..(b + 1) * obs_dim]);
+                let a = (b * k + j) * act_dim;
+                self.act.extend_from_slice(&actions[a..a + act_dim]);
+            }
+        }
+    }
+
+    fn len(&self, act_dim: usize) -> usize {
+        self.act.len() / act_dim
+    }
+}
+
+/// Per-member mean over the `k` pairs of state `b` in the group starting at `offset`.
+fn member_expectation(v: &EnsembleValues, member: usize, offset: usize, b: usize, k: usize) -> f64 {
+    let row = v.member(member);
+    row[offset + b * k..offset + (b + 1) * k].iter().sum::<f64>() / k as f64
+}
+
+/// TS2C: `mean_i[E_t Q_i - E_s Q_i] > eps1` or `var_i[E_s Q_i] > eps2` (`ts2c-paper.tex`, eq. `ts2c_to`).
+struct Ts2cRule<T> {
+    eps1: f64,
+    eps2: f64,
+    samples: usize,
+    values: EnsembleValues,
+    pairs: Pairs<T>,
+}
+
+/// The TS2C decision from per-member expected values of the teacher's and the student's actions.
+pub fn ts2c_takeover(q_teacher: &[f64], q_student: &[f64], eps1: f64, eps2: f64) -> Decision {
+    let n = q_teacher.len() as f64;
+    let mean_t = q_teacher.iter().sum::<f64>() / n;
+    let mean_s = q_student.iter().sum::<f64>() / n;
+    let mean_dq = q_teacher.iter().zip(q_student).map(|(t, s)| t - s).sum::<f64>() / n;
+    let var_s = q_student.iter().map(|s| (s - mean_s).powi(2)).sum::<f64>() / n;
+    let branch = if mean_dq > eps1 {
+        Branch::ValueGap
+    } else if var_s > eps2 {
+        Branch::Uncertainty
+    } else {
+        Branch::Student
+    };
+    Decision {
+        takeover: branch != Branch::Student,
+        branch,
+        mean_dq: Some(mean_dq),
+        q_teacher_mean: Some(mean_t),
+        q_student_mean: Some(mean_s),
+        q_student_var: Some(var_s),
+        q_range: None,
+        action_density: None,
+    }
+}
+
+impl<T: Real> InterventionRule<T> for Ts2cRule<T> {
+    fn name(&self) -> &'static str {
+        "ts2c"
+    }
+
+    fn decide(&mut self, ens: &mut QEnsemble<T>, q: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()> {
+        let (od, ad) = (ens.obs_dim(), ens.act_dim());
+        check_query(q, od, ad)?;
+        let (teacher, kt) = match (self.samples, q.teacher_samples) {
+            (0, _) => (q.teacher_action, 1),
+            (_, Some(s)) => (s, samples_per_state(s, q.batch, ad, "teacher_samples")?),
+            (k, None) => return Err(Error::Shape(format!("ts2c rule with samples = {k} needs teacher_samples"))),
+        };
+        let (student, ks) = match (self.samples, q.student_samples) {
+            (0, _) => (q.student_action, 1),
+            (_, Some(s)) => (s, samples_per_state(s, q.batch, ad, "student_samples")?),
+            (k, None) => return Err(Error::Shape(format!("ts2c rule with samples = {k} needs student_samples"))),
+        };
+        self.pairs.clear();
+        self.pairs.push_group(q.obs, od, teacher, ad, q.batch, kt);
+        self.pairs.push_group(q.obs, od, student, ad, q.batch, ks);
+        let rows = self.pairs.len(ad);
+        ens.evaluate(&self.pairs.obs, &self.pairs.act, rows, &mut self.values)?;
+        let n = self.values.members;
+        let student_offset = q.batch * kt;
+        out.clear();
+        let (mut qt, mut qs) = (vec![0.0; n], vec![0.0; n]);
+        for b in 0..q.batch {
+            for i in 0..n {
+                qt[i] = member_expectation(&self.values, i, 0, b, kt);
+                qs[i] = member_expectation(&self.values, i, student_offset, b, ks);
+            }
+            out.push(ts2c_takeover(&qt, &qs, self.eps1, self.eps2));
+        }
+        Ok(())
+    }
+}
+
+/// EGPO-like: takeover when `prod_j N(a_s_j; a_t_j, std_j) < 1 - free_level`.
+struct ActionRule {
+    free_level: f64,
+    teacher_std: f64,
+}
+
+impl<T: Real> InterventionRule<T> for ActionRule {
+    fn name(&self) -> &'static str {
+        "action"
+    }
+
+    fn decide(&mut self, ens: &mut QEnsemble<T>, q: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()> {
+        let ad = ens.act_dim();
+        check_query(q, ens.obs_dim(), ad)?;
+        out.clear();
+        let norm = (2.0 * std::f64::consts::PI).sqrt();
+        for b in 0..q.batch {
+            let mut density = 1.0;
+            for j in 0..ad {
+                let i = b * ad + j;
+                let std = q.teacher_std.map_or(self.teacher_std, |s| s[i].to_f64_lossy());
+                let z = (q.student_action[i] - q.teacher_action[i]).to_f64_lossy() / std;
+                density *= (-0.5 * z * z).exp() / (std * norm);
+            }
+            let takeover = density < 1.0 - self.free_level;
+            let mut d = Decision::plain(takeover, if takeover { Branch::ActionUnlikely } else { Branch::Student });
+            d.action_density = Some(density);
+            out.push(d);
+        }
+        Ok(())
+    }
+}
+
+/// Importance Advising: takeover when `max_k Q(s, a_k) - min_k Q(s, a_k) > eps`, a_k ~ teacher.
+struct ImportanceRule<T> {
+    eps: f64,
+    samples: usize,
+    values: EnsembleValues,
+    pairs: Pairs<T>,
+}
+
+impl<T: Real> InterventionRule<T> for ImportanceRule<T> {
+    fn name(&self) -> &'static str {
+        "importance"
+    }
+
+    fn decide(&mut self, ens: &mut QEnsemble<T>, q: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()> {
+        let (od, ad) = (ens.obs_dim(), ens.act_dim());
+        check_query(q, od, ad)?;
+        let Some(samples) = q.teacher_samples else {
+            return Err(Error::Shape(format!("importance rule needs {} teacher_samples per state", self.samples)));
+        };
+        let k = samples_per_state(samples, q.batch, ad, "teacher_samples")?;
+        self.pairs.clear();
+        self.pairs.push_group(q.obs, od, samples, ad, q.batch, k);
+        let rows = self.pairs.len(ad);
+        ens.evaluate(&self.pairs.obs, &self.pairs.act, rows, &mut self.values)?;
+        out.clear();
+        for b in 0..q.batch {
+            let qs = &self.values.mean[b * k..(b + 1) * k];
+            let max = qs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let min = qs.iter().copied().fold(f64::INFINITY, f64::min);
+            let takeover = max - min > self.eps;
+            let mut d = Decision::plain(takeover, if takeover { Branch::ValueRange } else { Branch::Student });
+            d.q_range = Some(max - min);
+            out.push(d);
+        }
+        Ok(())
+    }
+}
+
+/// The teacher never takes over (plain SAC).
+struct NeverRule;
+
+impl<T: Real> InterventionRule<T> for NeverRule {
+    fn name(&self) -> &'static str {
+        "none"
+    }
+
+    fn decide(&mut self, ens: &mut QEnsemble<T>, q: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()> {
+        check_query(q, ens.obs_dim(), ens.act_dim())?;
+        out.clear();
+        out.extend((0..q.batch).map(|_| Decision::plain(false, Branch::Student)));
+        Ok(())
+    }
+}
+
+/// The teacher always takes over.
+struct AlwaysRule;
+
+impl<T: Real> InterventionRule<T> for AlwaysRule {
+    fn name(&self) -> &'static str {
+        "always"
+    }
+
+    fn decide(&mut self, ens: &mut QEnsemble<T>, q: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()> {
+        check_query(q, ens.obs_dim(), ens.act_dim())?;
+        out.clear();
+        out.extend((0..q.batch).map(|_| Decision::plain(true, Branch::Always)));
+        Ok(())
+    }
+}
+
+/// Writes `k` samples `clip(center + N(0, std), -1, 1)` per row of `center` into `out`
+/// (`[rows, k, act_dim]`): teacher/student samples for the K-sample estimates.
+pub fn gaussian_samples<T: Real>(center: &[T], act_dim: usize, std: f64, k: usize, rng: &mut impl Rng, out: &mut Vec<T>) {
+    out.clear();
+    for row in center.chunks_exact(act_dim) {
+        for _ in 0..k {
+            for &c in row {
+                let noise: f64 = rng.sample(StandardNormal);
+                out.push((c + T::of(std * noise)).max(-T::one()).min(T::one()));
+            }
+        }
+    }
+}
