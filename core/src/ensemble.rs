@@ -402,3 +402,36 @@ mod tests {
         assert!(last < 1e-3 * first.max(1.0), "loss {first} -> {last}");
     }
 }
+
+impl<T: Real> QEnsemble<T> {
+    /// Stores every member, target and optimiser state, counters and the RNG under `prefix`.
+    pub fn save_into(&self, ck: &mut crate::checkpoint::Checkpoint, prefix: &str) {
+        for (i, m) in self.members.iter().enumerate() {
+            ck.put_mlp(&format!("{prefix}.member{i}"), &m.net);
+            ck.put_mlp(&format!("{prefix}.member{i}_target"), &m.target);
+            ck.put_adam(&format!("{prefix}.member{i}_opt"), &m.opt);
+        }
+        ck.set_meta(format!("{prefix}.members"), self.members.len());
+        ck.set_meta(format!("{prefix}.updates"), self.updates);
+        ck.put_rng(&format!("{prefix}.rng"), &self.rng);
+    }
+
+    /// Restores what [`QEnsemble::save_into`] stored; shapes and member count must match.
+    ///
+    /// # Errors
+    /// [`Error::Format`] when an entry is missing or shaped for another ensemble.
+    pub fn restore_from(&mut self, ck: &crate::checkpoint::Checkpoint, prefix: &str) -> Result<()> {
+        let n: usize = ck.meta(&format!("{prefix}.members"))?;
+        if n != self.members.len() {
+            return Err(Error::Format(format!("checkpoint ensemble has {n} members, this one {}", self.members.len())));
+        }
+        for (i, m) in self.members.iter_mut().enumerate() {
+            ck.get_mlp_into(&format!("{prefix}.member{i}"), &mut m.net)?;
+            ck.get_mlp_into(&format!("{prefix}.member{i}_target"), &mut m.target)?;
+            ck.get_adam_into(&format!("{prefix}.member{i}_opt"), &mut m.opt)?;
+        }
+        self.updates = ck.meta(&format!("{prefix}.updates"))?;
+        self.rng = ck.get_rng(&format!("{prefix}.rng"))?;
+        Ok(())
+    }
+}

@@ -11,6 +11,7 @@
 
 pub mod adam;
 pub mod batch;
+pub mod checkpoint;
 pub mod ensemble;
 pub mod error;
 pub mod intervention;
@@ -18,14 +19,17 @@ mod linalg;
 pub mod mlp;
 pub mod policy;
 pub mod real;
+pub mod replay;
 pub mod sac;
 
 pub use adam::{Adam, AdamConfig};
 pub use batch::Batch;
+pub use checkpoint::Checkpoint;
 pub use ensemble::{EnsembleConfig, EnsembleValues, NextAction, QEnsemble};
 pub use error::{Error, Result};
 pub use intervention::{Branch, Decision, DecisionQuery, InterventionRule, RuleConfig};
 pub use mlp::{Mlp, MlpCache, MlpShape};
 pub use policy::{PolicyCache, PolicyConfig, SquashedGaussian};
 pub use real::Real;
+pub use replay::{ReplayStore, Transition};
 pub use sac::{Critic, Sac, SacConfig, SacStats};

@@ -544,3 +544,66 @@ pub(crate) fn fill_standard_normal<T: Real>(rng: &mut impl rand::Rng, buf: &mut 
     buf.clear();
     buf.extend((0..n).map(|_| T::of(rng.sample::<f64, _>(rand_distr::StandardNormal))));
 }
+
+impl<T: Real> Sac<T> {
+    /// Stores actor, critics, targets, optimiser states, log alpha, counters and
+    /// the noise RNG under `prefix` (e.g. `student`).
+    pub fn save_into(&self, ck: &mut crate::checkpoint::Checkpoint, prefix: &str) {
+        ck.put_mlp(&format!("{prefix}.actor"), &self.actor.net);
+        ck.put_adam(&format!("{prefix}.actor_opt"), &self.actor_opt);
+        for (i, c) in self.critics.iter().enumerate() {
+            ck.put_mlp(&format!("{prefix}.critic{i}"), &c.net);
+            ck.put_mlp(&format!("{prefix}.critic{i}_target"), &c.target);
+            ck.put_adam(&format!("{prefix}.critic{i}_opt"), &c.opt);
+        }
+        ck.put(format!("{prefix}.log_alpha"), &[1], &[self.log_alpha]);
+        ck.put_adam(&format!("{prefix}.alpha_opt"), &self.alpha_opt);
+        ck.set_meta(format!("{prefix}.updates"), self.updates);
+        ck.set_meta(format!("{prefix}.obs_dim"), self.obs_dim);
+        ck.set_meta(format!("{prefix}.act_dim"), self.act_dim);
+        ck.put_rng(&format!("{prefix}.rng"), &self.rng);
+    }
+
+    /// Restores everything [`Sac::save_into`] stored; the nets must have the same shapes.
+    ///
+    /// # Errors
+    /// [`Error::Format`] when an entry is missing or shaped for another student.
+    pub fn restore_from(&mut self, ck: &crate::checkpoint::Checkpoint, prefix: &str) -> Result<()> {
+        let (od, ad): (usize, usize) = (ck.meta(&format!("{prefix}.obs_dim"))?, ck.meta(&format!("{prefix}.act_dim"))?);
+        if (od, ad) != (self.obs_dim, self.act_dim) {
+            return Err(Error::Format(format!(
+                "checkpoint student is obs {od} / act {ad}, this one obs {} / act {}",
+                self.obs_dim, self.act_dim
+            )));
+        }
+        ck.get_mlp_into(&format!("{prefix}.actor"), &mut self.actor.net)?;
+        ck.get_adam_into(&format!("{prefix}.actor_opt"), &mut self.actor_opt)?;
+        for (i, c) in self.critics.iter_mut().enumerate() {
+            ck.get_mlp_into(&format!("{prefix}.critic{i}"), &mut c.net)?;
+            ck.get_mlp_into(&format!("{prefix}.critic{i}_target"), &mut c.target)?;
+            ck.get_adam_into(&format!("{prefix}.critic{i}_opt"), &mut c.opt)?;
+        }
+        let mut la = [T::zero()];
+        ck.get_into(&format!("{prefix}.log_alpha"), &mut la)?;
+        self.log_alpha = la[0];
+        ck.get_adam_into(&format!("{prefix}.alpha_opt"), &mut self.alpha_opt)?;
+        self.updates = ck.meta(&format!("{prefix}.updates"))?;
+        self.rng = ck.get_rng(&format!("{prefix}.rng"))?;
+        Ok(())
+    }
+
+    /// Writes only the policy, as `policy.{l}.weight|bias` (the last layer's rows are
+    /// `[mean; log_std]`): what a deployment or a Python script needs.
+    ///
+    /// # Errors
+    /// [`Error::Io`] / [`Error::Format`] when the file cannot be written.
+    pub fn save_policy(&self, path: &std::path::Path) -> Result<()> {
+        let mut ck = crate::checkpoint::Checkpoint::default();
+        ck.put_mlp("policy", &self.actor.net);
+        ck.set_meta("format", "ts2c-policy-v1");
+        ck.set_meta("sizes", format!("{:?}", self.actor.net.shape().sizes()));
+        ck.set_meta("log_std_min", self.actor.config.log_std_min);
+        ck.set_meta("log_std_max", self.actor.config.log_std_max);
+        ck.save(path)
+    }
+}

@@ -1,0 +1,228 @@
+//! Named tensors and string metadata in safetensors files: checkpoints of
+//! nets, optimiser states, alpha and counters, loadable from Python with the
+//! `safetensors` package.
+
+use std::borrow::Cow;
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use safetensors::tensor::{Dtype, View};
+
+use crate::error::{Error, Result};
+use crate::mlp::{Mlp, MlpShape};
+use crate::real::Real;
+
+/// One stored tensor (little-endian bytes).
+#[derive(Clone, Debug, PartialEq)]
+struct Tensor {
+    dtype: Dtype,
+    shape: Vec<usize>,
+    bytes: Vec<u8>,
+}
+
+impl View for &Tensor {
+    fn dtype(&self) -> Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> Cow<'_, [u8]> {
+        Cow::Borrowed(&self.bytes)
+    }
+    fn data_len(&self) -> usize {
+        self.bytes.len()
+    }
+}
+
+/// An in-memory checkpoint: tensors by name plus string metadata.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Checkpoint {
+    tensors: BTreeMap<String, Tensor>,
+    metadata: BTreeMap<String, String>,
+}
+
+impl Checkpoint {
+    /// Stores `data` under `name` with `shape`.
+    pub fn put<T: Real>(&mut self, name: impl Into<String>, shape: &[usize], data: &[T]) {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        self.tensors.insert(
+            name.into(),
+            Tensor {
+                dtype: T::DTYPE,
+                shape: shape.to_vec(),
+                bytes: bytemuck::cast_slice(data).to_vec(),
+            },
+        );
+    }
+
+    /// Copies tensor `name` into `dst`, which must have exactly its length and dtype.
+    ///
+    /// # Errors
+    /// [`Error::Format`] when the tensor is missing or of another dtype or size.
+    pub fn get_into<T: Real>(&self, name: &str, dst: &mut [T]) -> Result<()> {
+        let t = self
+            .tensors
+            .get(name)
+            .ok_or_else(|| Error::Format(format!("checkpoint has no tensor {name}")))?;
+        if t.dtype != T::DTYPE {
+            return Err(Error::Format(format!("tensor {name} is {:?}, expected {:?}", t.dtype, T::DTYPE)));
+        }
+        let want = std::mem::size_of_val(dst);
+        if t.bytes.len() != want {
+            return Err(Error::Format(format!(
+                "tensor {name} has {} bytes, expected {want} (shape {:?})",
+                t.bytes.len(),
+                t.shape
+            )));
+        }
+        bytemuck::cast_slice_mut(dst).copy_from_slice(&t.bytes);
+        Ok(())
+    }
+
+    /// Tensor `name` as a new vector of `len` values.
+    ///
+    /// # Errors
+    /// As [`Checkpoint::get_into`].
+    pub fn get<T: Real>(&self, name: &str, len: usize) -> Result<Vec<T>> {
+        let mut v = vec![T::zero(); len];
+        self.get_into(name, &mut v)?;
+        Ok(v)
+    }
+
+    /// Names of all tensors, sorted.
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.tensors.keys().map(String::as_str)
+    }
+
+    /// Sets a metadata entry.
+    pub fn set_meta(&mut self, key: impl Into<String>, value: impl ToString) {
+        self.metadata.insert(key.into(), value.to_string());
+    }
+
+    /// Reads and parses a metadata entry.
+    ///
+    /// # Errors
+    /// [`Error::Format`] when it is missing or does not parse.
+    pub fn meta<V: std::str::FromStr>(&self, key: &str) -> Result<V> {
+        let raw = self
+            .metadata
+            .get(key)
+            .ok_or_else(|| Error::Format(format!("checkpoint has no metadata {key}")))?;
+        raw.parse()
+            .map_err(|_| Error::Format(format!("metadata {key} = {raw:?} does not parse")))
+    }
+
+    /// Stores an MLP layer by layer as `{prefix}.{l}.weight` `[out, in]` and `{prefix}.{l}.bias`.
+    pub fn put_mlp<T: Real>(&mut self, prefix: &str, net: &Mlp<T>) {
+        let shape = net.shape();
+        let sizes = shape.sizes();
+        for l in 0..shape.num_layers() {
+            let (fan_in, fan_out) = (sizes[l], sizes[l + 1]);
+            self.put(format!("{prefix}.{l}.weight"), &[fan_out, fan_in], &net.params()[shape.weight_range(l)]);
+            self.put(format!("{prefix}.{l}.bias"), &[fan_out], &net.params()[shape.bias_range(l)]);
+        }
+    }
+
+    /// Loads an MLP stored by [`Checkpoint::put_mlp`] into `net` (same shape).
+    ///
+    /// # Errors
+    /// [`Error::Format`] when a layer is missing or has another shape.
+    pub fn get_mlp_into<T: Real>(&self, prefix: &str, net: &mut Mlp<T>) -> Result<()> {
+        let shape: MlpShape = net.shape().clone();
+        for l in 0..shape.num_layers() {
+            self.get_into(&format!("{prefix}.{l}.weight"), &mut net.params_mut()[shape.weight_range(l)])?;
+            self.get_into(&format!("{prefix}.{l}.bias"), &mut net.params_mut()[shape.bias_range(l)])?;
+        }
+        Ok(())
+    }
+
+    /// Writes the checkpoint atomically (a temporary file renamed over `path`).
+    ///
+    /// # Errors
+    /// [`Error::Io`] when the file cannot be written; [`Error::Format`] on a serialisation failure.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let tmp = path.with_extension("tmp");
+        let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
+        let tensors = self.tensors.iter().map(|(k, t)| (k.as_str(), t));
+        safetensors::serialize_to_file(tensors, Some(meta), &tmp)
+            .map_err(|e| Error::Format(format!("writing {}: {e}", tmp.display())))?;
+        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    }
+
+    /// Reads a checkpoint written by [`Checkpoint::save`] (or any safetensors file).
+    ///
+    /// # Errors
+    /// [`Error::Io`] when the file cannot be read; [`Error::Format`] when it is not safetensors.
+    pub fn load(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+            .map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
+        let st = safetensors::SafeTensors::deserialize(&bytes)
+            .map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
+        let mut ck = Self::default();
+        if let Some(meta) = header.metadata() {
+            ck.metadata = meta.clone().into_iter().collect();
+        }
+        for (name, view) in st.tensors() {
+            ck.tensors.insert(
+                name,
+                Tensor {
+                    dtype: view.dtype(),
+                    shape: view.shape().to_vec(),
+                    bytes: view.data().to_vec(),
+                },
+            );
+        }
+        Ok(ck)
+    }
+}
+
+impl Checkpoint {
+    /// Stores Adam's moments as `{prefix}.m`, `{prefix}.v` and its step count as metadata.
+    pub fn put_adam<T: Real>(&mut self, prefix: &str, adam: &crate::adam::Adam<T>) {
+        self.put(format!("{prefix}.m"), &[adam.m.len()], &adam.m);
+        self.put(format!("{prefix}.v"), &[adam.v.len()], &adam.v);
+        self.set_meta(format!("{prefix}.t"), adam.t);
+    }
+
+    /// Restores Adam state stored by [`Checkpoint::put_adam`].
+    ///
+    /// # Errors
+    /// [`Error::Format`] when an entry is missing or sized for another net.
+    pub fn get_adam_into<T: Real>(&self, prefix: &str, adam: &mut crate::adam::Adam<T>) -> Result<()> {
+        self.get_into(&format!("{prefix}.m"), &mut adam.m)?;
+        self.get_into(&format!("{prefix}.v"), &mut adam.v)?;
+        adam.t = self.meta(&format!("{prefix}.t"))?;
+        Ok(())
+    }
+
+    /// Stores a ChaCha RNG's exact position, so a resumed run draws the same noise.
+    pub fn put_rng(&mut self, prefix: &str, rng: &rand_chacha::ChaCha8Rng) {
+        let seed: String = rng.get_seed().iter().map(|b| format!("{b:02x}")).collect();
+        self.set_meta(format!("{prefix}.seed"), seed);
+        self.set_meta(format!("{prefix}.stream"), rng.get_stream());
+        self.set_meta(format!("{prefix}.word_pos"), rng.get_word_pos());
+    }
+
+    /// Restores an RNG stored by [`Checkpoint::put_rng`].
+    ///
+    /// # Errors
+    /// [`Error::Format`] when an entry is missing or malformed.
+    pub fn get_rng(&self, prefix: &str) -> Result<rand_chacha::ChaCha8Rng> {
+        use rand::SeedableRng;
+        let hex: String = self.meta(&format!("{prefix}.seed"))?;
+        let mut seed = [0u8; 32];
+        if hex.len() != 64 {
+            return Err(Error::Format(format!("{prefix}.seed is not 32 hex bytes")));
+        }
+        for (i, b) in seed.iter_mut().enumerate() {
+            *b = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16)
+                .map_err(|_| Error::Format(format!("{prefix}.seed is not hex")))?;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::from_seed(seed);
+        rng.set_stream(self.meta(&format!("{prefix}.stream"))?);
+        rng.set_word_pos(self.meta(&format!("{prefix}.word_pos"))?);
+        Ok(rng)
+    }
+}
