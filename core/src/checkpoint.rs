@@ -113,14 +113,16 @@ impl Checkpoint {
             .map_err(|_| Error::Format(format!("metadata {key} = {raw:?} does not parse")))
     }
 
-    /// Stores an MLP layer by layer as `{prefix}.{l}.weight` `[out, in]` and `{prefix}.{l}.bias`.
+    /// Stores an MLP layer by layer as `{prefix}.{l}.weight` (PyTorch's `[out, in]`)
+    /// and `{prefix}.{l}.bias`.
     pub fn put_mlp<T: Real>(&mut self, prefix: &str, net: &Mlp<T>) {
         let shape = net.shape();
         let sizes = shape.sizes();
+        let torch = shape.to_torch_layout(net.params());
         for l in 0..shape.num_layers() {
             let (fan_in, fan_out) = (sizes[l], sizes[l + 1]);
-            self.put(format!("{prefix}.{l}.weight"), &[fan_out, fan_in], &net.params()[shape.weight_range(l)]);
-            self.put(format!("{prefix}.{l}.bias"), &[fan_out], &net.params()[shape.bias_range(l)]);
+            self.put(format!("{prefix}.{l}.weight"), &[fan_out, fan_in], &torch[shape.weight_range(l)]);
+            self.put(format!("{prefix}.{l}.bias"), &[fan_out], &torch[shape.bias_range(l)]);
         }
     }
 
@@ -130,10 +132,12 @@ impl Checkpoint {
     /// [`Error::Format`] when a layer is missing or has another shape.
     pub fn get_mlp_into<T: Real>(&self, prefix: &str, net: &mut Mlp<T>) -> Result<()> {
         let shape: MlpShape = net.shape().clone();
+        let mut torch = vec![T::zero(); shape.num_params()];
         for l in 0..shape.num_layers() {
-            self.get_into(&format!("{prefix}.{l}.weight"), &mut net.params_mut()[shape.weight_range(l)])?;
-            self.get_into(&format!("{prefix}.{l}.bias"), &mut net.params_mut()[shape.bias_range(l)])?;
+            self.get_into(&format!("{prefix}.{l}.weight"), &mut torch[shape.weight_range(l)])?;
+            self.get_into(&format!("{prefix}.{l}.bias"), &mut torch[shape.bias_range(l)])?;
         }
+        net.params_mut().copy_from_slice(&shape.from_torch_layout(&torch));
         Ok(())
     }
 

@@ -32,24 +32,6 @@ impl<'a, T: Real> MatRef<'a, T> {
         }
     }
 
-    /// A `rows x cols` view whose rows start `row_stride` elements apart
-    /// (e.g. a block of columns of a wider matrix).
-    pub(crate) fn strided(data: &'a [T], rows: usize, cols: usize, row_stride: usize) -> Self {
-        assert!(cols <= row_stride || rows <= 1, "columns overlap the next row");
-        assert!(
-            rows == 0 || cols == 0 || data.len() >= (rows - 1) * row_stride + cols,
-            "strided view {rows}x{cols} (stride {row_stride}) over {} elements",
-            data.len()
-        );
-        Self {
-            data,
-            rows,
-            cols,
-            row_stride,
-            col_stride: 1,
-        }
-    }
-
     /// The transposed view (no copy).
     pub(crate) fn t(self) -> Self {
         Self {

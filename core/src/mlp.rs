@@ -4,9 +4,12 @@
 //! measured comparison on the target machine (docs/benchmarks.md) found the
 //! frameworks slower for these small nets (candle) or far slower to build
 //! (burn), and SAC needs only dense layers, ReLU and their gradients.
-//! Parameters of a net live in one flat vector (layer by layer: weight
-//! `[out, in]` row-major as in PyTorch, then bias `[out]`), so Adam, Polyak
-//! averaging and checkpoints treat a whole net as one slice.
+//! Parameters of a net live in one flat vector (layer by layer: weight, then
+//! bias `[out]`), so Adam, Polyak averaging and checkpoints treat a whole net
+//! as one slice. Weights are stored `[in, out]` row-major, the transpose of
+//! PyTorch's `[out, in]`: the forward pass is then a plain row-major GEMM,
+//! which the kernel runs 2-3x faster at the small batches of inference (16
+//! states) than the transposed operand; checkpoints convert to PyTorch's layout.
 
 use std::ops::Range;
 
@@ -74,7 +77,7 @@ impl MlpShape {
             .sum()
     }
 
-    /// Where layer `l`'s weight `[out, in]` lives in the flat parameter vector.
+    /// Where layer `l`'s weight `[in, out]` lives in the flat parameter vector.
     pub fn weight_range(&self, l: usize) -> Range<usize> {
         let start = self.layer_offset(l);
         start..start + self.sizes[l + 1] * self.sizes[l]
@@ -84,6 +87,32 @@ impl MlpShape {
     pub fn bias_range(&self, l: usize) -> Range<usize> {
         let start = self.weight_range(l).end;
         start..start + self.sizes[l + 1]
+    }
+
+    /// Converts flat parameters (or gradients) from our layout to PyTorch's
+    /// (every weight transposed to `[out, in]`).
+    pub fn to_torch_layout<T: Real>(&self, ours: &[T]) -> Vec<T> {
+        self.relayout(ours, true)
+    }
+
+    /// Converts flat parameters from PyTorch's layout (weights `[out, in]`) to ours.
+    pub fn from_torch_layout<T: Real>(&self, torch: &[T]) -> Vec<T> {
+        self.relayout(torch, false)
+    }
+
+    fn relayout<T: Real>(&self, src: &[T], to_torch: bool) -> Vec<T> {
+        let mut dst = src.to_vec();
+        for l in 0..self.num_layers() {
+            let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
+            let w = self.weight_range(l);
+            let (rows, cols) = if to_torch { (fan_in, fan_out) } else { (fan_out, fan_in) };
+            for r in 0..rows {
+                for c in 0..cols {
+                    dst[w.start + c * rows + r] = src[w.start + r * cols + c];
+                }
+            }
+        }
+        dst
     }
 
     fn max_width(&self) -> usize {
@@ -202,8 +231,8 @@ impl<T: Real> Mlp<T> {
             for row in y.chunks_exact_mut(fan_out) {
                 row.copy_from_slice(bias);
             }
-            let w = MatRef::row_major(&self.params[self.shape.weight_range(l)], fan_out, fan_in);
-            matmul(y, MatRef::row_major(x, batch, fan_in), w.t(), true);
+            let w = MatRef::row_major(&self.params[self.shape.weight_range(l)], fan_in, fan_out);
+            matmul(y, MatRef::row_major(x, batch, fan_in), w, true);
             if l < last {
                 for v in y.iter_mut() {
                     *v = v.max(T::zero());
@@ -239,12 +268,7 @@ impl<T: Real> Mlp<T> {
             let x: &[T] = if l == 0 { &cache.input } else { &cache.acts[l - 1] };
             let w_range = self.shape.weight_range(l);
             if let Some(g) = grads.as_deref_mut() {
-                matmul(
-                    &mut g[w_range.clone()],
-                    dy.t(),
-                    MatRef::row_major(x, batch, fan_in),
-                    false,
-                );
+                matmul(&mut g[w_range.clone()], MatRef::row_major(x, batch, fan_in).t(), dy, false);
                 let db = &mut g[self.shape.bias_range(l)];
                 db.fill(T::zero());
                 for row in cache.delta[..batch * fan_out].chunks_exact(fan_out) {
@@ -256,17 +280,16 @@ impl<T: Real> Mlp<T> {
             let w = &self.params[w_range];
             if l > 0 {
                 let dx = &mut cache.delta_prev[..batch * fan_in];
-                matmul(dx, dy, MatRef::row_major(w, fan_out, fan_in), false);
+                matmul(dx, dy, MatRef::row_major(w, fan_in, fan_out).t(), false);
+                // A select, not a conditional store, so the loop vectorises.
                 for (d, &a) in dx.iter_mut().zip(&cache.acts[l - 1]) {
-                    if a <= T::zero() {
-                        *d = T::zero();
-                    }
+                    *d = if a > T::zero() { *d } else { T::zero() };
                 }
                 std::mem::swap(&mut cache.delta, &mut cache.delta_prev);
             } else if let Some((d_in, cols)) = d_input.take() {
                 assert!(cols.end <= fan_in, "input columns {cols:?} beyond width {fan_in}");
-                let w_cols = MatRef::strided(&w[cols.start..], fan_out, cols.len(), fan_in);
-                matmul(&mut d_in[..batch * cols.len()], dy, w_cols, false);
+                let w_rows = MatRef::row_major(&w[cols.start * fan_out..], cols.len(), fan_out);
+                matmul(&mut d_in[..batch * cols.len()], dy, w_rows.t(), false);
             }
         }
     }
@@ -329,8 +352,11 @@ mod tests {
     #[test]
     fn forward_matches_hand_computation() {
         // in 2 -> hidden 2 -> out 1, weights chosen so one hidden unit is cut by ReLU.
+        // PyTorch layout: W1 = [[1, -1], [0.5, 2]], b1 = [0.1, -3], W2 = [[2, -1]], b2 = 0.25.
         let shape = MlpShape::new(2, &[2], 1).unwrap();
-        let params = vec![1.0, -1.0, 0.5, 2.0, 0.1, -3.0, 2.0, -1.0, 0.25];
+        let torch = vec![1.0, -1.0, 0.5, 2.0, 0.1, -3.0, 2.0, -1.0, 0.25];
+        let params = shape.from_torch_layout(&torch);
+        assert_eq!(shape.to_torch_layout(&params), torch);
         let net = Mlp::from_params(shape, params).unwrap();
         let mut cache = MlpCache::default();
         let out = net.forward(&[1.0f64, 0.5], 1, &mut cache);

@@ -66,7 +66,8 @@ fn policy_file_holds_layers_by_name() {
     let names: Vec<&str> = ck.names().collect();
     assert_eq!(names, ["policy.0.bias", "policy.0.weight", "policy.1.bias", "policy.1.weight", "policy.2.bias", "policy.2.weight"]);
     let w: Vec<f32> = ck.get("policy.2.weight", 2 * 16).unwrap();
-    assert_eq!(&w[..], &sac.actor.net.params()[sac.actor.net.shape().weight_range(2)]);
+    let shape = sac.actor.net.shape();
+    assert_eq!(&w[..], &shape.to_torch_layout(sac.actor.net.params())[shape.weight_range(2)]);
 }
 
 #[test]

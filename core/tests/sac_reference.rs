@@ -49,6 +49,19 @@ fn critic_params(section: &Value, net: &str) -> Vec<f64> {
     params(section, net, &["l1", "l2", "l3"])
 }
 
+/// Compares flat parameters (ours, converted to PyTorch's layout) with the reference.
+fn assert_net_close(what: &str, shape: &MlpShape, ours: &[f64], want: &[f64], tol: f64) {
+    assert_close(what, &shape.to_torch_layout(ours), want, tol);
+}
+
+fn critic_shape() -> MlpShape {
+    MlpShape::new(5, &[4, 4], 1).unwrap()
+}
+
+fn actor_shape() -> MlpShape {
+    MlpShape::new(3, &[4, 4], 4).unwrap()
+}
+
 fn assert_close(what: &str, got: &[f64], want: &[f64], tol: f64) {
     assert_eq!(got.len(), want.len(), "{what}: length");
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
@@ -72,14 +85,15 @@ fn setup(lambda: f64) -> (Value, Sac<f64>, Batch<f64>) {
         ..SacConfig::default()
     };
     let w = &r["weights"];
-    let actor_shape = MlpShape::new(3, &[4, 4], 4).unwrap();
-    let critic_shape = MlpShape::new(5, &[4, 4], 1).unwrap();
+    let (actor_shape, critic_shape) = (actor_shape(), critic_shape());
     let actor = SquashedGaussian::from_net(
-        Mlp::from_params(actor_shape, actor_params(&w)).unwrap(),
+        Mlp::from_params(actor_shape.clone(), actor_shape.from_torch_layout(&actor_params(w))).unwrap(),
         PolicyConfig::default(),
     )
     .unwrap();
-    let net = |name: &str| Mlp::from_params(critic_shape.clone(), critic_params(w, name)).unwrap();
+    let net = |name: &str| {
+        Mlp::from_params(critic_shape.clone(), critic_shape.from_torch_layout(&critic_params(w, name))).unwrap()
+    };
     let critics = [
         Sac::critic(net("critic1"), net("target1"), &config),
         Sac::critic(net("critic2"), net("target2"), &config),
@@ -109,8 +123,8 @@ fn critic_target_loss_and_gradients_match_sb3() {
     assert_close("y", &step.y, &flat(&r["target"]["y"]), TOL);
     assert!((step.loss - r["critic"]["critic_loss"].as_f64().unwrap()).abs() < TOL);
     let grads = &r["critic"]["critic_loss_grad"];
-    assert_close("critic1 grad", sac.critics[0].grads(), &critic_params(grads, "critic1"), TOL);
-    assert_close("critic2 grad", sac.critics[1].grads(), &critic_params(grads, "critic2"), TOL);
+    assert_net_close("critic1 grad", &critic_shape(), sac.critics[0].grads(), &critic_params(grads, "critic1"), TOL);
+    assert_net_close("critic2 grad", &critic_shape(), sac.critics[1].grads(), &critic_params(grads, "critic2"), TOL);
 }
 
 #[test]
@@ -126,7 +140,7 @@ fn actor_loss_and_gradient_match_sb3() {
     let (r, mut sac, batch) = setup(0.0);
     let loss = sac.actor_loss_at(&batch, &flat(&r["batch"]["eps_pi"])).unwrap();
     assert!((loss - r["actor"]["actor_loss"].as_f64().unwrap()).abs() < TOL, "actor loss {loss}");
-    assert_close("actor grad", sac.actor_grads(), &actor_params(&r["actor"]["actor_loss_grad"]), TOL);
+    assert_net_close("actor grad", &actor_shape(), sac.actor_grads(), &actor_params(&r["actor"]["actor_loss_grad"]), TOL);
 }
 
 #[test]
@@ -140,11 +154,11 @@ fn full_update_matches_sb3_train_step() {
     assert!((stats.alpha_loss - r["alpha"]["alpha_loss"].as_f64().unwrap()).abs() < TOL);
     assert!((stats.actor_loss - seq["actor_loss"].as_f64().unwrap()).abs() < TOL);
     assert!((sac.log_alpha - seq["log_alpha_after_adam"].as_f64().unwrap()).abs() < TOL);
-    assert_close("critic1 after adam", sac.critics[0].net.params(), &critic_params(&seq["critic1_after_adam"], "critic1"), TOL);
-    assert_close("critic2 after adam", sac.critics[1].net.params(), &critic_params(&seq["critic2_after_adam"], "critic2"), TOL);
-    assert_close("actor after adam", sac.actor.net.params(), &actor_params(&seq["actor_after_adam"]), TOL);
-    assert_close("target1 after polyak", sac.critics[0].target.params(), &critic_params(&seq["target1_after_polyak"], "target1"), TOL);
-    assert_close("target2 after polyak", sac.critics[1].target.params(), &critic_params(&seq["target2_after_polyak"], "target2"), TOL);
+    assert_net_close("critic1 after adam", &critic_shape(), sac.critics[0].net.params(), &critic_params(&seq["critic1_after_adam"], "critic1"), TOL);
+    assert_net_close("critic2 after adam", &critic_shape(), sac.critics[1].net.params(), &critic_params(&seq["critic2_after_adam"], "critic2"), TOL);
+    assert_net_close("actor after adam", &actor_shape(), sac.actor.net.params(), &actor_params(&seq["actor_after_adam"]), TOL);
+    assert_net_close("target1 after polyak", &critic_shape(), sac.critics[0].target.params(), &critic_params(&seq["target1_after_polyak"], "target1"), TOL);
+    assert_net_close("target2 after polyak", &critic_shape(), sac.critics[1].target.params(), &critic_params(&seq["target2_after_polyak"], "target2"), TOL);
 }
 
 #[test]

@@ -51,11 +51,42 @@ fn cpu_time() -> f64 {
     (ut + st) / 100.0 // CLK_TCK is 100 on Linux x86-64
 }
 
+/// System-wide busy CPU time (all cores) from /proc/stat, in seconds.
+fn sys_busy() -> f64 {
+    let s = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let line = s.lines().next().unwrap_or("");
+    let v: Vec<f64> = line.split_whitespace().skip(1).filter_map(|x| x.parse().ok()).collect();
+    // user nice system idle iowait irq softirq steal
+    let busy: f64 = v.iter().enumerate().filter(|(i, _)| *i != 3 && *i != 4 && *i < 8).map(|(_, x)| x).sum();
+    busy / 100.0
+}
+
+/// Snapshot for measuring our own CPU use and everybody else's ("foreign") over a window.
+struct CpuProbe {
+    own: f64,
+    sys: f64,
+    wall: Instant,
+}
+
+impl CpuProbe {
+    fn start() -> Self {
+        CpuProbe { own: cpu_time(), sys: sys_busy(), wall: Instant::now() }
+    }
+    /// (own cores, foreign cores) averaged over the window.
+    fn stop(&self) -> (f64, f64) {
+        let w = self.wall.elapsed().as_secs_f64();
+        let own = cpu_time() - self.own;
+        let sys = sys_busy() - self.sys;
+        (own / w, ((sys - own) / w).max(0.0))
+    }
+}
+
 pub struct Throughput {
     pub median: f64,
     pub min: f64,
     pub max: f64,
     pub cpu_per_wall: f64,
+    pub foreign: f64,
 }
 
 /// Warm up, then time several windows; report steps/s per window.
@@ -70,7 +101,7 @@ pub fn throughput(f: &mut dyn FnMut()) -> Throughput {
         n += 1;
     }
     let mut rates = Vec::new();
-    let (c0, w0) = (cpu_time(), Instant::now());
+    let probe = CpuProbe::start();
     for _ in 0..5 {
         let t = Instant::now();
         let mut k = 0u64;
@@ -80,9 +111,9 @@ pub fn throughput(f: &mut dyn FnMut()) -> Throughput {
         }
         rates.push(k as f64 / t.elapsed().as_secs_f64());
     }
-    let cpu_per_wall = (cpu_time() - c0) / w0.elapsed().as_secs_f64();
+    let (cpu_per_wall, foreign) = probe.stop();
     rates.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    Throughput { median: rates[rates.len() / 2], min: rates[0], max: *rates.last().unwrap(), cpu_per_wall }
+    Throughput { median: rates[rates.len() / 2], min: rates[0], max: *rates.last().unwrap(), cpu_per_wall, foreign }
 }
 
 pub struct Latency {
@@ -90,6 +121,7 @@ pub struct Latency {
     pub p10_us: f64,
     pub p90_us: f64,
     pub cpu_per_wall: f64,
+    pub foreign: f64,
 }
 
 /// Warm up, then time individual calls; report percentiles in microseconds.
@@ -102,29 +134,30 @@ pub fn latency(f: &mut dyn FnMut()) -> Latency {
         n += 1;
     }
     let mut v = Vec::new();
-    let (c0, w0) = (cpu_time(), Instant::now());
+    let probe = CpuProbe::start();
+    let w0 = Instant::now();
     while (w0.elapsed() < Duration::from_secs_f64(2.5 * sc) || v.len() < 20) && v.len() < 200_000 {
         let t = Instant::now();
         f();
         v.push(t.elapsed().as_secs_f64() * 1e6);
     }
-    let cpu_per_wall = (cpu_time() - c0) / w0.elapsed().as_secs_f64();
+    let (cpu_per_wall, foreign) = probe.stop();
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let p = |q: f64| v[((v.len() - 1) as f64 * q) as usize];
-    Latency { p50_us: p(0.5), p10_us: p(0.1), p90_us: p(0.9), cpu_per_wall }
+    Latency { p50_us: p(0.5), p10_us: p(0.1), p90_us: p(0.9), cpu_per_wall, foreign }
 }
 
 pub fn emit_train(backend: &str, variant: &str, threads: usize, t: &Throughput) {
     println!(
-        "{{\"backend\":\"{backend}\",\"variant\":\"{variant}\",\"case\":\"{CASE_TRAIN}\",\"threads\":{threads},\"value\":{:.1},\"unit\":\"steps/s\",\"min\":{:.1},\"max\":{:.1},\"cpu_per_wall\":{:.2}}}",
-        t.median, t.min, t.max, t.cpu_per_wall
+        "{{\"backend\":\"{backend}\",\"variant\":\"{variant}\",\"case\":\"{CASE_TRAIN}\",\"threads\":{threads},\"value\":{:.1},\"unit\":\"steps/s\",\"min\":{:.1},\"max\":{:.1},\"cpu_per_wall\":{:.2},\"foreign_cpu\":{:.2}}}",
+        t.median, t.min, t.max, t.cpu_per_wall, t.foreign
     );
 }
 
 pub fn emit_ens(backend: &str, variant: &str, threads: usize, l: &Latency) {
     println!(
-        "{{\"backend\":\"{backend}\",\"variant\":\"{variant}\",\"case\":\"{CASE_ENS}\",\"threads\":{threads},\"value\":{:.1},\"unit\":\"us/call p50\",\"p10\":{:.1},\"p90\":{:.1},\"cpu_per_wall\":{:.2}}}",
-        l.p50_us, l.p10_us, l.p90_us, l.cpu_per_wall
+        "{{\"backend\":\"{backend}\",\"variant\":\"{variant}\",\"case\":\"{CASE_ENS}\",\"threads\":{threads},\"value\":{:.1},\"unit\":\"us/call p50\",\"p10\":{:.1},\"p90\":{:.1},\"cpu_per_wall\":{:.2},\"foreign_cpu\":{:.2}}}",
+        l.p50_us, l.p10_us, l.p90_us, l.cpu_per_wall, l.foreign
     );
 }
 
@@ -170,6 +203,24 @@ fn worker(backend: &str, threads: usize) {
     }
 }
 
+/// The machine is shared: wait (up to BENCH_IDLE_WAIT_S, default 600 s) until other
+/// processes use < 0.15 cores for 2 consecutive seconds before starting a worker.
+fn wait_for_idle() {
+    let max: f64 = std::env::var("BENCH_IDLE_WAIT_S").ok().and_then(|s| s.parse().ok()).unwrap_or(600.0);
+    let t0 = Instant::now();
+    let mut quiet = 0;
+    while t0.elapsed().as_secs_f64() < max {
+        let p = CpuProbe::start();
+        std::thread::sleep(Duration::from_millis(1000));
+        let (_, foreign) = p.stop();
+        quiet = if foreign < 0.15 { quiet + 1 } else { 0 };
+        if quiet >= 2 {
+            return;
+        }
+    }
+    eprintln!("[bench] machine still busy after {max:.0}s; measuring anyway (see foreign_cpu)");
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let get = |flag: &str| args.iter().position(|a| a == flag).and_then(|i| args.get(i + 1)).cloned();
@@ -187,6 +238,7 @@ fn main() {
             continue;
         }
         for &t in &threads_list {
+            wait_for_idle();
             let st = std::process::Command::new(&exe)
                 .args(["--worker", b, "--threads", &t.to_string()])
                 .env("RAYON_NUM_THREADS", t.to_string())

@@ -1,0 +1,139 @@
+//! `ts2c bench learn`: throughput of the learning core on synthetic batches.
+//!
+//! Each figure is measured at every requested thread count in the same run, so
+//! ratios between them are meaningful on a shared, noisy machine.
+
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use ts2c_core::{Batch, EnsembleConfig, EnsembleValues, NextAction, QEnsemble, Sac, SacConfig};
+
+/// Arguments of `ts2c bench`.
+#[derive(Args)]
+pub(crate) struct BenchArgs {
+    /// What to measure.
+    suite: Suite,
+    /// Print one JSON object per line: {"bench", "value", "unit", "threads"}.
+    #[arg(long)]
+    json: bool,
+    /// Thread counts to measure at (comma separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    threads: Vec<usize>,
+    /// Seconds of timed work per figure.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum Suite {
+    /// SAC and ensemble updates, ensemble inference.
+    Learn,
+}
+
+/// One reported figure; the field names are a contract (`ts2c bench ... --json`).
+#[derive(Serialize)]
+struct Figure {
+    bench: &'static str,
+    value: f64,
+    unit: &'static str,
+    threads: usize,
+}
+
+pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    let budget = Duration::from_secs_f64(args.seconds);
+    for &threads in &args.threads {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .context("building the thread pool")?;
+        let figures = match args.suite {
+            Suite::Learn => pool.install(|| learn(threads, budget))?,
+        };
+        for f in figures {
+            if args.json {
+                println!("{}", serde_json::to_string(&f)?);
+            } else {
+                println!("{:<28} {:>10.1} {:<10} threads={}", f.bench, f.value, f.unit, f.threads);
+            }
+        }
+    }
+    Ok(())
+}
+
+fn random_batch(rng: &mut ChaCha8Rng, size: usize, obs_dim: usize, act_dim: usize) -> Batch<f32> {
+    let mut b = Batch::zeros(size, obs_dim, act_dim);
+    for v in b.obs.iter_mut().chain(b.next_obs.iter_mut()) {
+        *v = rng.random_range(-1.0..1.0);
+    }
+    for v in b.action.iter_mut() {
+        *v = rng.random_range(-1.0..1.0);
+    }
+    for v in b.reward.iter_mut() {
+        *v = rng.random_range(-1.0..1.0);
+    }
+    for (i, v) in b.takeover_next.iter_mut().enumerate() {
+        *v = if i % 20 == 0 { 1.0 } else { 0.0 };
+    }
+    b
+}
+
+/// Calls `step` repeatedly for `budget` after a short warm-up; returns calls per second.
+fn rate(budget: Duration, mut step: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<f64> {
+    for _ in 0..5 {
+        step()?;
+    }
+    let start = Instant::now();
+    let mut n = 0u64;
+    while start.elapsed() < budget {
+        step()?;
+        n += 1;
+    }
+    Ok(n as f64 / start.elapsed().as_secs_f64())
+}
+
+fn learn(threads: usize, budget: Duration) -> anyhow::Result<Vec<Figure>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut out = Vec::new();
+    for (name, obs_dim, act_dim) in [("sac_update_obs259", 259, 2), ("sac_update_pendulum", 3, 1)] {
+        let mut sac: Sac<f32> = Sac::new(obs_dim, act_dim, SacConfig::default(), 0)?;
+        let batch = random_batch(&mut rng, 256, obs_dim, act_dim);
+        let value = rate(budget, || {
+            sac.update(&batch)?;
+            Ok(())
+        })?;
+        out.push(Figure { bench: name, value, unit: "updates/s", threads });
+    }
+    let mut ens: QEnsemble<f32> = QEnsemble::new(259, 2, EnsembleConfig::default(), 0)?;
+    let batch = random_batch(&mut rng, 256, 259, 2);
+    let teacher_actions = batch.action.clone();
+    let value = rate(budget, || {
+        let mut teacher = |_: &[f32], _: usize, a: &mut [f32]| a.copy_from_slice(&teacher_actions);
+        ens.update(&batch, NextAction::Teacher(&mut teacher))?;
+        Ok(())
+    })?;
+    out.push(Figure { bench: "ensemble10_update_obs259", value, unit: "updates/s", threads });
+
+    let query = random_batch(&mut rng, 16, 259, 2);
+    let mut values = EnsembleValues::default();
+    let mut lat = Vec::new();
+    let start = Instant::now();
+    for i in 0.. {
+        let t = Instant::now();
+        ens.evaluate(&query.obs, &query.action, 16, &mut values)?;
+        if i >= 20 {
+            lat.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+        if start.elapsed() > budget && lat.len() >= 100 {
+            break;
+        }
+    }
+    lat.sort_by(f64::total_cmp);
+    let pct = |p: f64| lat[((lat.len() - 1) as f64 * p).round() as usize];
+    out.push(Figure { bench: "ensemble10_eval16_p50_us", value: pct(0.5), unit: "us", threads });
+    out.push(Figure { bench: "ensemble10_eval16_p99_us", value: pct(0.99), unit: "us", threads });
+    Ok(out)
+}
