@@ -53,8 +53,16 @@ impl<T: Real> Adam<T> {
     /// One step: `m = lerp(m, g, 1-b1)`, `v = b2 v + (1-b2) g^2`,
     /// `p -= lr/(1-b1^t) * m / (sqrt(v)/sqrt(1-b2^t) + eps)`, as torch computes it.
     pub fn step(&mut self, params: &mut [T], grads: &[T]) {
-        assert_eq!(params.len(), self.m.len(), "Adam state sized for another net");
-        assert_eq!(params.len(), grads.len(), "gradient length differs from parameters");
+        assert_eq!(
+            params.len(),
+            self.m.len(),
+            "Adam state sized for another net"
+        );
+        assert_eq!(
+            params.len(),
+            grads.len(),
+            "gradient length differs from parameters"
+        );
         self.t += 1;
         let c = &self.config;
         let t = self.t as i32;
@@ -64,7 +72,12 @@ impl<T: Real> Adam<T> {
         let step_size = T::of(c.lr / (1.0 - c.beta1.powi(t)));
         let bc2_sqrt = T::of((1.0 - c.beta2.powi(t)).sqrt());
         let eps = T::of(c.eps);
-        for (((p, &g), m), v) in params.iter_mut().zip(grads).zip(&mut self.m).zip(&mut self.v) {
+        for (((p, &g), m), v) in params
+            .iter_mut()
+            .zip(grads)
+            .zip(&mut self.m)
+            .zip(&mut self.v)
+        {
             *m = *m + w1 * (g - *m);
             *v = *v * b2 + one_minus_b2 * g * g;
             let denom = v.sqrt() / bc2_sqrt + eps;

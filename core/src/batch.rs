@@ -76,7 +76,14 @@ impl<T: Real> Batch<T> {
 
 /// Writes rows `[a_row, b_row]` for `batch` rows into `dst` (`[batch, a_dim + b_dim]`):
 /// the critic input `concat(obs, action)`.
-pub(crate) fn concat_rows<T: Real>(dst: &mut [T], a: &[T], a_dim: usize, b: &[T], b_dim: usize, batch: usize) {
+pub(crate) fn concat_rows<T: Real>(
+    dst: &mut [T],
+    a: &[T],
+    a_dim: usize,
+    b: &[T],
+    b_dim: usize,
+    batch: usize,
+) {
     let w = a_dim + b_dim;
     for r in 0..batch {
         dst[r * w..r * w + a_dim].copy_from_slice(&a[r * a_dim..(r + 1) * a_dim]);

@@ -66,7 +66,11 @@ impl Checkpoint {
             .get(name)
             .ok_or_else(|| Error::Format(format!("checkpoint has no tensor {name}")))?;
         if t.dtype != T::DTYPE {
-            return Err(Error::Format(format!("tensor {name} is {:?}, expected {:?}", t.dtype, T::DTYPE)));
+            return Err(Error::Format(format!(
+                "tensor {name} is {:?}, expected {:?}",
+                t.dtype,
+                T::DTYPE
+            )));
         }
         let want = std::mem::size_of_val(dst);
         if t.bytes.len() != want {
@@ -121,8 +125,16 @@ impl Checkpoint {
         let torch = shape.to_torch_layout(net.params());
         for l in 0..shape.num_layers() {
             let (fan_in, fan_out) = (sizes[l], sizes[l + 1]);
-            self.put(format!("{prefix}.{l}.weight"), &[fan_out, fan_in], &torch[shape.weight_range(l)]);
-            self.put(format!("{prefix}.{l}.bias"), &[fan_out], &torch[shape.bias_range(l)]);
+            self.put(
+                format!("{prefix}.{l}.weight"),
+                &[fan_out, fan_in],
+                &torch[shape.weight_range(l)],
+            );
+            self.put(
+                format!("{prefix}.{l}.bias"),
+                &[fan_out],
+                &torch[shape.bias_range(l)],
+            );
         }
     }
 
@@ -134,10 +146,17 @@ impl Checkpoint {
         let shape: MlpShape = net.shape().clone();
         let mut torch = vec![T::zero(); shape.num_params()];
         for l in 0..shape.num_layers() {
-            self.get_into(&format!("{prefix}.{l}.weight"), &mut torch[shape.weight_range(l)])?;
-            self.get_into(&format!("{prefix}.{l}.bias"), &mut torch[shape.bias_range(l)])?;
+            self.get_into(
+                &format!("{prefix}.{l}.weight"),
+                &mut torch[shape.weight_range(l)],
+            )?;
+            self.get_into(
+                &format!("{prefix}.{l}.bias"),
+                &mut torch[shape.bias_range(l)],
+            )?;
         }
-        net.params_mut().copy_from_slice(&shape.from_torch_layout(&torch));
+        net.params_mut()
+            .copy_from_slice(&shape.from_torch_layout(&torch));
         Ok(())
     }
 
@@ -194,7 +213,11 @@ impl Checkpoint {
     ///
     /// # Errors
     /// [`Error::Format`] when an entry is missing or sized for another net.
-    pub fn get_adam_into<T: Real>(&self, prefix: &str, adam: &mut crate::adam::Adam<T>) -> Result<()> {
+    pub fn get_adam_into<T: Real>(
+        &self,
+        prefix: &str,
+        adam: &mut crate::adam::Adam<T>,
+    ) -> Result<()> {
         self.get_into(&format!("{prefix}.m"), &mut adam.m)?;
         self.get_into(&format!("{prefix}.v"), &mut adam.v)?;
         adam.t = self.meta(&format!("{prefix}.t"))?;

@@ -10,7 +10,6 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use rayon::prelude::*;
 
 use crate::adam::{Adam, AdamConfig};
 use crate::batch::{Batch, concat_rows};
@@ -54,11 +53,14 @@ impl Default for EnsembleConfig {
     }
 }
 
+/// A teacher queried in batches: writes `[batch, act_dim]` actions for
+/// `[batch, obs_dim]` observations.
+pub type TeacherFn<'a, T> = dyn FnMut(&[T], usize, &mut [T]) + 'a;
+
 /// Where the next action `a'` of the ensemble target comes from.
 pub enum NextAction<'a, T> {
-    /// Ask the teacher at `s'`: the callback writes `[batch, act_dim]` actions for
-    /// `[batch, obs_dim]` observations; the ensemble adds its noise and clips to [-1, 1].
-    Teacher(&'a mut dyn FnMut(&[T], usize, &mut [T])),
+    /// Ask the teacher at `s'`; the ensemble adds its noise and clips to [-1, 1].
+    Teacher(&'a mut TeacherFn<'a, T>),
     /// Use these recorded actions as they are (`[batch, act_dim]`).
     Recorded(&'a [T]),
 }
@@ -126,8 +128,19 @@ pub struct QEnsemble<T> {
 }
 
 impl<T: Real> Member<T> {
-    fn q(&mut self, net_is_target: bool, obs: &[T], act: &[T], dims: (usize, usize), batch: usize) -> &[T] {
-        let net = if net_is_target { &self.target } else { &self.net };
+    fn q(
+        &mut self,
+        net_is_target: bool,
+        obs: &[T],
+        act: &[T],
+        dims: (usize, usize),
+        batch: usize,
+    ) -> &[T] {
+        let net = if net_is_target {
+            &self.target
+        } else {
+            &self.net
+        };
         let input = self.cache.input_mut(net.shape(), batch);
         concat_rows(input, obs, dims.0, act, dims.1, batch);
         net.forward_cached(&mut self.cache)
@@ -141,10 +154,17 @@ impl<T: Real> QEnsemble<T> {
     /// [`Error::InvalidConfig`] on zero members or a bad width.
     pub fn new(obs_dim: usize, act_dim: usize, config: EnsembleConfig, seed: u64) -> Result<Self> {
         if config.members == 0 {
-            return Err(Error::InvalidConfig("ensemble needs at least one member".into()));
+            return Err(Error::InvalidConfig(
+                "ensemble needs at least one member".into(),
+            ));
         }
-        if !(config.target_noise_std >= 0.0) || !(0.0..=1.0).contains(&config.gamma) {
-            return Err(Error::InvalidConfig(format!("bad ensemble config {config:?}")));
+        if config.target_noise_std.is_nan()
+            || config.target_noise_std < 0.0
+            || !(0.0..=1.0).contains(&config.gamma)
+        {
+            return Err(Error::InvalidConfig(format!(
+                "bad ensemble config {config:?}"
+            )));
         }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let shape = MlpShape::new(obs_dim + act_dim, &config.hidden, 1)?;
@@ -188,7 +208,13 @@ impl<T: Real> QEnsemble<T> {
     ///
     /// # Errors
     /// [`Error::Shape`] when `obs` or `act` is not `batch` rows of the right width.
-    pub fn evaluate(&mut self, obs: &[T], act: &[T], batch: usize, out: &mut EnsembleValues) -> Result<()> {
+    pub fn evaluate(
+        &mut self,
+        obs: &[T],
+        act: &[T],
+        batch: usize,
+        out: &mut EnsembleValues,
+    ) -> Result<()> {
         if obs.len() != batch * self.obs_dim || act.len() != batch * self.act_dim {
             return Err(Error::Shape(format!(
                 "ensemble query of {batch} pairs needs {} obs and {} action values, got {} and {}",
@@ -202,21 +228,23 @@ impl<T: Real> QEnsemble<T> {
         let dims = (self.obs_dim, self.act_dim);
         out.members = n;
         out.batch = batch;
-        out.per_member.resize(n * batch, 0.0);
-        self.members
-            .par_iter_mut()
-            .zip(out.per_member.par_chunks_mut(batch.max(1)))
-            .for_each(|(m, dst)| {
-                let q = m.q(false, obs, act, dims, batch);
-                for (d, v) in dst.iter_mut().zip(q) {
-                    *d = v.to_f64_lossy();
-                }
-            });
+        let _flush = crate::parallel::FlushDenormals::new();
+        crate::parallel::map(&mut self.members, |m| {
+            m.q(false, obs, act, dims, batch);
+        });
+        out.per_member.clear();
+        for m in &self.members {
+            out.per_member
+                .extend(m.cache.output().iter().map(|v| v.to_f64_lossy()));
+        }
         out.mean.clear();
         out.var.clear();
         for b in 0..batch {
             let mean = (0..n).map(|i| out.per_member[i * batch + b]).sum::<f64>() / n as f64;
-            let var = (0..n).map(|i| (out.per_member[i * batch + b] - mean).powi(2)).sum::<f64>() / n as f64;
+            let var = (0..n)
+                .map(|i| (out.per_member[i * batch + b] - mean).powi(2))
+                .sum::<f64>()
+                / n as f64;
             out.mean.push(mean);
             out.var.push(var);
         }
@@ -259,7 +287,8 @@ impl<T: Real> QEnsemble<T> {
         }
         let dims = (self.obs_dim, self.act_dim);
         let (next_obs, next_action, size) = (&batch.next_obs, &self.next_action, batch.size);
-        self.members.par_iter_mut().for_each(|m| {
+        let _flush = crate::parallel::FlushDenormals::new();
+        crate::parallel::map(&mut self.members, |m| {
             m.q(true, next_obs, next_action, dims, size);
         });
         let n = T::of(self.members.len() as f64);
@@ -281,29 +310,65 @@ impl<T: Real> QEnsemble<T> {
         self.target(batch, next)?;
         let dims = (self.obs_dim, self.act_dim);
         let (y, tau) = (&self.y, self.config.tau);
-        let per_member: Vec<(f64, f64)> = self
-            .members
-            .par_iter_mut()
-            .map(|m| {
-                let q = m.q(false, &batch.obs, &batch.action, dims, batch.size).to_vec();
-                let scale = T::of(2.0 / batch.size as f64);
-                m.d_q.clear();
-                m.d_q.extend(q.iter().zip(y).map(|(q, y)| (*q - *y) * scale));
-                let d_q = std::mem::take(&mut m.d_q);
-                m.net.backward(&mut m.cache, &d_q, Some(&mut m.grads), None);
-                m.d_q = d_q;
-                m.opt.step(m.net.params_mut(), &m.grads);
-                polyak_update(m.target.params_mut(), m.net.params(), tau);
-                let mean_q = q.iter().map(|v| v.to_f64_lossy()).sum::<f64>() / q.len() as f64;
-                (crate::sac::mse(&q, y), mean_q)
-            })
-            .collect();
+        let _flush = crate::parallel::FlushDenormals::new();
+        let per_member: Vec<(f64, f64)> = crate::parallel::map(&mut self.members, |m| {
+            let q = m
+                .q(false, &batch.obs, &batch.action, dims, batch.size)
+                .to_vec();
+            let scale = T::of(2.0 / batch.size as f64);
+            m.d_q.clear();
+            m.d_q
+                .extend(q.iter().zip(y).map(|(q, y)| (*q - *y) * scale));
+            let d_q = std::mem::take(&mut m.d_q);
+            m.net.backward(&mut m.cache, &d_q, Some(&mut m.grads), None);
+            m.d_q = d_q;
+            m.opt.step(m.net.params_mut(), &m.grads);
+            polyak_update(m.target.params_mut(), m.net.params(), tau);
+            let mean_q = q.iter().map(|v| v.to_f64_lossy()).sum::<f64>() / q.len() as f64;
+            (crate::sac::mse(&q, y), mean_q)
+        });
         self.updates += 1;
         let n = per_member.len() as f64;
         Ok(EnsembleStats {
             loss: per_member.iter().map(|p| p.0).sum::<f64>() / n,
             mean_q: per_member.iter().map(|p| p.1).sum::<f64>() / n,
         })
+    }
+}
+
+impl<T: Real> QEnsemble<T> {
+    /// Stores every member, target and optimiser state, counters and the RNG under `prefix`.
+    pub fn save_into(&self, ck: &mut crate::checkpoint::Checkpoint, prefix: &str) {
+        for (i, m) in self.members.iter().enumerate() {
+            ck.put_mlp(&format!("{prefix}.member{i}"), &m.net);
+            ck.put_mlp(&format!("{prefix}.member{i}_target"), &m.target);
+            ck.put_adam(&format!("{prefix}.member{i}_opt"), &m.opt);
+        }
+        ck.set_meta(format!("{prefix}.members"), self.members.len());
+        ck.set_meta(format!("{prefix}.updates"), self.updates);
+        ck.put_rng(&format!("{prefix}.rng"), &self.rng);
+    }
+
+    /// Restores what [`QEnsemble::save_into`] stored; shapes and member count must match.
+    ///
+    /// # Errors
+    /// [`Error::Format`] when an entry is missing or shaped for another ensemble.
+    pub fn restore_from(&mut self, ck: &crate::checkpoint::Checkpoint, prefix: &str) -> Result<()> {
+        let n: usize = ck.meta(&format!("{prefix}.members"))?;
+        if n != self.members.len() {
+            return Err(Error::Format(format!(
+                "checkpoint ensemble has {n} members, this one {}",
+                self.members.len()
+            )));
+        }
+        for (i, m) in self.members.iter_mut().enumerate() {
+            ck.get_mlp_into(&format!("{prefix}.member{i}"), &mut m.net)?;
+            ck.get_mlp_into(&format!("{prefix}.member{i}_target"), &mut m.target)?;
+            ck.get_adam_into(&format!("{prefix}.member{i}_opt"), &mut m.opt)?;
+        }
+        self.updates = ck.meta(&format!("{prefix}.updates"))?;
+        self.rng = ck.get_rng(&format!("{prefix}.rng"))?;
+        Ok(())
     }
 }
 
@@ -345,7 +410,10 @@ mod tests {
             .map(|m| m.target.forward(&[0.1, 0.7], 1, &mut cache)[0])
             .sum::<f64>()
             / 3.0;
-        let y = ens.target(&batch, NextAction::Recorded(&recorded)).unwrap().to_vec();
+        let y = ens
+            .target(&batch, NextAction::Recorded(&recorded))
+            .unwrap()
+            .to_vec();
         assert!((y[0] - (1.0 + 0.99 * mean_next)).abs() < 1e-12);
         assert!((y[1] - -2.0).abs() < 1e-12, "terminal: y = r");
         // The teacher path with zero noise asks the callback and clips to [-1, 1].
@@ -354,7 +422,10 @@ mod tests {
             asked += n;
             out.copy_from_slice(&[0.7, -3.0]);
         };
-        let y2 = ens.target(&batch, NextAction::Teacher(&mut teacher)).unwrap().to_vec();
+        let y2 = ens
+            .target(&batch, NextAction::Teacher(&mut teacher))
+            .unwrap()
+            .to_vec();
         assert_eq!(asked, 2);
         assert!((y2[0] - y[0]).abs() < 1e-12);
     }
@@ -374,7 +445,11 @@ mod tests {
         let mut cache = MlpCache::default();
         for b in 0..2 {
             let input = [obs[2 * b], obs[2 * b + 1], act[b]];
-            let q: Vec<f64> = ens.members.iter().map(|m| m.net.forward(&input, 1, &mut cache)[0]).collect();
+            let q: Vec<f64> = ens
+                .members
+                .iter()
+                .map(|m| m.net.forward(&input, 1, &mut cache)[0])
+                .collect();
             let mean = q.iter().sum::<f64>() / 4.0;
             let var = q.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 4.0;
             assert!((v.mean[b] - mean).abs() < 1e-12 && (v.var[b] - var).abs() < 1e-12);
@@ -389,49 +464,25 @@ mod tests {
             members: 2,
             hidden: vec![8],
             gamma: 0.0,
-            adam: AdamConfig { lr: 1e-2, ..AdamConfig::default() },
+            adam: AdamConfig {
+                lr: 1e-2,
+                ..AdamConfig::default()
+            },
             ..EnsembleConfig::default()
         };
         let mut ens: QEnsemble<f64> = QEnsemble::new(1, 1, config, 2).unwrap();
         let batch = tiny_batch();
-        let first = ens.update(&batch, NextAction::Recorded(&[0.0, 0.0])).unwrap().loss;
+        let first = ens
+            .update(&batch, NextAction::Recorded(&[0.0, 0.0]))
+            .unwrap()
+            .loss;
         let mut last = first;
         for _ in 0..300 {
-            last = ens.update(&batch, NextAction::Recorded(&[0.0, 0.0])).unwrap().loss;
+            last = ens
+                .update(&batch, NextAction::Recorded(&[0.0, 0.0]))
+                .unwrap()
+                .loss;
         }
         assert!(last < 1e-3 * first.max(1.0), "loss {first} -> {last}");
-    }
-}
-
-impl<T: Real> QEnsemble<T> {
-    /// Stores every member, target and optimiser state, counters and the RNG under `prefix`.
-    pub fn save_into(&self, ck: &mut crate::checkpoint::Checkpoint, prefix: &str) {
-        for (i, m) in self.members.iter().enumerate() {
-            ck.put_mlp(&format!("{prefix}.member{i}"), &m.net);
-            ck.put_mlp(&format!("{prefix}.member{i}_target"), &m.target);
-            ck.put_adam(&format!("{prefix}.member{i}_opt"), &m.opt);
-        }
-        ck.set_meta(format!("{prefix}.members"), self.members.len());
-        ck.set_meta(format!("{prefix}.updates"), self.updates);
-        ck.put_rng(&format!("{prefix}.rng"), &self.rng);
-    }
-
-    /// Restores what [`QEnsemble::save_into`] stored; shapes and member count must match.
-    ///
-    /// # Errors
-    /// [`Error::Format`] when an entry is missing or shaped for another ensemble.
-    pub fn restore_from(&mut self, ck: &crate::checkpoint::Checkpoint, prefix: &str) -> Result<()> {
-        let n: usize = ck.meta(&format!("{prefix}.members"))?;
-        if n != self.members.len() {
-            return Err(Error::Format(format!("checkpoint ensemble has {n} members, this one {}", self.members.len())));
-        }
-        for (i, m) in self.members.iter_mut().enumerate() {
-            ck.get_mlp_into(&format!("{prefix}.member{i}"), &mut m.net)?;
-            ck.get_mlp_into(&format!("{prefix}.member{i}_target"), &mut m.target)?;
-            ck.get_adam_into(&format!("{prefix}.member{i}_opt"), &mut m.opt)?;
-        }
-        self.updates = ck.meta(&format!("{prefix}.updates"))?;
-        self.rng = ck.get_rng(&format!("{prefix}.rng"))?;
-        Ok(())
     }
 }

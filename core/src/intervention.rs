@@ -48,17 +48,27 @@ pub enum RuleConfig {
 impl RuleConfig {
     /// The TS2C rule with the paper's thresholds.
     pub fn ts2c() -> Self {
-        Self::Ts2c { eps1: 1.2, eps2: 2.5, samples: 0 }
+        Self::Ts2c {
+            eps1: 1.2,
+            eps2: 2.5,
+            samples: 0,
+        }
     }
 
     /// The action rule with EGPO's free level.
     pub fn action() -> Self {
-        Self::Action { free_level: 0.95, teacher_std: 0.2 }
+        Self::Action {
+            free_level: 0.95,
+            teacher_std: 0.2,
+        }
     }
 
     /// Importance Advising with the paper's threshold.
     pub fn importance() -> Self {
-        Self::Importance { eps: 2.8, samples: 10 }
+        Self::Importance {
+            eps: 2.8,
+            samples: 10,
+        }
     }
 
     /// Teacher actions per state the caller must sample into [`DecisionQuery::teacher_samples`]
@@ -83,23 +93,48 @@ impl RuleConfig {
             }
         };
         Ok(match *self {
-            Self::Ts2c { eps1, eps2, samples } => {
+            Self::Ts2c {
+                eps1,
+                eps2,
+                samples,
+            } => {
                 finite(eps1, "eps1")?;
                 finite(eps2, "eps2")?;
-                Box::new(Ts2cRule { eps1, eps2, samples, values: EnsembleValues::default(), pairs: Pairs::default() })
+                Box::new(Ts2cRule {
+                    eps1,
+                    eps2,
+                    samples,
+                    values: EnsembleValues::default(),
+                    pairs: Pairs::default(),
+                })
             }
-            Self::Action { free_level, teacher_std } => {
-                if !(0.0..1.0).contains(&free_level) || !(teacher_std > 0.0) {
-                    return Err(Error::InvalidConfig("action rule: free_level in [0, 1), teacher_std > 0".into()));
+            Self::Action {
+                free_level,
+                teacher_std,
+            } => {
+                if !(0.0..1.0).contains(&free_level) || teacher_std.is_nan() || teacher_std <= 0.0 {
+                    return Err(Error::InvalidConfig(
+                        "action rule: free_level in [0, 1), teacher_std > 0".into(),
+                    ));
                 }
-                Box::new(ActionRule { free_level, teacher_std })
+                Box::new(ActionRule {
+                    free_level,
+                    teacher_std,
+                })
             }
             Self::Importance { eps, samples } => {
                 finite(eps, "eps")?;
                 if samples < 2 {
-                    return Err(Error::InvalidConfig("importance rule needs at least 2 samples".into()));
+                    return Err(Error::InvalidConfig(
+                        "importance rule needs at least 2 samples".into(),
+                    ));
                 }
-                Box::new(ImportanceRule { eps, samples, values: EnsembleValues::default(), pairs: Pairs::default() })
+                Box::new(ImportanceRule {
+                    eps,
+                    samples,
+                    values: EnsembleValues::default(),
+                    pairs: Pairs::default(),
+                })
             }
             Self::None => Box::new(NeverRule),
             Self::Always => Box::new(AlwaysRule),
@@ -191,7 +226,12 @@ pub trait InterventionRule<T: Real>: Send {
     /// # Errors
     /// [`Error::Shape`] when the query's slices do not match its batch and the
     /// ensemble's dimensions, or samples the rule needs are missing.
-    fn decide(&mut self, ensemble: &mut QEnsemble<T>, query: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()>;
+    fn decide(
+        &mut self,
+        ensemble: &mut QEnsemble<T>,
+        query: &DecisionQuery<'_, T>,
+        out: &mut Vec<Decision>,
+    ) -> Result<()>;
 }
 
 fn check_query<T: Real>(q: &DecisionQuery<'_, T>, obs_dim: usize, act_dim: usize) -> Result<()> {
@@ -199,7 +239,9 @@ fn check_query<T: Real>(q: &DecisionQuery<'_, T>, obs_dim: usize, act_dim: usize
         if got == want {
             Ok(())
         } else {
-            Err(Error::Shape(format!("{name}: {got} values, expected {want}")))
+            Err(Error::Shape(format!(
+                "{name}: {got} values, expected {want}"
+            )))
         }
     };
     expect("obs", q.obs.len(), q.batch * obs_dim)?;
@@ -212,10 +254,9 @@ fn check_query<T: Real>(q: &DecisionQuery<'_, T>, obs_dim: usize, act_dim: usize
 }
 
 /// How many samples per state a sample buffer holds.
-fn samples_per_state<T>(buf: &[T], batch: usize, act_dim: usize, name: &str) -> Result<usize>
-{
+fn samples_per_state<T>(buf: &[T], batch: usize, act_dim: usize, name: &str) -> Result<usize> {
     let per_state = batch * act_dim;
-    if per_state == 0 || buf.is_empty() || buf.len() % per_state != 0 {
+    if per_state == 0 || buf.is_empty() || !buf.len().is_multiple_of(per_state) {
         return Err(Error::Shape(format!(
             "{name}: {} values is not a whole number of samples for {batch} states",
             buf.len()
@@ -238,10 +279,19 @@ impl<T: Real> Pairs<T> {
     }
 
     /// Appends `k` pairs (s_b, actions[b, j]) for every state b.
-    fn push_group(&mut self, obs: &[T], obs_dim: usize, actions: &[T], act_dim: usize, batch: usize, k: usize) {
+    fn push_group(
+        &mut self,
+        obs: &[T],
+        obs_dim: usize,
+        actions: &[T],
+        act_dim: usize,
+        batch: usize,
+        k: usize,
+    ) {
         for b in 0..batch {
             for j in 0..k {
-                self.obs.extend_from_slice(&obs[b * obs_dim..(b + 1) * obs_dim]);
+                self.obs
+                    .extend_from_slice(&obs[b * obs_dim..(b + 1) * obs_dim]);
                 let a = (b * k + j) * act_dim;
                 self.act.extend_from_slice(&actions[a..a + act_dim]);
             }
@@ -256,7 +306,10 @@ impl<T: Real> Pairs<T> {
 /// Per-member mean over the `k` pairs of state `b` in the group starting at `offset`.
 fn member_expectation(v: &EnsembleValues, member: usize, offset: usize, b: usize, k: usize) -> f64 {
     let row = v.member(member);
-    row[offset + b * k..offset + (b + 1) * k].iter().sum::<f64>() / k as f64
+    row[offset + b * k..offset + (b + 1) * k]
+        .iter()
+        .sum::<f64>()
+        / k as f64
 }
 
 /// TS2C: `mean_i[E_t Q_i - E_s Q_i] > eps1` or `var_i[E_s Q_i] > eps2` (`ts2c-paper.tex`, eq. `ts2c_to`).
@@ -273,7 +326,12 @@ pub fn ts2c_takeover(q_teacher: &[f64], q_student: &[f64], eps1: f64, eps2: f64)
     let n = q_teacher.len() as f64;
     let mean_t = q_teacher.iter().sum::<f64>() / n;
     let mean_s = q_student.iter().sum::<f64>() / n;
-    let mean_dq = q_teacher.iter().zip(q_student).map(|(t, s)| t - s).sum::<f64>() / n;
+    let mean_dq = q_teacher
+        .iter()
+        .zip(q_student)
+        .map(|(t, s)| t - s)
+        .sum::<f64>()
+        / n;
     let var_s = q_student.iter().map(|s| (s - mean_s).powi(2)).sum::<f64>() / n;
     let branch = if mean_dq > eps1 {
         Branch::ValueGap
@@ -299,18 +357,31 @@ impl<T: Real> InterventionRule<T> for Ts2cRule<T> {
         "ts2c"
     }
 
-    fn decide(&mut self, ens: &mut QEnsemble<T>, q: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()> {
+    fn decide(
+        &mut self,
+        ens: &mut QEnsemble<T>,
+        q: &DecisionQuery<'_, T>,
+        out: &mut Vec<Decision>,
+    ) -> Result<()> {
         let (od, ad) = (ens.obs_dim(), ens.act_dim());
         check_query(q, od, ad)?;
         let (teacher, kt) = match (self.samples, q.teacher_samples) {
             (0, _) => (q.teacher_action, 1),
             (_, Some(s)) => (s, samples_per_state(s, q.batch, ad, "teacher_samples")?),
-            (k, None) => return Err(Error::Shape(format!("ts2c rule with samples = {k} needs teacher_samples"))),
+            (k, None) => {
+                return Err(Error::Shape(format!(
+                    "ts2c rule with samples = {k} needs teacher_samples"
+                )));
+            }
         };
         let (student, ks) = match (self.samples, q.student_samples) {
             (0, _) => (q.student_action, 1),
             (_, Some(s)) => (s, samples_per_state(s, q.batch, ad, "student_samples")?),
-            (k, None) => return Err(Error::Shape(format!("ts2c rule with samples = {k} needs student_samples"))),
+            (k, None) => {
+                return Err(Error::Shape(format!(
+                    "ts2c rule with samples = {k} needs student_samples"
+                )));
+            }
         };
         self.pairs.clear();
         self.pairs.push_group(q.obs, od, teacher, ad, q.batch, kt);
@@ -343,7 +414,12 @@ impl<T: Real> InterventionRule<T> for ActionRule {
         "action"
     }
 
-    fn decide(&mut self, ens: &mut QEnsemble<T>, q: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()> {
+    fn decide(
+        &mut self,
+        ens: &mut QEnsemble<T>,
+        q: &DecisionQuery<'_, T>,
+        out: &mut Vec<Decision>,
+    ) -> Result<()> {
         let ad = ens.act_dim();
         check_query(q, ens.obs_dim(), ad)?;
         out.clear();
@@ -352,12 +428,21 @@ impl<T: Real> InterventionRule<T> for ActionRule {
             let mut density = 1.0;
             for j in 0..ad {
                 let i = b * ad + j;
-                let std = q.teacher_std.map_or(self.teacher_std, |s| s[i].to_f64_lossy());
+                let std = q
+                    .teacher_std
+                    .map_or(self.teacher_std, |s| s[i].to_f64_lossy());
                 let z = (q.student_action[i] - q.teacher_action[i]).to_f64_lossy() / std;
                 density *= (-0.5 * z * z).exp() / (std * norm);
             }
             let takeover = density < 1.0 - self.free_level;
-            let mut d = Decision::plain(takeover, if takeover { Branch::ActionUnlikely } else { Branch::Student });
+            let mut d = Decision::plain(
+                takeover,
+                if takeover {
+                    Branch::ActionUnlikely
+                } else {
+                    Branch::Student
+                },
+            );
             d.action_density = Some(density);
             out.push(d);
         }
@@ -378,11 +463,19 @@ impl<T: Real> InterventionRule<T> for ImportanceRule<T> {
         "importance"
     }
 
-    fn decide(&mut self, ens: &mut QEnsemble<T>, q: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()> {
+    fn decide(
+        &mut self,
+        ens: &mut QEnsemble<T>,
+        q: &DecisionQuery<'_, T>,
+        out: &mut Vec<Decision>,
+    ) -> Result<()> {
         let (od, ad) = (ens.obs_dim(), ens.act_dim());
         check_query(q, od, ad)?;
         let Some(samples) = q.teacher_samples else {
-            return Err(Error::Shape(format!("importance rule needs {} teacher_samples per state", self.samples)));
+            return Err(Error::Shape(format!(
+                "importance rule needs {} teacher_samples per state",
+                self.samples
+            )));
         };
         let k = samples_per_state(samples, q.batch, ad, "teacher_samples")?;
         self.pairs.clear();
@@ -395,7 +488,14 @@ impl<T: Real> InterventionRule<T> for ImportanceRule<T> {
             let max = qs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
             let min = qs.iter().copied().fold(f64::INFINITY, f64::min);
             let takeover = max - min > self.eps;
-            let mut d = Decision::plain(takeover, if takeover { Branch::ValueRange } else { Branch::Student });
+            let mut d = Decision::plain(
+                takeover,
+                if takeover {
+                    Branch::ValueRange
+                } else {
+                    Branch::Student
+                },
+            );
             d.q_range = Some(max - min);
             out.push(d);
         }
@@ -411,7 +511,12 @@ impl<T: Real> InterventionRule<T> for NeverRule {
         "none"
     }
 
-    fn decide(&mut self, ens: &mut QEnsemble<T>, q: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()> {
+    fn decide(
+        &mut self,
+        ens: &mut QEnsemble<T>,
+        q: &DecisionQuery<'_, T>,
+        out: &mut Vec<Decision>,
+    ) -> Result<()> {
         check_query(q, ens.obs_dim(), ens.act_dim())?;
         out.clear();
         out.extend((0..q.batch).map(|_| Decision::plain(false, Branch::Student)));
@@ -427,7 +532,12 @@ impl<T: Real> InterventionRule<T> for AlwaysRule {
         "always"
     }
 
-    fn decide(&mut self, ens: &mut QEnsemble<T>, q: &DecisionQuery<'_, T>, out: &mut Vec<Decision>) -> Result<()> {
+    fn decide(
+        &mut self,
+        ens: &mut QEnsemble<T>,
+        q: &DecisionQuery<'_, T>,
+        out: &mut Vec<Decision>,
+    ) -> Result<()> {
         check_query(q, ens.obs_dim(), ens.act_dim())?;
         out.clear();
         out.extend((0..q.batch).map(|_| Decision::plain(true, Branch::Always)));
@@ -437,7 +547,14 @@ impl<T: Real> InterventionRule<T> for AlwaysRule {
 
 /// Writes `k` samples `clip(center + N(0, std), -1, 1)` per row of `center` into `out`
 /// (`[rows, k, act_dim]`): teacher/student samples for the K-sample estimates.
-pub fn gaussian_samples<T: Real>(center: &[T], act_dim: usize, std: f64, k: usize, rng: &mut impl Rng, out: &mut Vec<T>) {
+pub fn gaussian_samples<T: Real>(
+    center: &[T],
+    act_dim: usize,
+    std: f64,
+    k: usize,
+    rng: &mut impl Rng,
+    out: &mut Vec<T>,
+) {
     out.clear();
     for row in center.chunks_exact(act_dim) {
         for _ in 0..k {

@@ -17,6 +17,7 @@ pub mod error;
 pub mod intervention;
 mod linalg;
 pub mod mlp;
+mod parallel;
 pub mod policy;
 pub mod real;
 pub mod replay;

@@ -105,7 +105,11 @@ impl MlpShape {
         for l in 0..self.num_layers() {
             let (fan_in, fan_out) = (self.sizes[l], self.sizes[l + 1]);
             let w = self.weight_range(l);
-            let (rows, cols) = if to_torch { (fan_in, fan_out) } else { (fan_out, fan_in) };
+            let (rows, cols) = if to_torch {
+                (fan_in, fan_out)
+            } else {
+                (fan_out, fan_in)
+            };
             for r in 0..rows {
                 for c in 0..cols {
                     dst[w.start + c * rows + r] = src[w.start + r * cols + c];
@@ -213,7 +217,9 @@ impl<T: Real> Mlp<T> {
 
     /// Forward pass over `batch` rows of `x`; the output is `cache.output()`.
     pub fn forward<'c>(&self, x: &[T], batch: usize, cache: &'c mut MlpCache<T>) -> &'c [T] {
-        cache.input_mut(&self.shape, batch).copy_from_slice(&x[..batch * self.shape.input()]);
+        cache
+            .input_mut(&self.shape, batch)
+            .copy_from_slice(&x[..batch * self.shape.input()]);
         self.forward_cached(cache)
     }
 
@@ -265,10 +271,19 @@ impl<T: Real> Mlp<T> {
         for l in (0..=last).rev() {
             let (fan_in, fan_out) = (sizes[l], sizes[l + 1]);
             let dy = MatRef::row_major(&cache.delta, batch, fan_out);
-            let x: &[T] = if l == 0 { &cache.input } else { &cache.acts[l - 1] };
+            let x: &[T] = if l == 0 {
+                &cache.input
+            } else {
+                &cache.acts[l - 1]
+            };
             let w_range = self.shape.weight_range(l);
             if let Some(g) = grads.as_deref_mut() {
-                matmul(&mut g[w_range.clone()], MatRef::row_major(x, batch, fan_in).t(), dy, false);
+                matmul(
+                    &mut g[w_range.clone()],
+                    MatRef::row_major(x, batch, fan_in).t(),
+                    dy,
+                    false,
+                );
                 let db = &mut g[self.shape.bias_range(l)];
                 db.fill(T::zero());
                 for row in cache.delta[..batch * fan_out].chunks_exact(fan_out) {
@@ -287,7 +302,10 @@ impl<T: Real> Mlp<T> {
                 }
                 std::mem::swap(&mut cache.delta, &mut cache.delta_prev);
             } else if let Some((d_in, cols)) = d_input.take() {
-                assert!(cols.end <= fan_in, "input columns {cols:?} beyond width {fan_in}");
+                assert!(
+                    cols.end <= fan_in,
+                    "input columns {cols:?} beyond width {fan_in}"
+                );
                 let w_rows = MatRef::row_major(&w[cols.start * fan_out..], cols.len(), fan_out);
                 matmul(&mut d_in[..batch * cols.len()], dy, w_rows.t(), false);
             }
@@ -303,7 +321,10 @@ mod tests {
 
     /// Loss used for the finite-difference checks: a fixed linear functional of the output.
     fn probe_loss(out: &[f64]) -> f64 {
-        out.iter().enumerate().map(|(i, v)| v * (0.3 + 0.1 * i as f64).sin()).sum()
+        out.iter()
+            .enumerate()
+            .map(|(i, v)| v * (0.3 + 0.1 * i as f64).sin())
+            .sum()
     }
 
     #[test]
@@ -312,24 +333,33 @@ mod tests {
         let shape = MlpShape::new(5, &[7, 6], 3).unwrap();
         let mut net: Mlp<f64> = Mlp::new(shape.clone(), &mut rng);
         let batch = 4;
-        let x: Vec<f64> = (0..batch * 5).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let x: Vec<f64> = (0..batch * 5)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
         let mut cache = MlpCache::default();
         let out = net.forward(&x, batch, &mut cache).to_vec();
-        let d_out: Vec<f64> = (0..out.len()).map(|i| (0.3 + 0.1 * i as f64).sin()).collect();
+        let d_out: Vec<f64> = (0..out.len())
+            .map(|i| (0.3 + 0.1 * i as f64).sin())
+            .collect();
         let mut grads = vec![0.0; shape.num_params()];
         let mut d_in = vec![0.0; batch * 3];
-        net.backward(&mut cache, &d_out, Some(&mut grads), Some((&mut d_in, 2..5)));
+        net.backward(
+            &mut cache,
+            &d_out,
+            Some(&mut grads),
+            Some((&mut d_in, 2..5)),
+        );
 
         let h = 1e-6;
         let mut max_err: f64 = 0.0;
-        for p in 0..shape.num_params() {
+        for (p, &g) in grads.iter().enumerate() {
             let orig = net.params()[p];
             net.params_mut()[p] = orig + h;
             let up = probe_loss(net.forward(&x, batch, &mut cache));
             net.params_mut()[p] = orig - h;
             let down = probe_loss(net.forward(&x, batch, &mut cache));
             net.params_mut()[p] = orig;
-            max_err = max_err.max(((up - down) / (2.0 * h) - grads[p]).abs());
+            max_err = max_err.max(((up - down) / (2.0 * h) - g).abs());
         }
         assert!(max_err < 1e-7, "param grad error {max_err}");
 
@@ -344,7 +374,10 @@ mod tests {
                 xp[i] = x[i];
                 let fd = (up - down) / (2.0 * h);
                 let got = d_in[b * 3 + (c - 2)];
-                assert!((fd - got).abs() < 1e-7, "input grad [{b},{c}]: fd {fd} vs {got}");
+                assert!(
+                    (fd - got).abs() < 1e-7,
+                    "input grad [{b},{c}]: fd {fd} vs {got}"
+                );
             }
         }
     }

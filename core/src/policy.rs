@@ -93,13 +93,15 @@ impl<T: Real> SquashedGaussian<T> {
     /// [`Error::Shape`] when the output width is odd; [`Error::InvalidConfig`] on bad bounds.
     pub fn from_net(net: Mlp<T>, config: PolicyConfig) -> Result<Self> {
         let out = net.shape().output();
-        if out % 2 != 0 {
+        if !out.is_multiple_of(2) {
             return Err(Error::Shape(format!(
                 "policy net must output [mean, log_std], got odd width {out}"
             )));
         }
         if config.log_std_min >= config.log_std_max || config.squash_eps < 0.0 {
-            return Err(Error::InvalidConfig(format!("bad policy bounds {config:?}")));
+            return Err(Error::InvalidConfig(format!(
+                "bad policy bounds {config:?}"
+            )));
         }
         Ok(Self {
             net,
@@ -142,6 +144,7 @@ impl<T: Real> SquashedGaussian<T> {
     }
 
     fn sample_cached_noise(&self, obs: &[T], batch: usize, cache: &mut PolicyCache<T>) {
+        let _flush = crate::parallel::FlushDenormals::new();
         let a_dim = self.act_dim;
         let n = batch * a_dim;
         let out = self.net.forward(obs, batch, &mut cache.net);
@@ -149,7 +152,10 @@ impl<T: Real> SquashedGaussian<T> {
         cache.action.resize(n, T::zero());
         cache.clamp_active.resize(n, false);
         cache.log_prob.resize(batch, T::zero());
-        let (lo, hi) = (T::of(self.config.log_std_min), T::of(self.config.log_std_max));
+        let (lo, hi) = (
+            T::of(self.config.log_std_min),
+            T::of(self.config.log_std_max),
+        );
         let squash_eps = T::of(self.config.squash_eps);
         let half_log_2pi = T::of((2.0 * std::f64::consts::PI).sqrt().ln());
         let two = T::of(2.0);
@@ -175,7 +181,14 @@ impl<T: Real> SquashedGaussian<T> {
     }
 
     /// Deterministic action `tanh(mean)` for `batch` rows, written to `out`.
-    pub fn deterministic(&self, obs: &[T], batch: usize, cache: &mut PolicyCache<T>, out: &mut [T]) {
+    pub fn deterministic(
+        &self,
+        obs: &[T],
+        batch: usize,
+        cache: &mut PolicyCache<T>,
+        out: &mut [T],
+    ) {
+        let _flush = crate::parallel::FlushDenormals::new();
         let a_dim = self.act_dim;
         let net_out = self.net.forward(obs, batch, &mut cache.net);
         for b in 0..batch {
@@ -192,22 +205,28 @@ impl<T: Real> SquashedGaussian<T> {
     /// the log-prob contributes only `-1` per dimension to `d/d log_std`, and the
     /// squash term `-log(1 - a^2 + eps)` contributes `sq = 2a(1-a^2)/(1-a^2+eps)`
     /// to `d/du` (see `ts2c-paper.tex`, eq. `loss-pi`).
-    pub fn backward(&self, cache: &mut PolicyCache<T>, d_action: &[T], d_log_prob: &[T], grads: &mut [T]) {
+    pub fn backward(
+        &self,
+        cache: &mut PolicyCache<T>,
+        d_action: &[T],
+        d_log_prob: &[T],
+        grads: &mut [T],
+    ) {
         let a_dim = self.act_dim;
         let batch = cache.log_prob.len();
         let squash_eps = T::of(self.config.squash_eps);
         let two = T::of(2.0);
         cache.d_out.resize(batch * 2 * a_dim, T::zero());
-        for b in 0..batch {
+        for (b, &d_lp) in d_log_prob.iter().enumerate().take(batch) {
             for j in 0..a_dim {
                 let i = b * a_dim + j;
                 let a = cache.action[i];
                 let one_minus_a2 = T::one() - a * a;
                 let sq = two * a * one_minus_a2 / (one_minus_a2 + squash_eps);
-                let d_u = d_action[i] * one_minus_a2 + d_log_prob[b] * sq;
+                let d_u = d_action[i] * one_minus_a2 + d_lp * sq;
                 let d_mean = d_u;
                 let d_log_std = if cache.clamp_active[i] {
-                    d_u * cache.noise[i] * cache.std[i] - d_log_prob[b]
+                    d_u * cache.noise[i] * cache.std[i] - d_lp
                 } else {
                     T::zero()
                 };
@@ -228,11 +247,26 @@ mod tests {
     use rand_chacha::ChaCha8Rng;
 
     /// L = sum_b sum_j w_bj a_bj + sum_b v_b logp_b, to probe both upstream gradients.
-    fn probe(policy: &SquashedGaussian<f64>, obs: &[f64], noise: &[f64], cache: &mut PolicyCache<f64>) -> f64 {
+    fn probe(
+        policy: &SquashedGaussian<f64>,
+        obs: &[f64],
+        noise: &[f64],
+        cache: &mut PolicyCache<f64>,
+    ) -> f64 {
         let batch = noise.len() / policy.act_dim();
         policy.sample_with_noise(obs, batch, noise, cache);
-        let act: f64 = cache.action().iter().enumerate().map(|(i, a)| a * (1.0 + 0.3 * i as f64).cos()).sum();
-        let lp: f64 = cache.log_prob().iter().enumerate().map(|(b, l)| l * (0.5 - 0.2 * b as f64)).sum();
+        let act: f64 = cache
+            .action()
+            .iter()
+            .enumerate()
+            .map(|(i, a)| a * (1.0 + 0.3 * i as f64).cos())
+            .sum();
+        let lp: f64 = cache
+            .log_prob()
+            .iter()
+            .enumerate()
+            .map(|(b, l)| l * (0.5 - 0.2 * b as f64))
+            .sum();
         act + lp
     }
 
@@ -247,24 +281,28 @@ mod tests {
         let bias = policy.net.shape().bias_range(2);
         policy.net.params_mut()[bias.start + 3] = -25.0;
         let batch = 4;
-        let obs: Vec<f64> = (0..batch * 3).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let obs: Vec<f64> = (0..batch * 3)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
         let noise: Vec<f64> = (0..batch * 2).map(|_| rng.sample(StandardNormal)).collect();
         let mut cache = PolicyCache::default();
         probe(&policy, &obs, &noise, &mut cache);
-        let d_action: Vec<f64> = (0..batch * 2).map(|i| (1.0 + 0.3 * i as f64).cos()).collect();
+        let d_action: Vec<f64> = (0..batch * 2)
+            .map(|i| (1.0 + 0.3 * i as f64).cos())
+            .collect();
         let d_logp: Vec<f64> = (0..batch).map(|b| 0.5 - 0.2 * b as f64).collect();
         let mut grads = vec![0.0; policy.net.params().len()];
         policy.backward(&mut cache, &d_action, &d_logp, &mut grads);
         let h = 1e-6;
         let mut max_err: f64 = 0.0;
-        for p in 0..grads.len() {
+        for (p, &g) in grads.iter().enumerate() {
             let orig = policy.net.params()[p];
             policy.net.params_mut()[p] = orig + h;
             let up = probe(&policy, &obs, &noise, &mut cache);
             policy.net.params_mut()[p] = orig - h;
             let down = probe(&policy, &obs, &noise, &mut cache);
             policy.net.params_mut()[p] = orig;
-            max_err = max_err.max(((up - down) / (2.0 * h) - grads[p]).abs());
+            max_err = max_err.max(((up - down) / (2.0 * h) - g).abs());
         }
         assert!(max_err < 1e-8, "policy grad error {max_err}");
     }
@@ -277,14 +315,25 @@ mod tests {
         let bias = shape.bias_range(1);
         params[bias.start] = 0.3; // mean
         params[bias.start + 1] = -0.5; // log std
-        let policy = SquashedGaussian::from_net(Mlp::from_params(shape, params).unwrap(), PolicyConfig::default()).unwrap();
+        let policy = SquashedGaussian::from_net(
+            Mlp::from_params(shape, params).unwrap(),
+            PolicyConfig::default(),
+        )
+        .unwrap();
         let mut cache = PolicyCache::default();
         policy.sample_with_noise(&[0.7], 1, &[0.8], &mut cache);
         let std = (-0.5f64).exp();
         let u = 0.3 + 0.8 * std;
         let a = u.tanh();
-        let want = -0.8 * 0.8 / 2.0 - (-0.5) - 0.5 * (2.0 * std::f64::consts::PI).ln() - (1.0 - a * a + 1e-6).ln();
+        let want = -0.8 * 0.8 / 2.0
+            - (-0.5)
+            - 0.5 * (2.0 * std::f64::consts::PI).ln()
+            - (1.0 - a * a + 1e-6).ln();
         assert!((cache.action()[0] - a).abs() < 1e-15);
-        assert!((cache.log_prob()[0] - want).abs() < 1e-12, "{} vs {want}", cache.log_prob()[0]);
+        assert!(
+            (cache.log_prob()[0] - want).abs() < 1e-12,
+            "{} vs {want}",
+            cache.log_prob()[0]
+        );
     }
 }

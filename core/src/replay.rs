@@ -152,7 +152,10 @@ impl<T: Real> ReplayStore<T> {
             ("teacher_action", t.teacher_action, ad),
         ] {
             if v.len() != want {
-                return Err(Error::Shape(format!("transition {name}: {} values, expected {want}", v.len())));
+                return Err(Error::Shape(format!(
+                    "transition {name}: {} values, expected {want}",
+                    v.len()
+                )));
             }
             if let Some(i) = v.iter().position(|x| !x.is_finite()) {
                 return Err(Error::NonFinite(format!("transition {name}[{i}]")));
@@ -190,7 +193,11 @@ impl<T: Real> ReplayStore<T> {
     }
 
     fn chronological(&self, i: usize) -> usize {
-        if self.len < self.capacity { i } else { (self.head + i) % self.capacity }
+        if self.len < self.capacity {
+            i
+        } else {
+            (self.head + i) % self.capacity
+        }
     }
 
     fn slot(&self, s: usize) -> Transition<'_, T> {
@@ -229,13 +236,23 @@ impl<T: Real> ReplayStore<T> {
             // samples exactly what the original would have.
             let s = self.chronological(rng.random_range(0..self.len));
             batch.obs[r * od..(r + 1) * od].copy_from_slice(&self.obs[s * od..(s + 1) * od]);
-            batch.next_obs[r * od..(r + 1) * od].copy_from_slice(&self.next_obs[s * od..(s + 1) * od]);
-            batch.action[r * ad..(r + 1) * ad].copy_from_slice(&self.behavior_action[s * ad..(s + 1) * ad]);
+            batch.next_obs[r * od..(r + 1) * od]
+                .copy_from_slice(&self.next_obs[s * od..(s + 1) * od]);
+            batch.action[r * ad..(r + 1) * ad]
+                .copy_from_slice(&self.behavior_action[s * ad..(s + 1) * ad]);
             batch.reward[r] = self.reward[s];
             batch.cost[r] = self.cost[s];
             let f = self.flags[s];
-            batch.terminated[r] = if f & TERMINATED != 0 { T::one() } else { T::zero() };
-            batch.takeover_next[r] = if f & TAKEOVER_NEXT != 0 { T::one() } else { T::zero() };
+            batch.terminated[r] = if f & TERMINATED != 0 {
+                T::one()
+            } else {
+                T::zero()
+            };
+            batch.takeover_next[r] = if f & TAKEOVER_NEXT != 0 {
+                T::one()
+            } else {
+                T::zero()
+            };
         }
         Ok(())
     }
@@ -268,7 +285,13 @@ impl<T: Real> ReplayStore<T> {
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
     }
 
-    fn column<'a, U: bytemuck::Pod>(&self, name: &'static str, data: &'a [U], width: usize, dtype: Dtype) -> Column<'a> {
+    fn column<'a, U: bytemuck::Pod>(
+        &self,
+        name: &'static str,
+        data: &'a [U],
+        width: usize,
+        dtype: Dtype,
+    ) -> Column<'a> {
         let bytes: &[u8] = bytemuck::cast_slice(data);
         let row = width * std::mem::size_of::<U>();
         let (first, second) = if self.len < self.capacity {
@@ -279,7 +302,11 @@ impl<T: Real> ReplayStore<T> {
         Column {
             name,
             dtype,
-            shape: if width == 1 { vec![self.len] } else { vec![self.len, width] },
+            shape: if width == 1 {
+                vec![self.len]
+            } else {
+                vec![self.len, width]
+            },
             parts: [first, second],
         }
     }
@@ -292,48 +319,98 @@ impl<T: Real> ReplayStore<T> {
     pub fn load(path: &Path, capacity: usize) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         let bad = |msg: String| Error::Format(format!("{}: {msg}", path.display()));
-        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let (_, header) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
         let meta = header.metadata().clone().unwrap_or_default();
         if meta.get("format").map(String::as_str) != Some("ts2c-replay-v1") {
             return Err(bad("not a ts2c replay file".into()));
         }
         let num = |k: &str| -> Result<usize> {
-            meta.get(k).and_then(|v| v.parse().ok()).ok_or_else(|| bad(format!("metadata {k} missing")))
+            meta.get(k)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| bad(format!("metadata {k} missing")))
         };
         let (od, ad) = (num("obs_dim")?, num("act_dim")?);
         let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
         let mut store = Self::new(od, ad, capacity)?;
-        let read = |name: &str, dtype: Dtype, width: usize, elem: usize| -> Result<(usize, Vec<u8>)> {
-            let t = st.tensor(name).map_err(|e| bad(format!("{name}: {e}")))?;
-            if t.dtype() != dtype {
-                return Err(bad(format!("{name} is {:?}, expected {dtype:?}", t.dtype())));
-            }
-            let rows = t.data().len() / (width * elem);
-            if rows * width * elem != t.data().len() {
-                return Err(bad(format!("{name} is not whole rows of {width}")));
-            }
-            Ok((rows, t.data().to_vec()))
-        };
+        let read =
+            |name: &str, dtype: Dtype, width: usize, elem: usize| -> Result<(usize, Vec<u8>)> {
+                let t = st.tensor(name).map_err(|e| bad(format!("{name}: {e}")))?;
+                if t.dtype() != dtype {
+                    return Err(bad(format!(
+                        "{name} is {:?}, expected {dtype:?}",
+                        t.dtype()
+                    )));
+                }
+                let rows = t.data().len() / (width * elem);
+                if rows * width * elem != t.data().len() {
+                    return Err(bad(format!("{name} is not whole rows of {width}")));
+                }
+                Ok((rows, t.data().to_vec()))
+            };
         let s = std::mem::size_of::<T>();
         let (rows, _) = read("reward", T::DTYPE, 1, s)?;
         let keep = rows.min(capacity);
         let skip = rows - keep;
-        let fill = |name: &str, dst: &mut [u8], width: usize, dtype: Dtype, elem: usize| -> Result<()> {
-            let (r, data) = read(name, dtype, width, elem)?;
-            if r != rows {
-                return Err(bad(format!("{name} has {r} rows, reward has {rows}")));
-            }
-            let row = width * elem;
-            dst[..keep * row].copy_from_slice(&data[skip * row..]);
-            Ok(())
-        };
-        fill("obs", bytemuck::cast_slice_mut(&mut store.obs), od, T::DTYPE, s)?;
-        fill("next_obs", bytemuck::cast_slice_mut(&mut store.next_obs), od, T::DTYPE, s)?;
-        fill("behavior_action", bytemuck::cast_slice_mut(&mut store.behavior_action), ad, T::DTYPE, s)?;
-        fill("student_action", bytemuck::cast_slice_mut(&mut store.student_action), ad, T::DTYPE, s)?;
-        fill("teacher_action", bytemuck::cast_slice_mut(&mut store.teacher_action), ad, T::DTYPE, s)?;
-        fill("reward", bytemuck::cast_slice_mut(&mut store.reward), 1, T::DTYPE, s)?;
-        fill("cost", bytemuck::cast_slice_mut(&mut store.cost), 1, T::DTYPE, s)?;
+        let fill =
+            |name: &str, dst: &mut [u8], width: usize, dtype: Dtype, elem: usize| -> Result<()> {
+                let (r, data) = read(name, dtype, width, elem)?;
+                if r != rows {
+                    return Err(bad(format!("{name} has {r} rows, reward has {rows}")));
+                }
+                let row = width * elem;
+                dst[..keep * row].copy_from_slice(&data[skip * row..]);
+                Ok(())
+            };
+        fill(
+            "obs",
+            bytemuck::cast_slice_mut(&mut store.obs),
+            od,
+            T::DTYPE,
+            s,
+        )?;
+        fill(
+            "next_obs",
+            bytemuck::cast_slice_mut(&mut store.next_obs),
+            od,
+            T::DTYPE,
+            s,
+        )?;
+        fill(
+            "behavior_action",
+            bytemuck::cast_slice_mut(&mut store.behavior_action),
+            ad,
+            T::DTYPE,
+            s,
+        )?;
+        fill(
+            "student_action",
+            bytemuck::cast_slice_mut(&mut store.student_action),
+            ad,
+            T::DTYPE,
+            s,
+        )?;
+        fill(
+            "teacher_action",
+            bytemuck::cast_slice_mut(&mut store.teacher_action),
+            ad,
+            T::DTYPE,
+            s,
+        )?;
+        fill(
+            "reward",
+            bytemuck::cast_slice_mut(&mut store.reward),
+            1,
+            T::DTYPE,
+            s,
+        )?;
+        fill(
+            "cost",
+            bytemuck::cast_slice_mut(&mut store.cost),
+            1,
+            T::DTYPE,
+            s,
+        )?;
         fill("flags", &mut store.flags, 1, Dtype::U8, 1)?;
         store.len = keep;
         store.head = keep % capacity;

@@ -84,10 +84,13 @@ impl SacConfig {
         if self.batch_size == 0 {
             return bad("batch_size must be positive");
         }
-        if [self.actor_lr, self.critic_lr, self.alpha_lr].iter().any(|lr| !(*lr > 0.0)) {
+        if [self.actor_lr, self.critic_lr, self.alpha_lr]
+            .iter()
+            .any(|lr| lr.is_nan() || *lr <= 0.0)
+        {
             return bad("learning rates must be positive");
         }
-        if !(self.initial_alpha > 0.0) {
+        if self.initial_alpha.is_nan() || self.initial_alpha <= 0.0 {
             return bad("initial_alpha must be positive");
         }
         if !self.intervention_penalty.is_finite() {
@@ -132,12 +135,17 @@ pub fn soft_q_target<T: Real>(
     gamma: T,
     lambda: T,
 ) -> T {
-    (reward - lambda * takeover_next) + ((T::one() - terminated) * gamma) * (min_q_next - alpha * log_prob_next)
+    (reward - lambda * takeover_next)
+        + ((T::one() - terminated) * gamma) * (min_q_next - alpha * log_prob_next)
 }
 
 /// Mean squared error `mean((q - y)^2)`; the twin-critic loss is half the sum over both critics.
 pub fn mse<T: Real>(q: &[T], y: &[T]) -> f64 {
-    let sum: f64 = q.iter().zip(y).map(|(q, y)| (*q - *y).to_f64_lossy().powi(2)).sum();
+    let sum: f64 = q
+        .iter()
+        .zip(y)
+        .map(|(q, y)| (*q - *y).to_f64_lossy().powi(2))
+        .sum();
     sum / q.len() as f64
 }
 
@@ -155,7 +163,11 @@ pub fn actor_loss<T: Real>(log_prob: &[T], min_q: &[T], alpha: T) -> f64 {
 pub fn alpha_loss<T: Real>(log_alpha: T, log_prob: &[T], target_entropy: T) -> (f64, T) {
     let n = T::of(log_prob.len() as f64);
     let mean_term = log_prob.iter().map(|lp| *lp + target_entropy).sum::<T>() / n;
-    let loss = -(log_prob.iter().map(|lp| log_alpha * (*lp + target_entropy)).sum::<T>() / n);
+    let loss = -(log_prob
+        .iter()
+        .map(|lp| log_alpha * (*lp + target_entropy))
+        .sum::<T>()
+        / n);
     (loss.to_f64_lossy(), -mean_term)
 }
 
@@ -205,7 +217,14 @@ impl<T: Real> Critic<T> {
         &self.grads
     }
 
-    fn target_q(&mut self, obs: &[T], act: &[T], obs_dim: usize, act_dim: usize, batch: usize) -> &[T] {
+    fn target_q(
+        &mut self,
+        obs: &[T],
+        act: &[T],
+        obs_dim: usize,
+        act_dim: usize,
+        batch: usize,
+    ) -> &[T] {
         let input = self.target_cache.input_mut(self.target.shape(), batch);
         concat_rows(input, obs, obs_dim, act, act_dim, batch);
         self.target.forward_cached(&mut self.target_cache)
@@ -219,12 +238,21 @@ impl<T: Real> Critic<T> {
 
     /// MSE to `y` and its gradient scaled by 1/2 (the twin loss is the mean of both MSEs).
     fn loss_and_grads(&mut self, batch: &Batch<T>, y: &[T]) -> (f64, f64) {
-        let q = self.q(&batch.obs, &batch.action, batch.obs_dim, batch.act_dim, batch.size).to_vec();
+        let q = self
+            .q(
+                &batch.obs,
+                &batch.action,
+                batch.obs_dim,
+                batch.act_dim,
+                batch.size,
+            )
+            .to_vec();
         let n = T::of(batch.size as f64);
         self.d_q.clear();
         self.d_q.extend(q.iter().zip(y).map(|(q, y)| (*q - *y) / n));
         let d_q = std::mem::take(&mut self.d_q);
-        self.net.backward(&mut self.cache, &d_q, Some(&mut self.grads), None);
+        self.net
+            .backward(&mut self.cache, &d_q, Some(&mut self.grads), None);
         self.d_q = d_q;
         let mean_q = q.iter().map(|v| v.to_f64_lossy()).sum::<f64>() / q.len() as f64;
         (mse(&q, y), mean_q)
@@ -233,7 +261,8 @@ impl<T: Real> Critic<T> {
     /// `dQ/da` for rows where `select` is set, scaled by `scale` (zero elsewhere).
     fn action_grad(&mut self, select: &[bool], scale: T, obs_dim: usize, act_dim: usize) {
         self.d_q.clear();
-        self.d_q.extend(select.iter().map(|s| if *s { scale } else { T::zero() }));
+        self.d_q
+            .extend(select.iter().map(|s| if *s { scale } else { T::zero() }));
         self.d_action.resize(select.len() * act_dim, T::zero());
         let d_q = std::mem::take(&mut self.d_q);
         self.net.backward(
@@ -294,10 +323,22 @@ impl<T: Real> Sac<T> {
     pub fn new(obs_dim: usize, act_dim: usize, config: SacConfig, seed: u64) -> Result<Self> {
         config.validate()?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let actor = SquashedGaussian::new(obs_dim, act_dim, &config.hidden, config.policy, &mut rng)?;
+        let actor =
+            SquashedGaussian::new(obs_dim, act_dim, &config.hidden, config.policy, &mut rng)?;
         let critic_shape = MlpShape::new(obs_dim + act_dim, &config.hidden, 1)?;
-        let critics = [(); 2].map(|_| Critic::new(Mlp::new(critic_shape.clone(), &mut rng), config.adam(config.critic_lr)));
-        Ok(Self::from_parts(actor, critics, T::of(config.initial_alpha.ln()), config, rng))
+        let critics = [(); 2].map(|_| {
+            Critic::new(
+                Mlp::new(critic_shape.clone(), &mut rng),
+                config.adam(config.critic_lr),
+            )
+        });
+        Ok(Self::from_parts(
+            actor,
+            critics,
+            T::of(config.initial_alpha.ln()),
+            config,
+            rng,
+        ))
     }
 
     /// Assembles a student from given nets (checkpoint restore, reference tests).
@@ -380,18 +421,25 @@ impl<T: Real> Sac<T> {
     ///
     /// # Errors
     /// [`Error::Shape`] when the batch or noise does not match the nets' dimensions.
-    pub fn update_with_noise(&mut self, batch: &Batch<T>, noise_pi: &[T], noise_next: &[T]) -> Result<SacStats> {
+    pub fn update_with_noise(
+        &mut self,
+        batch: &Batch<T>,
+        noise_pi: &[T],
+        noise_next: &[T],
+    ) -> Result<SacStats> {
         self.check_batch(batch, noise_pi, noise_next)?;
+        let _flush = crate::parallel::FlushDenormals::new();
         // 1. Sample a ~ pi(.|s) and a' ~ pi(.|s') on two threads.
         let (actor, pi, next) = (&self.actor, &mut self.pi, &mut self.next);
-        rayon::join(
+        crate::parallel::join(
             || actor.sample_with_noise(&batch.obs, batch.size, noise_pi, pi),
             || actor.sample_with_noise(&batch.next_obs, batch.size, noise_next, next),
         );
         // 2. Temperature: alpha for this update is the pre-step value.
         let alpha = self.alpha();
         let target_entropy = T::of(self.target_entropy());
-        let (alpha_loss_value, d_log_alpha) = alpha_loss(self.log_alpha, self.pi.log_prob(), target_entropy);
+        let (alpha_loss_value, d_log_alpha) =
+            alpha_loss(self.log_alpha, self.pi.log_prob(), target_entropy);
         if self.config.auto_alpha {
             let mut p = [self.log_alpha];
             self.alpha_opt.step(&mut p, &[d_log_alpha]);
@@ -400,13 +448,16 @@ impl<T: Real> Sac<T> {
         // 3-4. Target and critic step.
         let critic = self.critic_loss_and_grads(batch, alpha);
         let [c1, c2] = &mut self.critics;
-        rayon::join(|| c1.opt.step(c1.net.params_mut(), &c1.grads), || c2.opt.step(c2.net.params_mut(), &c2.grads));
+        crate::parallel::join(
+            || c1.opt.step(c1.net.params_mut(), &c1.grads),
+            || c2.opt.step(c2.net.params_mut(), &c2.grads),
+        );
         // 5. Actor against the updated critics.
         let actor_loss_value = self.actor_loss_and_grads(batch, alpha);
         let (actor, opt, grads) = (&mut self.actor, &mut self.actor_opt, &self.actor_grads);
         let [c1, c2] = &mut self.critics;
         let tau = self.config.tau;
-        rayon::join(
+        crate::parallel::join(
             || opt.step(actor.net.params_mut(), grads),
             || {
                 // 6. Polyak averaging of both targets toward the updated critics.
@@ -415,7 +466,13 @@ impl<T: Real> Sac<T> {
             },
         );
         self.updates += 1;
-        let entropy = -self.pi.log_prob().iter().map(|v| v.to_f64_lossy()).sum::<f64>() / batch.size as f64;
+        let entropy = -self
+            .pi
+            .log_prob()
+            .iter()
+            .map(|v| v.to_f64_lossy())
+            .sum::<f64>()
+            / batch.size as f64;
         Ok(SacStats {
             critic_loss: critic.loss,
             actor_loss: actor_loss_value,
@@ -447,7 +504,7 @@ impl<T: Real> Sac<T> {
         let (od, ad, b) = (self.obs_dim, self.act_dim, batch.size);
         let next_action = self.next.action();
         let [c1, c2] = &mut self.critics;
-        rayon::join(
+        crate::parallel::join(
             || {
                 c1.target_q(&batch.next_obs, next_action, od, ad, b);
             },
@@ -455,7 +512,10 @@ impl<T: Real> Sac<T> {
                 c2.target_q(&batch.next_obs, next_action, od, ad, b);
             },
         );
-        let (gamma, lambda) = (T::of(self.config.gamma), T::of(self.config.intervention_penalty));
+        let (gamma, lambda) = (
+            T::of(self.config.gamma),
+            T::of(self.config.intervention_penalty),
+        );
         self.y.clear();
         let (q1, q2) = (c1.target_cache.output(), c2.target_cache.output());
         for i in 0..b {
@@ -472,7 +532,10 @@ impl<T: Real> Sac<T> {
             ));
         }
         let y = &self.y;
-        let ((mse1, mq1), (mse2, mq2)) = rayon::join(|| c1.loss_and_grads(batch, y), || c2.loss_and_grads(batch, y));
+        let ((mse1, mq1), (mse2, mq2)) = crate::parallel::join(
+            || c1.loss_and_grads(batch, y),
+            || c2.loss_and_grads(batch, y),
+        );
         CriticStep {
             y: y.iter().map(|v| v.to_f64_lossy()).collect(),
             loss: 0.5 * (mse1 + mse2),
@@ -486,7 +549,7 @@ impl<T: Real> Sac<T> {
         let (od, ad, b) = (self.obs_dim, self.act_dim, batch.size);
         let a_pi = self.pi.action();
         let [c1, c2] = &mut self.critics;
-        rayon::join(
+        crate::parallel::join(
             || {
                 c1.q(&batch.obs, a_pi, od, ad, b);
             },
@@ -501,13 +564,19 @@ impl<T: Real> Sac<T> {
         let min_q: Vec<T> = q1.iter().zip(q2).map(|(a, b)| a.min(*b)).collect();
         let loss = actor_loss(self.pi.log_prob(), &min_q, alpha);
         let scale = -T::one() / T::of(b as f64);
-        rayon::join(
+        crate::parallel::join(
             || c1.action_grad(&pick1, scale, od, ad),
             || c2.action_grad(&pick2, scale, od, ad),
         );
-        let d_action: Vec<T> = c1.d_action.iter().zip(&c2.d_action).map(|(x, y)| *x + *y).collect();
+        let d_action: Vec<T> = c1
+            .d_action
+            .iter()
+            .zip(&c2.d_action)
+            .map(|(x, y)| *x + *y)
+            .collect();
         let d_log_prob = vec![alpha / T::of(b as f64); b];
-        self.actor.backward(&mut self.pi, &d_action, &d_log_prob, &mut self.actor_grads);
+        self.actor
+            .backward(&mut self.pi, &d_action, &d_log_prob, &mut self.actor_grads);
         loss
     }
 
@@ -523,7 +592,9 @@ impl<T: Real> Sac<T> {
     /// [`Error::Shape`] on mismatched dimensions.
     pub fn critic_loss_at(&mut self, batch: &Batch<T>, noise_next: &[T]) -> Result<CriticStep> {
         self.check_batch(batch, noise_next, noise_next)?;
-        self.actor.sample_with_noise(&batch.next_obs, batch.size, noise_next, &mut self.next);
+        let _flush = crate::parallel::FlushDenormals::new();
+        self.actor
+            .sample_with_noise(&batch.next_obs, batch.size, noise_next, &mut self.next);
         Ok(self.critic_loss_and_grads(batch, self.alpha()))
     }
 
@@ -534,7 +605,9 @@ impl<T: Real> Sac<T> {
     /// [`Error::Shape`] on mismatched dimensions.
     pub fn actor_loss_at(&mut self, batch: &Batch<T>, noise_pi: &[T]) -> Result<f64> {
         self.check_batch(batch, noise_pi, noise_pi)?;
-        self.actor.sample_with_noise(&batch.obs, batch.size, noise_pi, &mut self.pi);
+        let _flush = crate::parallel::FlushDenormals::new();
+        self.actor
+            .sample_with_noise(&batch.obs, batch.size, noise_pi, &mut self.pi);
         Ok(self.actor_loss_and_grads(batch, self.alpha()))
     }
 }
@@ -569,7 +642,10 @@ impl<T: Real> Sac<T> {
     /// # Errors
     /// [`Error::Format`] when an entry is missing or shaped for another student.
     pub fn restore_from(&mut self, ck: &crate::checkpoint::Checkpoint, prefix: &str) -> Result<()> {
-        let (od, ad): (usize, usize) = (ck.meta(&format!("{prefix}.obs_dim"))?, ck.meta(&format!("{prefix}.act_dim"))?);
+        let (od, ad): (usize, usize) = (
+            ck.meta(&format!("{prefix}.obs_dim"))?,
+            ck.meta(&format!("{prefix}.act_dim"))?,
+        );
         if (od, ad) != (self.obs_dim, self.act_dim) {
             return Err(Error::Format(format!(
                 "checkpoint student is obs {od} / act {ad}, this one obs {} / act {}",

@@ -5,7 +5,11 @@ use ts2c_core::{Branch, DecisionQuery, EnsembleConfig, QEnsemble, RuleConfig};
 /// An ensemble over obs 1, act 1 whose member i computes `Q_i(s, a) = slope_i (a + 10) + offset_i`
 /// (one hidden ReLU unit that is always active for a in [-1, 1]).
 fn linear_ensemble(slopes: &[f64], offsets: &[f64]) -> QEnsemble<f64> {
-    let config = EnsembleConfig { members: slopes.len(), hidden: vec![1], ..EnsembleConfig::default() };
+    let config = EnsembleConfig {
+        members: slopes.len(),
+        hidden: vec![1],
+        ..EnsembleConfig::default()
+    };
     let mut ens = QEnsemble::new(1, 1, config, 0).unwrap();
     for (m, (&c, &d)) in ens.members.iter_mut().zip(slopes.iter().zip(offsets)) {
         // layer 0: w [1, 2] = [0 (obs), 1 (action)], b = 10; layer 1: w = c, b = d.
@@ -32,7 +36,12 @@ fn ts2c_value_gap_uncertainty_and_student_branches() {
     let mut out = Vec::new();
     // Equal offsets: Q_t - Q_s = 10 (a_t - a_s), variance 0.
     let mut ens = linear_ensemble(&[10.0, 10.0], &[0.0, 0.0]);
-    rule.decide(&mut ens, &query(&[0.0, 0.0], &[0.0, 0.1], &[0.5, 0.15]), &mut out).unwrap();
+    rule.decide(
+        &mut ens,
+        &query(&[0.0, 0.0], &[0.0, 0.1], &[0.5, 0.15]),
+        &mut out,
+    )
+    .unwrap();
     assert_eq!(out[0].branch, Branch::ValueGap);
     assert!(out[0].takeover);
     assert!((out[0].mean_dq.unwrap() - 5.0).abs() < 1e-9);
@@ -40,24 +49,35 @@ fn ts2c_value_gap_uncertainty_and_student_branches() {
     assert!(!out[1].takeover);
     // Offsets 0 and 10: var_i Q_i(s, a_s) = 25 > eps2 even with no value gap.
     let mut ens = linear_ensemble(&[1.0, 1.0], &[0.0, 10.0]);
-    rule.decide(&mut ens, &query(&[0.0], &[0.2], &[0.2]), &mut out).unwrap();
+    rule.decide(&mut ens, &query(&[0.0], &[0.2], &[0.2]), &mut out)
+        .unwrap();
     assert_eq!(out[0].branch, Branch::Uncertainty);
     assert!((out[0].q_student_var.unwrap() - 25.0).abs() < 1e-9);
     // A student better than the teacher keeps control (negative gap).
     let mut ens = linear_ensemble(&[10.0, 10.0], &[0.0, 0.0]);
-    rule.decide(&mut ens, &query(&[0.0], &[0.9], &[0.0]), &mut out).unwrap();
+    rule.decide(&mut ens, &query(&[0.0], &[0.9], &[0.0]), &mut out)
+        .unwrap();
     assert_eq!(out[0].branch, Branch::Student);
     assert!(out[0].mean_dq.unwrap() < 0.0);
 }
 
 #[test]
 fn ts2c_k_sample_estimates() {
-    let mut rule = RuleConfig::Ts2c { eps1: 1.2, eps2: 2.5, samples: 2 }.build::<f64>().unwrap();
+    let mut rule = RuleConfig::Ts2c {
+        eps1: 1.2,
+        eps2: 2.5,
+        samples: 2,
+    }
+    .build::<f64>()
+    .unwrap();
     let mut ens = linear_ensemble(&[10.0, 10.0], &[0.0, 0.0]);
     let mut out = Vec::new();
     let (teacher_samples, student_samples) = ([0.5, 0.3], [0.0, 0.2]);
     let mut q = query(&[0.0], &[0.0], &[0.0]);
-    assert!(rule.decide(&mut ens, &q, &mut out).is_err(), "samples required");
+    assert!(
+        rule.decide(&mut ens, &q, &mut out).is_err(),
+        "samples required"
+    );
     q.teacher_samples = Some(&teacher_samples);
     q.student_samples = Some(&student_samples);
     rule.decide(&mut ens, &q, &mut out).unwrap();
@@ -71,7 +91,12 @@ fn action_rule_branches() {
     let mut rule = RuleConfig::action().build::<f64>().unwrap();
     let mut ens = linear_ensemble(&[1.0], &[0.0]);
     let mut out = Vec::new();
-    rule.decide(&mut ens, &query(&[0.0, 0.0], &[0.3, 0.3], &[0.3, -0.7]), &mut out).unwrap();
+    rule.decide(
+        &mut ens,
+        &query(&[0.0, 0.0], &[0.3, 0.3], &[0.3, -0.7]),
+        &mut out,
+    )
+    .unwrap();
     let peak = 1.0 / (0.2 * (2.0 * std::f64::consts::PI).sqrt());
     assert_eq!(out[0].branch, Branch::Student);
     assert!((out[0].action_density.unwrap() - peak).abs() < 1e-12);
@@ -91,7 +116,10 @@ fn importance_rule_branches() {
     let mut ens = linear_ensemble(&[10.0, 10.0], &[0.0, 0.0]);
     let mut out = Vec::new();
     let mut q = query(&[0.0, 0.0], &[0.0, 0.0], &[0.0, 0.0]);
-    assert!(rule.decide(&mut ens, &q, &mut out).is_err(), "samples required");
+    assert!(
+        rule.decide(&mut ens, &q, &mut out).is_err(),
+        "samples required"
+    );
     // State 0: teacher samples 0.0 and 0.5 (range 5); state 1: 0.0 and 0.1 (range 1).
     let samples = [0.0, 0.5, 0.0, 0.1];
     q.teacher_samples = Some(&samples);
@@ -106,9 +134,20 @@ fn none_and_always_rules() {
     let mut ens = linear_ensemble(&[1.0], &[0.0]);
     let mut out = Vec::new();
     let q = query(&[0.0, 1.0], &[0.0, 0.0], &[1.0, 1.0]);
-    RuleConfig::None.build::<f64>().unwrap().decide(&mut ens, &q, &mut out).unwrap();
-    assert!(out.iter().all(|d| !d.takeover && d.branch == Branch::Student));
-    RuleConfig::Always.build::<f64>().unwrap().decide(&mut ens, &q, &mut out).unwrap();
+    RuleConfig::None
+        .build::<f64>()
+        .unwrap()
+        .decide(&mut ens, &q, &mut out)
+        .unwrap();
+    assert!(
+        out.iter()
+            .all(|d| !d.takeover && d.branch == Branch::Student)
+    );
+    RuleConfig::Always
+        .build::<f64>()
+        .unwrap()
+        .decide(&mut ens, &q, &mut out)
+        .unwrap();
     assert!(out.iter().all(|d| d.takeover && d.branch == Branch::Always));
 }
 
@@ -117,6 +156,17 @@ fn malformed_queries_are_rejected() {
     let mut rule = RuleConfig::ts2c().build::<f64>().unwrap();
     let mut ens = linear_ensemble(&[1.0], &[0.0]);
     let mut out = Vec::new();
-    assert!(rule.decide(&mut ens, &query(&[0.0, 0.0], &[0.0], &[0.0, 0.0]), &mut out).is_err());
-    assert!(RuleConfig::Ts2c { eps1: f64::NAN, eps2: 1.0, samples: 0 }.build::<f64>().is_err());
+    assert!(
+        rule.decide(&mut ens, &query(&[0.0, 0.0], &[0.0], &[0.0, 0.0]), &mut out)
+            .is_err()
+    );
+    assert!(
+        RuleConfig::Ts2c {
+            eps1: f64::NAN,
+            eps2: 1.0,
+            samples: 0
+        }
+        .build::<f64>()
+        .is_err()
+    );
 }

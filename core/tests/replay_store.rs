@@ -15,11 +15,11 @@ fn push(store: &mut ReplayStore<f32>, i: usize) {
             student_action: &[0.1],
             teacher_action: &[0.2],
             reward: x,
-            cost: if i % 3 == 0 { 1.0 } else { 0.0 },
-            terminated: i % 5 == 0,
-            truncated: i % 7 == 0,
-            takeover: i % 2 == 0,
-            takeover_next: i % 2 == 1,
+            cost: if i.is_multiple_of(3) { 1.0 } else { 0.0 },
+            terminated: i.is_multiple_of(5),
+            truncated: i.is_multiple_of(7),
+            takeover: i.is_multiple_of(2),
+            takeover_next: !i.is_multiple_of(2),
         })
         .unwrap();
 }
@@ -33,11 +33,15 @@ fn ring_wraps_and_keeps_the_newest() {
     assert_eq!(store.len(), 4);
     assert_eq!(store.pushed(), 10);
     let rewards: Vec<f32> = (0..4).map(|i| store.get(i).unwrap().reward).collect();
-    assert_eq!(rewards, [6.0, 7.0, 8.0, 9.0], "oldest first after wraparound");
+    assert_eq!(
+        rewards,
+        [6.0, 7.0, 8.0, 9.0],
+        "oldest first after wraparound"
+    );
     assert!(store.get(4).is_none());
     let t = store.get(3).unwrap();
     assert_eq!(t.obs, &[9.0, -9.0]);
-    assert!(t.takeover_next && !t.takeover && t.truncated == (9 % 7 == 0));
+    assert!(t.takeover_next && !t.takeover && t.truncated == (9usize.is_multiple_of(7)));
 }
 
 #[test]
@@ -54,15 +58,31 @@ fn sampling_is_uniform_chi_square() {
         store.sample(&mut rng, &mut batch).unwrap();
         for r in 0..batch.size {
             let i = batch.reward[r] as usize;
-            assert!((17..17 + n).contains(&i), "sampled an overwritten transition {i}");
-            assert_eq!(batch.obs[2 * r], i as f32, "columns of one row stay together");
-            assert_eq!(batch.takeover_next[r], if i % 2 == 1 { 1.0 } else { 0.0 });
-            assert_eq!(batch.terminated[r], if i % 5 == 0 { 1.0 } else { 0.0 });
+            assert!(
+                (17..17 + n).contains(&i),
+                "sampled an overwritten transition {i}"
+            );
+            assert_eq!(
+                batch.obs[2 * r],
+                i as f32,
+                "columns of one row stay together"
+            );
+            assert_eq!(
+                batch.takeover_next[r],
+                if !i.is_multiple_of(2) { 1.0 } else { 0.0 }
+            );
+            assert_eq!(
+                batch.terminated[r],
+                if i.is_multiple_of(5) { 1.0 } else { 0.0 }
+            );
             counts[i - 17] += 1;
         }
     }
     let expected = 100_000.0 / n as f64;
-    let chi2: f64 = counts.iter().map(|&c| (c as f64 - expected).powi(2) / expected).sum();
+    let chi2: f64 = counts
+        .iter()
+        .map(|&c| (c as f64 - expected).powi(2) / expected)
+        .sum();
     // 49 degrees of freedom: the 0.999 quantile is 85.35.
     assert!(chi2 < 85.35, "chi-square {chi2} rejects uniform sampling");
 }
@@ -83,11 +103,39 @@ fn rejects_bad_transitions_and_stays_clean() {
         takeover: false,
         takeover_next: false,
     };
-    assert!(store.push(&Transition { obs: &[f32::NAN, 0.0], ..good }).is_err());
-    assert!(store.push(&Transition { reward: f32::INFINITY, ..good }).is_err());
-    assert!(store.push(&Transition { behavior_action: &[0.0, 1.0], ..good }).is_err());
+    assert!(
+        store
+            .push(&Transition {
+                obs: &[f32::NAN, 0.0],
+                ..good
+            })
+            .is_err()
+    );
+    assert!(
+        store
+            .push(&Transition {
+                reward: f32::INFINITY,
+                ..good
+            })
+            .is_err()
+    );
+    assert!(
+        store
+            .push(&Transition {
+                behavior_action: &[0.0, 1.0],
+                ..good
+            })
+            .is_err()
+    );
     assert!(store.is_empty());
-    assert!(store.sample(&mut ChaCha8Rng::seed_from_u64(0), &mut Batch::zeros(1, 2, 1)).is_err());
+    assert!(
+        store
+            .sample(
+                &mut ChaCha8Rng::seed_from_u64(0),
+                &mut Batch::zeros(1, 2, 1)
+            )
+            .is_err()
+    );
     store.push(&good).unwrap();
     assert_eq!(store.len(), 1);
 }
@@ -106,18 +154,43 @@ fn save_and_restore_round_trip() {
     assert_eq!(back.pushed(), 9);
     for i in 0..6 {
         let (a, b) = (store.get(i).unwrap(), back.get(i).unwrap());
-        assert_eq!((a.obs, a.next_obs, a.behavior_action), (b.obs, b.next_obs, b.behavior_action));
-        assert_eq!((a.reward, a.cost, a.terminated, a.truncated, a.takeover, a.takeover_next),
-                   (b.reward, b.cost, b.terminated, b.truncated, b.takeover, b.takeover_next));
+        assert_eq!(
+            (a.obs, a.next_obs, a.behavior_action),
+            (b.obs, b.next_obs, b.behavior_action)
+        );
+        assert_eq!(
+            (
+                a.reward,
+                a.cost,
+                a.terminated,
+                a.truncated,
+                a.takeover,
+                a.takeover_next
+            ),
+            (
+                b.reward,
+                b.cost,
+                b.terminated,
+                b.truncated,
+                b.takeover,
+                b.takeover_next
+            )
+        );
     }
     // Sampling a restored store with the same seed gives the same batch.
     let (mut b1, mut b2) = (Batch::zeros(8, 2, 1), Batch::zeros(8, 2, 1));
-    store.sample(&mut ChaCha8Rng::seed_from_u64(1), &mut b1).unwrap();
-    back.sample(&mut ChaCha8Rng::seed_from_u64(1), &mut b2).unwrap();
+    store
+        .sample(&mut ChaCha8Rng::seed_from_u64(1), &mut b1)
+        .unwrap();
+    back.sample(&mut ChaCha8Rng::seed_from_u64(1), &mut b2)
+        .unwrap();
     assert_eq!(b1, b2);
     // A smaller store keeps the newest; an f64 store refuses an f32 file.
     let small: ReplayStore<f32> = ReplayStore::load(&path, 2).unwrap();
-    assert_eq!((small.get(0).unwrap().reward, small.get(1).unwrap().reward), (7.0, 8.0));
+    assert_eq!(
+        (small.get(0).unwrap().reward, small.get(1).unwrap().reward),
+        (7.0, 8.0)
+    );
     assert!(ReplayStore::<f64>::load(&path, 6).is_err());
     assert_eq!(ReplayStore::<f32>::bytes_per_transition(259, 2), 2108);
 }

@@ -57,7 +57,10 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
             if args.json {
                 println!("{}", serde_json::to_string(&f)?);
             } else {
-                println!("{:<28} {:>10.1} {:<10} threads={}", f.bench, f.value, f.unit, f.threads);
+                println!(
+                    "{:<28} {:>10.1} {:<10} threads={}",
+                    f.bench, f.value, f.unit, f.threads
+                );
             }
         }
     }
@@ -105,7 +108,12 @@ fn learn(threads: usize, budget: Duration) -> anyhow::Result<Vec<Figure>> {
             sac.update(&batch)?;
             Ok(())
         })?;
-        out.push(Figure { bench: name, value, unit: "updates/s", threads });
+        out.push(Figure {
+            bench: name,
+            value,
+            unit: "updates/s",
+            threads,
+        });
     }
     let mut ens: QEnsemble<f32> = QEnsemble::new(259, 2, EnsembleConfig::default(), 0)?;
     let batch = random_batch(&mut rng, 256, 259, 2);
@@ -115,7 +123,12 @@ fn learn(threads: usize, budget: Duration) -> anyhow::Result<Vec<Figure>> {
         ens.update(&batch, NextAction::Teacher(&mut teacher))?;
         Ok(())
     })?;
-    out.push(Figure { bench: "ensemble10_update_obs259", value, unit: "updates/s", threads });
+    out.push(Figure {
+        bench: "ensemble10_update_obs259",
+        value,
+        unit: "updates/s",
+        threads,
+    });
 
     let query = random_batch(&mut rng, 16, 259, 2);
     let mut values = EnsembleValues::default();
@@ -133,7 +146,17 @@ fn learn(threads: usize, budget: Duration) -> anyhow::Result<Vec<Figure>> {
     }
     lat.sort_by(f64::total_cmp);
     let pct = |p: f64| lat[((lat.len() - 1) as f64 * p).round() as usize];
-    out.push(Figure { bench: "ensemble10_eval16_p50_us", value: pct(0.5), unit: "us", threads });
-    out.push(Figure { bench: "ensemble10_eval16_p99_us", value: pct(0.99), unit: "us", threads });
+    out.push(Figure {
+        bench: "ensemble10_eval16_p50_us",
+        value: pct(0.5),
+        unit: "us",
+        threads,
+    });
+    out.push(Figure {
+        bench: "ensemble10_eval16_p99_us",
+        value: pct(0.99),
+        unit: "us",
+        threads,
+    });
     Ok(out)
 }

@@ -15,7 +15,10 @@ pub struct BoxSpace {
 impl BoxSpace {
     /// The same bounds on every one of `dim` dimensions.
     pub fn uniform(dim: usize, low: f32, high: f32) -> Self {
-        Self { low: vec![low; dim], high: vec![high; dim] }
+        Self {
+            low: vec![low; dim],
+            high: vec![high; dim],
+        }
     }
 
     /// Number of dimensions.
@@ -95,7 +98,9 @@ pub(crate) fn check_actions(actions: &[f32], n: usize, act_dim: usize) -> Result
         )));
     }
     if let Some(i) = actions.iter().position(|a| !a.is_finite()) {
-        return Err(crate::Error::BadAction(format!("action[{i}] is not finite")));
+        return Err(crate::Error::BadAction(format!(
+            "action[{i}] is not finite"
+        )));
     }
     Ok(())
 }

@@ -33,7 +33,8 @@ pub fn pendulum_step(state: [f64; 2], u: f64) -> ([f64; 2], f64) {
     let [th, thdot] = state;
     let u = u.clamp(-MAX_TORQUE, MAX_TORQUE);
     let cost = angle_normalize(th).powi(2) + 0.1 * thdot * thdot + 0.001 * (u * u);
-    let new_thdot = thdot + (3.0 * GRAVITY / (2.0 * LENGTH) * th.sin() + 3.0 / (MASS * LENGTH * LENGTH) * u) * DT;
+    let new_thdot = thdot
+        + (3.0 * GRAVITY / (2.0 * LENGTH) * th.sin() + 3.0 / (MASS * LENGTH * LENGTH) * u) * DT;
     let new_thdot = new_thdot.clamp(-MAX_SPEED, MAX_SPEED);
     let new_th = th + new_thdot * DT;
     ([new_th, new_thdot], -cost)
@@ -41,7 +42,11 @@ pub fn pendulum_step(state: [f64; 2], u: f64) -> ([f64; 2], f64) {
 
 /// The observation `[cos theta, sin theta, theta_dot]` as float32, as gymnasium returns it.
 pub fn pendulum_obs(state: [f64; 2]) -> [f32; 3] {
-    [state[0].cos() as f32, state[0].sin() as f32, state[1] as f32]
+    [
+        state[0].cos() as f32,
+        state[0].sin() as f32,
+        state[1] as f32,
+    ]
 }
 
 /// N independent pendulums.
@@ -61,7 +66,9 @@ impl Pendulum {
     /// [`Error::InvalidConfig`] when `n` is zero.
     pub fn new(n: usize) -> Result<Self> {
         if n == 0 {
-            return Err(Error::InvalidConfig("pendulum batch needs at least one env".into()));
+            return Err(Error::InvalidConfig(
+                "pendulum batch needs at least one env".into(),
+            ));
         }
         Ok(Self {
             states: Vec::new(),
@@ -131,8 +138,8 @@ impl BatchedEnv for Pendulum {
         }
         check_actions(actions, n, 1)?;
         out.resize(n, 3);
-        for i in 0..n {
-            let (state, reward) = pendulum_step(self.states[i], f64::from(actions[i]));
+        for (i, &u) in actions.iter().enumerate() {
+            let (state, reward) = pendulum_step(self.states[i], f64::from(u));
             self.states[i] = state;
             self.steps[i] += 1;
             let o = pendulum_obs(state);
@@ -141,7 +148,11 @@ impl BatchedEnv for Pendulum {
             out.cost[i] = 0.0;
             out.terminated[i] = false;
             out.truncated[i] = self.steps[i] >= HORIZON;
-            let next = if out.truncated[i] { self.reset_one(i) } else { o };
+            let next = if out.truncated[i] {
+                self.reset_one(i)
+            } else {
+                o
+            };
             out.obs[i * 3..(i + 1) * 3].copy_from_slice(&next);
         }
         Ok(())

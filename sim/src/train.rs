@@ -76,7 +76,12 @@ pub struct TrainReport {
 
 /// Runs the deterministic policy (`tanh(mean)`) for `episodes` episodes over the
 /// batch of `env` (the first `episodes` to finish count), seeded by `seed`.
-pub fn evaluate(env: &mut dyn BatchedEnv, actor: &SquashedGaussian<f32>, episodes: usize, seed: u64) -> Result<EvalReport> {
+pub fn evaluate(
+    env: &mut dyn BatchedEnv,
+    actor: &SquashedGaussian<f32>,
+    episodes: usize,
+    seed: u64,
+) -> Result<EvalReport> {
     let n = env.num_envs();
     let od = env.observation_space().dim();
     let ad = env.action_space().dim();
@@ -108,7 +113,13 @@ pub fn evaluate(env: &mut dyn BatchedEnv, actor: &SquashedGaussian<f32>, episode
     }
     let k = episodes.max(1) as f64;
     report.mean_return = report.returns.iter().sum::<f64>() / k;
-    report.std_return = (report.returns.iter().map(|r| (r - report.mean_return).powi(2)).sum::<f64>() / k).sqrt();
+    report.std_return = (report
+        .returns
+        .iter()
+        .map(|r| (r - report.mean_return).powi(2))
+        .sum::<f64>()
+        / k)
+        .sqrt();
     report.mean_cost = costs.iter().sum::<f64>() / k;
     report.mean_length = lengths.iter().sum::<f64>() / k;
     Ok(report)
@@ -118,16 +129,23 @@ pub fn evaluate(env: &mut dyn BatchedEnv, actor: &SquashedGaussian<f32>, episode
 ///
 /// # Errors
 /// [`Error::InvalidConfig`] on a bad config; env errors as they come.
-pub fn train_sac(env: &mut dyn BatchedEnv, eval_env: &mut dyn BatchedEnv, cfg: &SacRunConfig) -> Result<(TrainReport, Sac<f32>)> {
+pub fn train_sac(
+    env: &mut dyn BatchedEnv,
+    eval_env: &mut dyn BatchedEnv,
+    cfg: &SacRunConfig,
+) -> Result<(TrainReport, Sac<f32>)> {
     let start = Instant::now();
     let n = env.num_envs();
     let od = env.observation_space().dim();
     let ad = env.action_space().dim();
     if cfg.sac.batch_size > cfg.learning_starts.max(1) * 4 && cfg.learning_starts > 0 {
-        return Err(Error::InvalidConfig("batch_size far above learning_starts".into()));
+        return Err(Error::InvalidConfig(
+            "batch_size far above learning_starts".into(),
+        ));
     }
     let mut sac: Sac<f32> = Sac::new(od, ad, cfg.sac.clone(), cfg.seed)?;
-    let mut store: ReplayStore<f32> = ReplayStore::new(od, ad, cfg.replay_capacity.min(cfg.total_steps.max(1)))?;
+    let mut store: ReplayStore<f32> =
+        ReplayStore::new(od, ad, cfg.replay_capacity.min(cfg.total_steps.max(1)))?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_5eed);
     let mut batch = Batch::zeros(cfg.sac.batch_size, od, ad);
     let mut obs = vec![0.0; n * od];
@@ -140,7 +158,8 @@ pub fn train_sac(env: &mut dyn BatchedEnv, eval_env: &mut dyn BatchedEnv, cfg: &
     let mut steps = 0;
     while steps < cfg.total_steps {
         if steps < cfg.learning_starts {
-            unit.iter_mut().for_each(|u| *u = rng.random_range(-1.0..1.0));
+            unit.iter_mut()
+                .for_each(|u| *u = rng.random_range(-1.0..1.0));
         } else {
             sac.actor.sample(&obs, n, &mut cache, &mut sac.rng);
             unit.copy_from_slice(cache.action());
@@ -177,7 +196,12 @@ pub fn train_sac(env: &mut dyn BatchedEnv, eval_env: &mut dyn BatchedEnv, cfg: &
             }
         }
     }
-    let eval = evaluate(eval_env, &sac.actor, cfg.eval_episodes, cfg.seed.wrapping_add(10_000))?;
+    let eval = evaluate(
+        eval_env,
+        &sac.actor,
+        cfg.eval_episodes,
+        cfg.seed.wrapping_add(10_000),
+    )?;
     let tail = &finished[finished.len().saturating_sub(10)..];
     let report = TrainReport {
         eval,

@@ -39,12 +39,26 @@ fn steps_match_gymnasium_exactly() {
             let want_state = [f(&step["state"][0]), f(&step["state"][1])];
             let at = format!("{} step {}", case["name"], step["step"]);
             for k in 0..2 {
-                assert!(ulps_close(next[k], want_state[k]), "{at}: state {next:?} vs {want_state:?}");
+                assert!(
+                    ulps_close(next[k], want_state[k]),
+                    "{at}: state {next:?} vs {want_state:?}"
+                );
             }
-            assert!(ulps_close(reward, f(&step["reward"])), "{at}: reward {reward}");
-            let want_obs: Vec<f32> = step["obs"].as_array().unwrap().iter().map(|v| f(v) as f32).collect();
+            assert!(
+                ulps_close(reward, f(&step["reward"])),
+                "{at}: reward {reward}"
+            );
+            let want_obs: Vec<f32> = step["obs"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| f(v) as f32)
+                .collect();
             for (got, want) in pendulum_obs(next).iter().zip(&want_obs) {
-                assert!((got - want).abs() <= f32::EPSILON * want.abs().max(1.0), "{at}: obs {got} vs {want}");
+                assert!(
+                    (got - want).abs() <= f32::EPSILON * want.abs().max(1.0),
+                    "{at}: obs {got} vs {want}"
+                );
             }
             // The batched env (f32 action, f32 obs) agrees with the f64 step.
             env.step(&[u as f32], &mut out).unwrap();
@@ -52,7 +66,11 @@ fn steps_match_gymnasium_exactly() {
                 assert_eq!(out.next_obs, pendulum_obs(next).to_vec(), "{at}");
                 assert_eq!(out.reward[0], reward as f32, "{at}");
             }
-            assert_eq!(step["thdot_clip_active"].as_bool(), Some(next[1].abs() == 8.0), "{at}: speed clip");
+            assert_eq!(
+                step["thdot_clip_active"].as_bool(),
+                Some(next[1].abs() == 8.0),
+                "{at}: speed clip"
+            );
             env.set_state(0, want_state);
             state = want_state;
         }
@@ -82,11 +100,22 @@ fn full_episode_truncates_at_200_with_gymnasium_return() {
     }
     // 200 chained steps: ulp differences grow but stay far below any physical scale.
     assert!((ret - f(&ep["return"])).abs() < 1e-9, "return {ret}");
-    let final_obs: Vec<f32> = ep["final_obs"].as_array().unwrap().iter().map(|v| f(v) as f32).collect();
+    let final_obs: Vec<f32> = ep["final_obs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| f(v) as f32)
+        .collect();
     for (got, want) in out.next_obs.iter().zip(&final_obs) {
-        assert!((got - want).abs() < 1e-5, "final obs {got} vs {want}: next_obs holds the final observation");
+        assert!(
+            (got - want).abs() < 1e-5,
+            "final obs {got} vs {want}: next_obs holds the final observation"
+        );
     }
-    assert_ne!(out.obs, out.next_obs, "obs holds the new episode's first observation");
+    assert_ne!(
+        out.obs, out.next_obs,
+        "obs holds the new episode's first observation"
+    );
 }
 
 #[test]

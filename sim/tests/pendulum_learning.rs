@@ -9,7 +9,13 @@ use ts2c_sim::train::{SacRunConfig, train_sac};
 /// The Pendulum settings of the learning check; see docs/benchmarks.md for why lr differs.
 pub fn pendulum_config(seed: u64) -> SacRunConfig {
     SacRunConfig {
-        sac: SacConfig { actor_lr: 1e-3, critic_lr: 1e-3, alpha_lr: 1e-3, intervention_penalty: 0.0, ..SacConfig::default() },
+        sac: SacConfig {
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            alpha_lr: 1e-3,
+            intervention_penalty: 0.0,
+            ..SacConfig::default()
+        },
         total_steps: 20_000,
         learning_starts: 1_000,
         seed,
@@ -22,10 +28,19 @@ pub fn pendulum_config(seed: u64) -> SacRunConfig {
 fn sac_solves_pendulum_in_20k_steps() {
     let mut failures = Vec::new();
     for seed in [0, 1, 2] {
-        let (report, _) = train_sac(&mut Pendulum::new(1).unwrap(), &mut Pendulum::new(10).unwrap(), &pendulum_config(seed)).unwrap();
+        let (report, _) = train_sac(
+            &mut Pendulum::new(1).unwrap(),
+            &mut Pendulum::new(10).unwrap(),
+            &pendulum_config(seed),
+        )
+        .unwrap();
         println!(
             "seed {seed}: eval mean {:.1} (std {:.1}), last train episodes {:.1}, {} updates, {:.1} s",
-            report.eval.mean_return, report.eval.std_return, report.last_train_return, report.updates, report.wall_s
+            report.eval.mean_return,
+            report.eval.std_return,
+            report.last_train_return,
+            report.updates,
+            report.wall_s
         );
         if report.eval.mean_return < -250.0 {
             failures.push((seed, report.eval.mean_return));

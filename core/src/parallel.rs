@@ -1,0 +1,108 @@
+//! Where the learning math runs: on the caller's thread and rayon's pool, with
+//! denormal floats flushed to zero.
+//!
+//! Late in training, Adam's moments and the smallest gradients decay into the
+//! denormal range, where x86 arithmetic takes a microcode assist per operation:
+//! on Pendulum, Adam alone took 42% of an update before this. Every entry point
+//! of the core therefore runs under [`FlushDenormals`], and [`join`] and
+//! [`for_each`] set it on whichever pool thread picks the work up (TensorFlow
+//! and XLA do the same on their compute threads). The caller's floating-point
+//! state is restored afterwards.
+
+use rayon::prelude::*;
+
+/// Sets flush-to-zero and denormals-are-zero on this thread until dropped.
+pub(crate) struct FlushDenormals {
+    #[cfg(target_arch = "x86_64")]
+    saved: u32,
+}
+
+#[cfg(target_arch = "x86_64")]
+const FTZ_DAZ: u32 = (1 << 15) | (1 << 6);
+
+impl FlushDenormals {
+    /// Enters the mode on the current thread.
+    #[allow(deprecated)] // _mm_getcsr/_mm_setcsr: the stable way to reach MXCSR without asm.
+    pub(crate) fn new() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            // SAFETY: reading and writing MXCSR only changes this thread's
+            // rounding of subnormal results; SSE is always present on x86_64.
+            let saved = unsafe { std::arch::x86_64::_mm_getcsr() };
+            unsafe { std::arch::x86_64::_mm_setcsr(saved | FTZ_DAZ) };
+            Self { saved }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        Self {}
+    }
+}
+
+impl Drop for FlushDenormals {
+    #[allow(deprecated)]
+    fn drop(&mut self) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: restores the value read in `new` on the same thread.
+        unsafe {
+            std::arch::x86_64::_mm_setcsr(self.saved)
+        };
+    }
+}
+
+/// `rayon::join` with denormals flushed on both sides.
+pub(crate) fn join<A, B, RA, RB>(a: A, b: B) -> (RA, RB)
+where
+    A: FnOnce() -> RA + Send,
+    B: FnOnce() -> RB + Send,
+    RA: Send,
+    RB: Send,
+{
+    rayon::join(
+        || {
+            let _flush = FlushDenormals::new();
+            a()
+        },
+        || {
+            let _flush = FlushDenormals::new();
+            b()
+        },
+    )
+}
+
+/// Runs `f` on every item in parallel with denormals flushed, collecting results in order.
+pub(crate) fn map<I: Send, R: Send>(
+    items: &mut [I],
+    f: impl Fn(&mut I) -> R + Sync + Send,
+) -> Vec<R> {
+    items
+        .par_iter_mut()
+        .map(|item| {
+            let _flush = FlushDenormals::new();
+            f(item)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flushes_inside_and_restores_outside() {
+        let tiny = std::hint::black_box(1e-40f32); // a denormal
+        assert!(tiny > 0.0 && !tiny.is_normal());
+        {
+            let _g = FlushDenormals::new();
+            let (a, b) = join(
+                || std::hint::black_box(tiny) * 1.0,
+                || std::hint::black_box(tiny) + 0.0,
+            );
+            if cfg!(target_arch = "x86_64") {
+                assert_eq!((a, b), (0.0, 0.0), "denormal inputs read as zero");
+            }
+        }
+        assert!(
+            std::hint::black_box(tiny) * 1.0 > 0.0,
+            "caller's mode restored"
+        );
+    }
+}
