@@ -1,0 +1,35 @@
+//! Top-down driving scenes on rapier2d, shaped like MetaDrive: procedural maps,
+//! IDM traffic and obstacles, a 259-value lidar observation, reward and cost,
+//! rule-based teachers, evaluation, rendering and a speed benchmark.
+//!
+//! Central types: [`Map`] (a seeded route with exact lane-frame projection),
+//! [`Scene`] (the saveable world: map, agents, rapier bodies), [`DrivingEnv`]
+//! (N scenes behind [`crate::BatchedEnv`]) and [`Teacher`] (rule-based drivers).
+//! Design decision: the lidar ray-casts only agents whose bounding circle is in
+//! range, and only along the beams that circle spans, so 240 beams cost a few
+//! dozen ray casts; road edges enter the observation as lane-frame distances.
+
+pub mod bench;
+pub mod env;
+pub mod eval;
+pub mod map;
+pub mod obs;
+pub mod render;
+pub mod scene;
+pub mod teacher;
+
+pub use bench::{BenchReport, bench};
+pub use env::{DrivingConfig, DrivingEnv, DrivingInfo, RewardConfig};
+pub use eval::{EvalSummary, evaluate, evaluate_teacher};
+pub use map::{Frenet, Map, MapConfig};
+pub use obs::OBS_DIM;
+pub use scene::{Agent, AgentId, AgentKind, Lidar, Scene, TrafficConfig, VehicleConfig};
+pub use teacher::{RuleTeacher, Teacher};
+
+/// Time of one env step (s).
+pub const STEP_DT: f32 = 0.1;
+
+/// Training scene seeds.
+pub const TRAIN_SEEDS: std::ops::Range<u64> = 0..100;
+/// Held-out test scene seeds.
+pub const TEST_SEEDS: std::ops::Range<u64> = 100..150;

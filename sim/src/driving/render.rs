@@ -1,0 +1,1 @@
+//! Top-down rendering of scenes (placeholder, filled in below).
