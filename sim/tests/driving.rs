@@ -225,3 +225,29 @@ fn the_cautious_teacher_stops_behind_a_stopped_car_without_hitting_it() {
         "{last:?}"
     );
 }
+
+#[test]
+fn renders_a_png_frame_and_a_short_gif() {
+    use ts2c_sim::driving::{RenderConfig, render_gif, render_png};
+    let dir = std::env::temp_dir().join(format!("ts2c-render-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let render = RenderConfig {
+        width: 120,
+        height: 90,
+        every: 10,
+        ..RenderConfig::default()
+    };
+    let cfg = DrivingConfig {
+        horizon: 40,
+        ..DrivingConfig::default()
+    };
+    render_png(&cfg, 100, &render, &dir.join("f.png")).unwrap();
+    let mut teacher = RuleTeacher::named("rule-low").unwrap();
+    let frames = render_gif(&cfg, 100, &mut teacher, &render, &dir.join("e.gif")).unwrap();
+    assert_eq!(frames, 1 + 4);
+    let png = std::fs::read(dir.join("f.png")).unwrap();
+    let gif = std::fs::read(dir.join("e.gif")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    assert_eq!(&gif[..6], b"GIF89a");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

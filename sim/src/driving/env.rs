@@ -104,6 +104,10 @@ pub struct DrivingInfo {
     pub reward: f32,
     /// Step cost.
     pub cost: f32,
+    /// The episode ended in a terminal state (arrival or leaving the road).
+    pub terminated: bool,
+    /// The episode was cut at the horizon.
+    pub truncated: bool,
     /// Steps taken in the episode.
     pub steps: u32,
     /// The scene seed of the episode.
@@ -249,6 +253,26 @@ impl DrivingEnv {
         }
     }
 
+    /// Steps env `i` alone, without the auto-reset (for rendering and tools): returns
+    /// its info and writes the next observation into `next_obs[..OBS_DIM]`.
+    ///
+    /// # Errors
+    /// [`Error::NotReset`] before the first reset, [`Error::BadAction`] for a non-finite action.
+    pub fn step_env(
+        &mut self,
+        i: usize,
+        action: [f32; 2],
+        next_obs: &mut [f32],
+    ) -> Result<DrivingInfo> {
+        if self.scenes.len() != self.n {
+            return Err(Error::NotReset);
+        }
+        check_actions(&action, 1, 2)?;
+        let info = self.step_one(i, action, &mut next_obs[..OBS_DIM]);
+        self.infos[i] = info;
+        Ok(info)
+    }
+
     /// Steps env `i` once; returns the info and writes the true next observation.
     fn step_one(&mut self, i: usize, action: [f32; 2], next_obs: &mut [f32]) -> DrivingInfo {
         let cfg = &self.cfg;
@@ -290,6 +314,8 @@ impl DrivingEnv {
             progress,
             reward,
             cost,
+            terminated: arrive || out_of_road,
+            truncated: !(arrive || out_of_road) && self.steps[i] >= cfg.horizon,
             steps: self.steps[i],
             scene_seed: map.seed,
         };
@@ -351,8 +377,8 @@ impl BatchedEnv for DrivingEnv {
             self.infos[i] = info;
             out.reward[i] = info.reward;
             out.cost[i] = info.cost;
-            out.terminated[i] = info.arrive_dest || info.out_of_road;
-            out.truncated[i] = !out.terminated[i] && info.steps >= self.cfg.horizon;
+            out.terminated[i] = info.terminated;
+            out.truncated[i] = info.truncated;
             if out.terminated[i] || out.truncated[i] {
                 // The finished episode's info stays readable until the next step.
                 self.scenes[i] = self.fresh_scene(i);

@@ -92,7 +92,15 @@ pub struct RuleTeacher {
     /// Its settings.
     pub cfg: RuleConfig,
     target_lane: Option<usize>,
+    change_steps: u32,
 }
+
+/// Steps after which an unfinished lane change is given up.
+const MAX_CHANGE_STEPS: u32 = 80;
+/// Bumper gap the ego may close to a car it is swinging out around (m).
+const SWING_GAP: f32 = 0.8;
+/// Standstill gap behind a stopped car of a driver that may pass it (m).
+const PASSING_GAP: f32 = 7.0;
 
 impl RuleTeacher {
     /// A teacher with settings `cfg`.
@@ -100,7 +108,13 @@ impl RuleTeacher {
         Self {
             cfg,
             target_lane: None,
+            change_steps: 0,
         }
+    }
+
+    /// The lane it is changing into, if it is changing lanes.
+    pub fn target_lane(&self) -> Option<usize> {
+        self.target_lane
     }
 
     /// The built-in teacher called `name`.
@@ -172,7 +186,8 @@ impl RuleTeacher {
         if !wants {
             return;
         }
-        let need = gap + 15.0;
+        // The target lane must let it get further than the current lane does.
+        let need = gap.max(0.0) + 8.0;
         let lanes = scene.map.lanes;
         let mut candidates = [lane.checked_sub(1), (lane + 1 < lanes).then_some(lane + 1)];
         // Prefer passing on the left, as road rules ask.
@@ -183,6 +198,7 @@ impl RuleTeacher {
             .find(|&c| Self::lane_free(scene, c, s, v, need))
         {
             self.target_lane = Some(c);
+            self.change_steps = 0;
         }
     }
 }
@@ -205,10 +221,11 @@ impl Teacher for RuleTeacher {
         let (p, psi, ..) = scene.ego_kinematics();
         let v = scene.ego_speed();
         let lane = map.lane_of(f.d);
-        if let Some(t) = self.target_lane
-            && (f.d - map.lane_center(t)).abs() < 0.3
-        {
-            self.target_lane = None;
+        if let Some(t) = self.target_lane {
+            self.change_steps += 1;
+            if (f.d - map.lane_center(t)).abs() < 0.3 || self.change_steps > MAX_CHANGE_STEPS {
+                self.target_lane = None;
+            }
         }
         let target = self.target_lane.unwrap_or(lane);
         let d_t = map.lane_center(target);
@@ -240,18 +257,34 @@ impl Teacher for RuleTeacher {
             .cruise_speed
             .min(v_curve)
             .min(scene.vehicle.max_speed);
-        let idm = Idm {
+        let mut idm = Idm {
             accel: 3.0,
             decel: 3.0,
             headway: self.cfg.headway(),
             min_gap: self.cfg.min_gap(),
         };
-        let lead = Self::leader(scene, f.s, f.d.min(d_t), f.d.max(d_t));
-        let (gap, v_lead) = lead.unwrap_or((f32::INFINITY, 0.0));
+        let (gap, v_lead) = if self.target_lane.is_some() {
+            // Changing lanes: follow the target lane's leader, and let the car that the
+            // ego's body still overlaps be approached closer so the ego can swing out.
+            let target = Self::leader(scene, f.s, d_t, d_t).unwrap_or((f32::INFINITY, 0.0));
+            let beside = Self::leader(scene, f.s, f.d, f.d)
+                .map_or((f32::INFINITY, 0.0), |(g, v)| {
+                    (g + idm.min_gap - SWING_GAP, v)
+                });
+            if beside.0 < target.0 { beside } else { target }
+        } else {
+            let lead = Self::leader(scene, f.s, f.d.min(d_t), f.d.max(d_t));
+            let (gap, v_lead) = lead.unwrap_or((f32::INFINITY, 0.0));
+            // A driver that may pass stops further back, leaving room to swing out.
+            if self.cfg.lane_change != LaneChange::Never && v_lead < 0.5 {
+                idm.min_gap = idm.min_gap.max(PASSING_GAP);
+            }
+            (gap, v_lead)
+        };
         let acc = idm.accel(v.max(0.0), v_des, gap, v_lead);
         let vc = &scene.vehicle;
         let drag = vc.engine_force / (vc.max_speed * vc.max_speed) * v * v.abs();
-        out[1] = if v < 0.3 && gap < idm.min_gap + 1.5 {
+        out[1] = if self.target_lane.is_none() && v < 0.3 && gap < idm.min_gap + 1.5 {
             -1.0
         } else if acc >= 0.0 {
             ((acc * vc.mass + drag) / vc.engine_force).clamp(0.0, 1.0)
@@ -262,5 +295,6 @@ impl Teacher for RuleTeacher {
 
     fn reset(&mut self) {
         self.target_lane = None;
+        self.change_steps = 0;
     }
 }
