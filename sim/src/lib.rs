@@ -2,9 +2,8 @@
 //!
 //! Central types: [`BatchedEnv`] (reset(seed) / step(actions) over N envs with
 //! observation and action spaces), [`Pendulum`] (gymnasium's Pendulum-v1,
-//! exactly) and [`train::train_sac`] (a synchronous SAC loop for checks of the
-//! learning core), and [`driving::DrivingEnv`] (top-down driving scenes on
-//! rapier2d). Environments never touch the network; the distributed worker
+//! exactly), [`driving::DrivingEnv`] (top-down driving scenes on rapier2d) and
+//! [`train::train_sac`] (a synchronous SAC loop for checks of the learning core). Environments never touch the network; the distributed worker
 //! loop lives with the services.
 
 pub mod driving;

@@ -141,26 +141,30 @@ fn a_perfect_drive_earns_the_route_length_in_progress_and_the_cautious_teacher_a
 
 #[test]
 fn driving_into_a_stopped_car_is_a_crash_with_cost_that_does_not_end_the_episode() {
-    let mut scene = straight_scene(200.0, 1);
-    let f = scene.ego.frenet;
-    scene.add_box(AgentKind::BrokenCar, f.s + 25.0, f.d, 2.25, 0.95);
-    let (mut env, _) = env_with(scene);
-    let mut out = StepBatch::default();
-    let mut crashes = 0;
-    for _ in 0..80 {
-        env.step(&[0.0, 1.0], &mut out).unwrap();
-        let info = *env.last_info(0);
-        assert!(
-            !out.terminated[0] && !out.truncated[0],
-            "episode ended: {info:?}"
-        );
-        if info.crash_object {
-            crashes += 1;
-            assert_eq!(out.cost[0], 1.0);
-            assert_eq!(out.reward[0], -5.0);
+    // A broken-down car is an obstacle (crash_object); a stopped traffic car is a vehicle.
+    for (kind, seed) in [(AgentKind::BrokenCar, 1), (AgentKind::Car, 5)] {
+        let mut scene = straight_scene(200.0, seed);
+        let f = scene.ego.frenet;
+        scene.add_box(kind, f.s + 25.0, f.d, 2.25, 0.95);
+        let (mut env, _) = env_with(scene);
+        let mut out = StepBatch::default();
+        let mut crashes = 0;
+        for _ in 0..80 {
+            env.step(&[0.0, 1.0], &mut out).unwrap();
+            let info = *env.last_info(0);
+            assert!(
+                !out.terminated[0] && !out.truncated[0],
+                "episode ended: {info:?}"
+            );
+            if info.crash_object || info.crash_vehicle {
+                crashes += 1;
+                assert_eq!(info.crash_vehicle, kind == AgentKind::Car, "{info:?}");
+                assert_eq!(out.cost[0], 1.0);
+                assert_eq!(out.reward[0], -5.0);
+            }
         }
+        assert!(crashes > 0, "never crashed into {kind:?}");
     }
-    assert!(crashes > 0, "never crashed");
 }
 
 #[test]
@@ -250,4 +254,40 @@ fn renders_a_png_frame_and_a_short_gif() {
     assert_eq!(&png[1..4], b"PNG");
     assert_eq!(&gif[..6], b"GIF89a");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn traffic_bodies_follow_their_lane_positions() {
+    let cfg = DrivingConfig {
+        traffic: TrafficConfig {
+            density: 0.5,
+            ..TrafficConfig::default()
+        },
+        ..DrivingConfig::default()
+    };
+    let mut env = DrivingEnv::new(1, cfg.clone()).unwrap();
+    let mut obs = vec![0.0; OBS_DIM];
+    env.reset(0, &mut obs);
+    env.reset_scene(0, 105, &mut obs).unwrap();
+    let mut out = StepBatch::default();
+    for _ in 0..30 {
+        env.step(&[0.0, 0.0], &mut out).unwrap();
+    }
+    let scene = env.scene(0);
+    let moving = scene
+        .agents
+        .iter()
+        .filter(|a| a.active && a.v > 1.0)
+        .count();
+    assert!(moving > 3, "only {moving} moving cars");
+    for a in scene.agents.iter().filter(|a| a.active) {
+        let (p, _) = scene.map.pose(a.s, a.d);
+        let t = scene.world.colliders[a.collider].position().translation;
+        assert!(
+            (t.x - p[0]).hypot(t.y - p[1]) < 1e-3,
+            "{a:?} at ({}, {}) vs {p:?}",
+            t.x,
+            t.y
+        );
+    }
 }

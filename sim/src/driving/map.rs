@@ -399,15 +399,18 @@ impl Map {
 
     /// World position and heading at arc length `s` and lateral offset `d`.
     pub fn pose(&self, s: f32, d: f32) -> ([f32; 2], f32) {
-        let i = self.piece_at(s);
-        let p = &self.pieces[i];
-        p.pose(s - p.s0, d)
+        match self.pieces.get(self.piece_at(s)) {
+            Some(p) => p.pose(s - p.s0, d),
+            None => ([0.0, d], 0.0),
+        }
     }
 
     /// Projects a world point into the lane frame, searching from piece `hint` outwards
     /// (pass the previous [`Frenet::piece`]; any index works, a near one is faster).
     pub fn project(&self, q: [f32; 2], hint: usize) -> Frenet {
-        let last = self.pieces.len() - 1;
+        let Some(last) = self.pieces.len().checked_sub(1) else {
+            return Frenet::default();
+        };
         let mut i = hint.min(last);
         // Walk towards the piece whose range holds the projection; pieces are long
         // compared with a step, so this ends after one or two moves.
@@ -475,7 +478,9 @@ impl Map {
 
     /// Signed curvature of the reference line at `s` (1/m).
     pub fn curvature(&self, s: f32) -> f32 {
-        self.pieces[self.piece_at(s)].curvature
+        self.pieces
+            .get(self.piece_at(s))
+            .map_or(0.0, |p| p.curvature)
     }
 
     /// Index of the block holding arc length `s`.

@@ -81,9 +81,14 @@ pub fn write(scene: &Scene, lidar: &Lidar, out: &mut [f32]) {
     let nav = &mut out[NAV];
     let b0 = map.block_at(f.s.max(0.0));
     let (sn, cs) = psi.sin_cos();
+    nav.fill(0.0);
     for c in 0..2 {
-        let bi = (b0 + c).min(map.blocks.len() - 1);
-        let block = map.blocks[bi];
+        let Some(&block) = map
+            .blocks
+            .get((b0 + c).min(map.blocks.len().saturating_sub(1)))
+        else {
+            break;
+        };
         let target = block.s1.min(map.dest_s);
         let (q, _) = map.pose(target, 0.0);
         let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
@@ -92,7 +97,10 @@ pub fn write(scene: &Scene, lidar: &Lidar, out: &mut [f32]) {
         o[1] = ((-dx * sn + dy * cs) / NAV_POS_SCALE).clamp(-1.0, 1.0);
         let first = map.piece_at(block.s0);
         let last = map.piece_at(block.s1 - 1e-3);
-        let k = map.pieces[first..=last]
+        let k = map
+            .pieces
+            .get(first..=last.max(first))
+            .unwrap_or(&[])
             .iter()
             .map(|p| p.curvature)
             .find(|k| *k != 0.0)
