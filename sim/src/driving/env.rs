@@ -56,7 +56,7 @@ pub struct DrivingConfig {
     pub horizon: u32,
     /// Physics substeps per 0.1 s step. Default 2.
     pub substeps: usize,
-    /// How far the ego's centre may pass a road edge before it is out of the road (m). Default 0.
+    /// How far a corner of the ego's body may pass a road edge before it is out of the road (m). Default 0.
     pub out_of_road_margin: f32,
     /// Map generation.
     pub map: MapConfig,
@@ -83,6 +83,29 @@ impl Default for DrivingConfig {
     }
 }
 
+impl DrivingConfig {
+    /// The training setting: seeds `0..100`, horizon 2000.
+    pub fn training() -> Self {
+        Self {
+            seeds: super::TRAIN_SEEDS,
+            horizon: 2000,
+            ..Self::default()
+        }
+    }
+
+    /// The test setting: seeds `100..150`, horizon 1000.
+    pub fn test() -> Self {
+        Self {
+            seeds: super::TEST_SEEDS,
+            horizon: 1000,
+            ..Self::default()
+        }
+    }
+}
+
+/// Seeds tried after a seed without a valid map before falling back to a straight road.
+const FALLBACK_TRIES: u64 = 16;
+
 /// What happened to one env in its last step (MetaDrive's step info).
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct DrivingInfo {
@@ -90,7 +113,7 @@ pub struct DrivingInfo {
     pub crash_vehicle: bool,
     /// The ego touched an obstacle (broken-down car or cone).
     pub crash_object: bool,
-    /// The ego's centre left the road (ends the episode).
+    /// A corner of the ego's body left the road (ends the episode).
     pub out_of_road: bool,
     /// The ego reached the destination (ends the episode).
     pub arrive_dest: bool,
@@ -241,16 +264,25 @@ impl DrivingEnv {
     }
 
     /// Draws a scene seed from env `i`'s stream and builds it. A seed without a
-    /// valid map (never seen with the default config) falls back to the next one.
+    /// valid map (never seen with the default config) falls back to the next ones,
+    /// and after [`FALLBACK_TRIES`] of them to a straight road.
     fn fresh_scene(&mut self, i: usize) -> Scene {
         let range = self.cfg.seeds.clone();
-        let mut seed = self.rngs[i].random_range(range);
-        loop {
-            match Self::build_scene(&self.cfg, seed) {
-                Ok(s) => return s,
-                Err(_) => seed = seed.wrapping_add(1),
+        let first = self.rngs[i].random_range(range);
+        for k in 0..FALLBACK_TRIES {
+            if let Ok(s) = Self::build_scene(&self.cfg, first.wrapping_add(k)) {
+                return s;
             }
         }
+        let m = &self.cfg.map;
+        let map = Map::straight(m.min_lanes, 200.0, m.lane_width);
+        Scene::build(
+            map,
+            first,
+            &self.cfg.traffic,
+            &self.cfg.vehicle,
+            self.cfg.substeps,
+        )
     }
 
     /// Steps env `i` alone, without the auto-reset (for rendering and tools): returns

@@ -557,10 +557,14 @@ impl Scene {
         wrap_angle(psi - self.ego.frenet.heading)
     }
 
-    /// Whether the ego's centre has left the road (by more than `margin` metres).
+    /// Whether a corner of the ego's body is beyond a road edge by more than `margin`
+    /// metres (MetaDrive ends an episode when the car touches the road's edge line),
+    /// or the ego is off either end of the road.
     pub fn out_of_road(&self, margin: f32) -> bool {
         let f = &self.ego.frenet;
-        f.d.abs() > self.map.half_width() + margin || f.s < 0.0 || f.s > self.map.length()
+        let (sn, cs) = self.heading_error().sin_cos();
+        let reach = self.vehicle.half_length * sn.abs() + self.vehicle.half_width * cs.abs();
+        f.d.abs() + reach > self.map.half_width() + margin || f.s < 0.0 || f.s > self.map.length()
     }
 
     /// Adds a fixed box (an obstacle in the lane frame), e.g. for tests; returns its id.
