@@ -291,3 +291,30 @@ fn traffic_bodies_follow_their_lane_positions() {
         );
     }
 }
+
+#[test]
+fn observations_stay_in_their_space_and_full_throttle_settles_at_top_speed() {
+    let mut env = DrivingEnv::new(3, DrivingConfig::default()).unwrap();
+    let mut obs = vec![0.0; 3 * OBS_DIM];
+    env.reset(11, &mut obs);
+    let space = env.observation_space().clone();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut out = StepBatch::default();
+    for _ in 0..200 {
+        let a: Vec<f32> = (0..6).map(|_| rng.random_range(-1.0..1.0)).collect();
+        env.step(&a, &mut out).unwrap();
+        for (k, x) in out.next_obs.iter().chain(&out.obs).enumerate() {
+            let j = k % OBS_DIM;
+            assert!(
+                x.is_finite() && *x >= space.low[j] && *x <= space.high[j],
+                "obs[{j}] = {x}"
+            );
+        }
+    }
+    let (mut env, _) = env_with(straight_scene(2000.0, 6));
+    for _ in 0..500 {
+        env.step(&[0.0, 1.0], &mut out).unwrap();
+    }
+    let v = env.last_info(0).speed;
+    assert!((18.5..=20.0).contains(&v), "speed {v}");
+}

@@ -290,6 +290,9 @@ impl DrivingEnv {
     ///
     /// # Errors
     /// [`Error::NotReset`] before the first reset, [`Error::BadAction`] for a non-finite action.
+    ///
+    /// # Panics
+    /// When `i` is out of range.
     pub fn step_env(
         &mut self,
         i: usize,
