@@ -10,7 +10,7 @@ use super::obs::OBS_DIM;
 use crate::env::{BatchedEnv, StepBatch};
 use crate::error::Result;
 
-/// What [`bench`] measured.
+/// What [`bench()`] measured.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BenchReport {
     /// Env steps per second (one env, one thread, random actions, auto-resets included).
