@@ -69,17 +69,25 @@ where
 }
 
 /// Runs `f` on every item in parallel with denormals flushed, collecting results in order.
+///
+/// Items are split into one contiguous chunk per pool thread, run in order
+/// within a chunk, so each core keeps its own members' weights in its cache.
 pub(crate) fn map<I: Send, R: Send>(
     items: &mut [I],
     f: impl Fn(&mut I) -> R + Sync + Send,
 ) -> Vec<R> {
-    items
-        .par_iter_mut()
-        .map(|item| {
+    let chunk = items
+        .len()
+        .div_ceil(rayon::current_num_threads().max(1))
+        .max(1);
+    let parts: Vec<Vec<R>> = items
+        .par_chunks_mut(chunk)
+        .map(|part| {
             let _flush = FlushDenormals::new();
-            f(item)
+            part.iter_mut().map(&f).collect()
         })
-        .collect()
+        .collect();
+    parts.into_iter().flatten().collect()
 }
 
 #[cfg(test)]
