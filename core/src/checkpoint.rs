@@ -94,6 +94,45 @@ impl Checkpoint {
         Ok(v)
     }
 
+    /// Shape of tensor `name`, if present.
+    pub fn shape(&self, name: &str) -> Option<&[usize]> {
+        self.tensors.get(name).map(|t| t.shape.as_slice())
+    }
+
+    /// The shape of an MLP stored by [`Checkpoint::put_mlp`] under `prefix`,
+    /// read from its weight tensors.
+    ///
+    /// # Errors
+    /// [`Error::Format`] when there is no such net or its layers do not chain.
+    pub fn mlp_shape(&self, prefix: &str) -> Result<MlpShape> {
+        let mut sizes: Vec<usize> = Vec::new();
+        while let Some(shape) = self.shape(&format!(
+            "{prefix}.{}.weight",
+            sizes.len().saturating_sub(1)
+        )) {
+            let &[out, inp] = shape else {
+                return Err(Error::Format(format!(
+                    "{prefix}: weight of rank {}",
+                    shape.len()
+                )));
+            };
+            match sizes.last() {
+                None => sizes.extend([inp, out]),
+                Some(&prev) if prev == inp => sizes.push(out),
+                Some(&prev) => {
+                    return Err(Error::Format(format!(
+                        "{prefix}: layer {} takes {inp} inputs after a layer of {prev}",
+                        sizes.len() - 1
+                    )));
+                }
+            }
+        }
+        let [input, hidden @ .., output] = sizes.as_slice() else {
+            return Err(Error::Format(format!("checkpoint has no net {prefix}")));
+        };
+        MlpShape::new(*input, hidden, *output)
+    }
+
     /// Names of all tensors, sorted.
     pub fn names(&self) -> impl Iterator<Item = &str> {
         self.tensors.keys().map(String::as_str)

@@ -110,6 +110,24 @@ impl<T: Real> SquashedGaussian<T> {
         })
     }
 
+    /// Loads a policy file written by [`crate::Sac::save_policy`] (any layer sizes).
+    ///
+    /// # Errors
+    /// [`Error::Io`] when unreadable, [`Error::Format`] when it holds no policy.
+    pub fn load(path: &std::path::Path) -> Result<Self> {
+        let ck = crate::checkpoint::Checkpoint::load(path)?;
+        let shape = ck.mlp_shape("policy")?;
+        let mut net = Mlp::from_params(shape.clone(), vec![T::zero(); shape.num_params()])?;
+        ck.get_mlp_into("policy", &mut net)?;
+        let defaults = PolicyConfig::default();
+        let config = PolicyConfig {
+            log_std_min: ck.meta("log_std_min").unwrap_or(defaults.log_std_min),
+            log_std_max: ck.meta("log_std_max").unwrap_or(defaults.log_std_max),
+            ..defaults
+        };
+        Self::from_net(net, config)
+    }
+
     /// Action dimension.
     pub fn act_dim(&self) -> usize {
         self.act_dim

@@ -85,6 +85,9 @@ fn policy_file_holds_layers_by_name() {
         ]
     );
     let w: Vec<f32> = ck.get("policy.2.weight", 2 * 16).unwrap();
+    let loaded: ts2c_core::SquashedGaussian<f32> =
+        ts2c_core::SquashedGaussian::load(&path).unwrap();
+    assert_eq!(loaded.net, sac.actor.net, "load_policy gives the same net");
     let shape = sac.actor.net.shape();
     assert_eq!(
         &w[..],

@@ -32,6 +32,8 @@ pub(crate) struct BenchArgs {
 enum Suite {
     /// SAC and ensemble updates, ensemble inference.
     Learn,
+    /// Driving env steps per second on one core, and reset time.
+    Sim,
 }
 
 /// One reported figure; the field names are a contract (`ts2c bench ... --json`).
@@ -45,26 +47,55 @@ struct Figure {
 
 pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let budget = Duration::from_secs_f64(args.seconds);
+    if let Suite::Sim = args.suite {
+        // The env steps on one core by construction; the thread list does not apply.
+        return print_figures(&sim(budget)?, args.json);
+    }
     for &threads in &args.threads {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
             .context("building the thread pool")?;
-        let figures = match args.suite {
-            Suite::Learn => pool.install(|| learn(threads, budget))?,
-        };
-        for f in figures {
-            if args.json {
-                println!("{}", serde_json::to_string(&f)?);
-            } else {
-                println!(
-                    "{:<28} {:>10.1} {:<10} threads={}",
-                    f.bench, f.value, f.unit, f.threads
-                );
-            }
+        print_figures(&pool.install(|| learn(threads, budget))?, args.json)?;
+    }
+    Ok(())
+}
+
+fn print_figures(figures: &[Figure], json: bool) -> anyhow::Result<()> {
+    for f in figures {
+        if json {
+            println!("{}", serde_json::to_string(f)?);
+        } else {
+            println!(
+                "{:<28} {:>10.1} {:<10} threads={}",
+                f.bench, f.value, f.unit, f.threads
+            );
         }
     }
     Ok(())
+}
+
+/// Driving scenes: one env, default traffic, 259-d observation, random actions, resets included.
+fn sim(budget: Duration) -> anyhow::Result<Vec<Figure>> {
+    let cfg = ts2c_sim::driving::DrivingConfig::default();
+    // Size the run from a short probe so it lasts about `budget`.
+    let probe = ts2c_sim::driving::bench(&cfg, 2_000, 10, 0)?;
+    let steps = ((probe.driving_steps_per_s * budget.as_secs_f64()) as usize).max(10_000);
+    let report = ts2c_sim::driving::bench(&cfg, steps, 500, 1)?;
+    Ok(vec![
+        Figure {
+            bench: "driving_steps_per_s",
+            value: report.driving_steps_per_s,
+            unit: "steps/s",
+            threads: 1,
+        },
+        Figure {
+            bench: "driving_reset_ms",
+            value: report.driving_reset_ms,
+            unit: "ms",
+            threads: 1,
+        },
+    ])
 }
 
 fn random_batch(rng: &mut ChaCha8Rng, size: usize, obs_dim: usize, act_dim: usize) -> Batch<f32> {

@@ -5,6 +5,9 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 mod bench;
+mod cli;
+mod eval;
+mod render;
 
 /// Guarded policy optimisation with imperfect teachers.
 #[derive(Parser)]
@@ -18,12 +21,18 @@ struct Cli {
 enum Command {
     /// Measure speed (one JSON object per line with --json).
     Bench(bench::BenchArgs),
+    /// Score a built-in teacher or a policy checkpoint on held-out seeds.
+    Eval(eval::EvalArgs),
+    /// Draw an episode (GIF) or a scene (PNG) from above.
+    Render(render::RenderArgs),
 }
 
 fn run() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
     match cli.command {
         Command::Bench(args) => bench::run(&args)?,
+        Command::Eval(args) => eval::run(&args)?,
+        Command::Render(args) => render::run(&args)?,
     }
     Ok(ExitCode::SUCCESS)
 }

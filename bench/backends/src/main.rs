@@ -7,6 +7,7 @@
 //! CANDLE_NUM_THREADS set, so every measurement gets a fresh thread pool.
 //! Each worker prints one JSON object per line on stdout.
 
+#[cfg_attr(not(any(feature = "mm", feature = "gemm")), allow(dead_code))]
 mod hand;
 #[cfg(feature = "burn")]
 mod burn_b;
@@ -161,6 +162,7 @@ pub fn emit_ens(backend: &str, variant: &str, threads: usize, l: &Latency) {
     );
 }
 
+#[cfg_attr(not(any(feature = "mm", feature = "gemm")), allow(dead_code))]
 fn run_hand<G: hand::Gemm>(name: &str, g: &G, threads: usize) {
     let sizes = [OBS_ACT, HIDDEN, HIDDEN, 1];
     let mut mlp = hand::Mlp::new(&sizes, BATCH, 42);
@@ -238,15 +240,32 @@ fn main() {
             continue;
         }
         for &t in &threads_list {
-            wait_for_idle();
-            let st = std::process::Command::new(&exe)
-                .args(["--worker", b, "--threads", &t.to_string()])
-                .env("RAYON_NUM_THREADS", t.to_string())
-                .env("MATMUL_NUM_THREADS", t.to_string())
-                .env("CANDLE_NUM_THREADS", t.to_string())
-                .status()
-                .expect("spawn worker");
-            assert!(st.success(), "worker {b} threads={t} failed: {st}");
+            // Shared machine: retry a worker whose windows saw other processes using CPU.
+            let attempts: usize = std::env::var("BENCH_ATTEMPTS").ok().and_then(|s| s.parse().ok()).unwrap_or(3);
+            for attempt in 1..=attempts {
+                wait_for_idle();
+                let out = std::process::Command::new(&exe)
+                    .args(["--worker", b, "--threads", &t.to_string()])
+                    .env("RAYON_NUM_THREADS", t.to_string())
+                    .env("MATMUL_NUM_THREADS", t.to_string())
+                    .env("CANDLE_NUM_THREADS", t.to_string())
+                    .stderr(std::process::Stdio::inherit())
+                    .output()
+                    .expect("spawn worker");
+                assert!(out.status.success(), "worker {b} threads={t} failed: {}", out.status);
+                let text = String::from_utf8_lossy(&out.stdout);
+                let mut worst: f64 = 0.0;
+                for line in text.lines() {
+                    if let Some(v) = line.split("\"foreign_cpu\":").nth(1) {
+                        worst = worst.max(v.trim_end_matches('}').parse().unwrap_or(9.0));
+                    }
+                    println!("{},\"attempt\":{attempt}}}", line.trim_end_matches('}'));
+                }
+                if worst < 0.25 {
+                    break;
+                }
+                eprintln!("[bench] {b} threads={t} attempt {attempt}: foreign_cpu up to {worst:.2}, retrying");
+            }
         }
     }
 }

@@ -1,5 +1,5 @@
 //! The 259-value observation: layout table and the function that fills it.
-//! Every index is documented in `README-obs.md` beside this file.
+//! Every index is documented in `docs/driving.md` at the workspace root.
 
 use std::ops::Range;
 
