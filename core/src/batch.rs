@@ -17,6 +17,9 @@ pub struct Batch<T> {
     pub obs: Vec<T>,
     /// Behaviour actions `a_b` actually applied, `[size, act_dim]`.
     pub action: Vec<T>,
+    /// The teacher's action recorded at `s'`, `[size, act_dim]` (the ensemble's
+    /// target action when the teacher cannot be queried).
+    pub next_teacher_action: Vec<T>,
     /// Rewards `r`, `[size]`.
     pub reward: Vec<T>,
     /// Safety costs, `[size]`.
@@ -38,6 +41,7 @@ impl<T: Real> Batch<T> {
             act_dim,
             obs: vec![T::zero(); size * obs_dim],
             action: vec![T::zero(); size * act_dim],
+            next_teacher_action: vec![T::zero(); size * act_dim],
             reward: vec![T::zero(); size],
             cost: vec![T::zero(); size],
             next_obs: vec![T::zero(); size * obs_dim],
@@ -51,9 +55,10 @@ impl<T: Real> Batch<T> {
     /// # Errors
     /// [`Error::Shape`] naming the first column that does not.
     pub fn validate(&self) -> Result<()> {
-        let cols: [(&str, usize, usize); 7] = [
+        let cols: [(&str, usize, usize); 8] = [
             ("obs", self.obs.len(), self.size * self.obs_dim),
             ("action", self.action.len(), self.size * self.act_dim),
+            ("next_teacher_action", self.next_teacher_action.len(), self.size * self.act_dim),
             ("reward", self.reward.len(), self.size),
             ("cost", self.cost.len(), self.size),
             ("next_obs", self.next_obs.len(), self.size * self.obs_dim),

@@ -383,6 +383,7 @@ mod tests {
             act_dim: 1,
             obs: vec![0.5, -0.5],
             action: vec![0.2, -0.1],
+            next_teacher_action: vec![0.0, 0.0],
             reward: vec![1.0, -2.0],
             cost: vec![0.0, 0.0],
             next_obs: vec![0.1, 0.3],

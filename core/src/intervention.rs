@@ -202,7 +202,8 @@ pub struct Decision {
 }
 
 impl Decision {
-    fn plain(takeover: bool, branch: Branch) -> Self {
+    /// A decision with no diagnostics (rules that evaluate nothing, warmup).
+    pub fn plain(takeover: bool, branch: Branch) -> Self {
         Self {
             takeover,
             branch,

@@ -2,10 +2,11 @@
 //! into reused batch buffers, saved to and restored from safetensors files.
 //!
 //! Bytes per transition for scalar size `s` (4 for `f32`):
-//! `s * (2 obs_dim + 3 act_dim + 2) + 4` — observations and next observations,
-//! behaviour, student and teacher actions, reward and cost, plus four one-byte
-//! flags. With the driving task (obs 259, act 2, f32) that is 2,108 bytes, so the
-//! default capacity of 1e6 takes 2.1 GB; Pendulum (obs 3, act 1) takes 48 bytes.
+//! `s * (2 obs_dim + 4 act_dim + 2) + 4` — observations and next observations,
+//! behaviour, student and teacher actions, the teacher's action at `s'`, reward
+//! and cost, plus four one-byte flags. With the driving task (obs 259, act 2,
+//! f32) that is 2,116 bytes, so the default capacity of 1e6 takes 2.1 GB;
+//! Pendulum (obs 3, act 1) takes 52 bytes.
 
 use std::borrow::Cow;
 use std::collections::HashMap;
@@ -34,6 +35,9 @@ pub struct Transition<'a, T> {
     pub student_action: &'a [T],
     /// The teacher's proposal `a_t`.
     pub teacher_action: &'a [T],
+    /// The teacher's proposal at `s'` (known one step later, with `takeover_next`):
+    /// the ensemble's target action when the teacher cannot be queried.
+    pub next_teacher_action: &'a [T],
     /// Reward `r`.
     pub reward: T,
     /// Safety cost.
@@ -62,6 +66,7 @@ pub struct ReplayStore<T> {
     behavior_action: Vec<T>,
     student_action: Vec<T>,
     teacher_action: Vec<T>,
+    next_teacher_action: Vec<T>,
     reward: Vec<T>,
     cost: Vec<T>,
     /// Bit 0 terminated, 1 truncated, 2 takeover, 3 takeover_next.
@@ -96,6 +101,7 @@ impl<T: Real> ReplayStore<T> {
             behavior_action: vec![T::zero(); capacity * act_dim],
             student_action: vec![T::zero(); capacity * act_dim],
             teacher_action: vec![T::zero(); capacity * act_dim],
+            next_teacher_action: vec![T::zero(); capacity * act_dim],
             reward: vec![T::zero(); capacity],
             cost: vec![T::zero(); capacity],
             flags: vec![0; capacity],
@@ -104,7 +110,7 @@ impl<T: Real> ReplayStore<T> {
 
     /// Bytes one transition occupies.
     pub fn bytes_per_transition(obs_dim: usize, act_dim: usize) -> usize {
-        std::mem::size_of::<T>() * (2 * obs_dim + 3 * act_dim + 2) + 4
+        std::mem::size_of::<T>() * (2 * obs_dim + 4 * act_dim + 2) + 4
     }
 
     /// Transitions held.
@@ -150,6 +156,7 @@ impl<T: Real> ReplayStore<T> {
             ("behavior_action", t.behavior_action, ad),
             ("student_action", t.student_action, ad),
             ("teacher_action", t.teacher_action, ad),
+            ("next_teacher_action", t.next_teacher_action, ad),
         ] {
             if v.len() != want {
                 return Err(Error::Shape(format!(
@@ -170,6 +177,7 @@ impl<T: Real> ReplayStore<T> {
         self.behavior_action[i * ad..(i + 1) * ad].copy_from_slice(t.behavior_action);
         self.student_action[i * ad..(i + 1) * ad].copy_from_slice(t.student_action);
         self.teacher_action[i * ad..(i + 1) * ad].copy_from_slice(t.teacher_action);
+        self.next_teacher_action[i * ad..(i + 1) * ad].copy_from_slice(t.next_teacher_action);
         self.reward[i] = t.reward;
         self.cost[i] = t.cost;
         self.flags[i] = [
@@ -209,6 +217,7 @@ impl<T: Real> ReplayStore<T> {
             behavior_action: &self.behavior_action[s * ad..(s + 1) * ad],
             student_action: &self.student_action[s * ad..(s + 1) * ad],
             teacher_action: &self.teacher_action[s * ad..(s + 1) * ad],
+            next_teacher_action: &self.next_teacher_action[s * ad..(s + 1) * ad],
             reward: self.reward[s],
             cost: self.cost[s],
             terminated: f & TERMINATED != 0,
@@ -240,6 +249,8 @@ impl<T: Real> ReplayStore<T> {
                 .copy_from_slice(&self.next_obs[s * od..(s + 1) * od]);
             batch.action[r * ad..(r + 1) * ad]
                 .copy_from_slice(&self.behavior_action[s * ad..(s + 1) * ad]);
+            batch.next_teacher_action[r * ad..(r + 1) * ad]
+                .copy_from_slice(&self.next_teacher_action[s * ad..(s + 1) * ad]);
             batch.reward[r] = self.reward[s];
             batch.cost[r] = self.cost[s];
             let f = self.flags[s];
@@ -269,6 +280,7 @@ impl<T: Real> ReplayStore<T> {
             self.column("behavior_action", &self.behavior_action, ad, T::DTYPE),
             self.column("student_action", &self.student_action, ad, T::DTYPE),
             self.column("teacher_action", &self.teacher_action, ad, T::DTYPE),
+            self.column("next_teacher_action", &self.next_teacher_action, ad, T::DTYPE),
             self.column("reward", &self.reward, 1, T::DTYPE),
             self.column("cost", &self.cost, 1, T::DTYPE),
             self.column("flags", &self.flags, 1, Dtype::U8),
@@ -393,6 +405,13 @@ impl<T: Real> ReplayStore<T> {
         fill(
             "teacher_action",
             bytemuck::cast_slice_mut(&mut store.teacher_action),
+            ad,
+            T::DTYPE,
+            s,
+        )?;
+        fill(
+            "next_teacher_action",
+            bytemuck::cast_slice_mut(&mut store.next_teacher_action),
             ad,
             T::DTYPE,
             s,

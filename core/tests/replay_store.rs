@@ -14,6 +14,7 @@ fn push(store: &mut ReplayStore<f32>, i: usize) {
             behavior_action: &[x * 0.01],
             student_action: &[0.1],
             teacher_action: &[0.2],
+            next_teacher_action: &[x * 0.02],
             reward: x,
             cost: if i.is_multiple_of(3) { 1.0 } else { 0.0 },
             terminated: i.is_multiple_of(5),
@@ -67,6 +68,7 @@ fn sampling_is_uniform_chi_square() {
                 i as f32,
                 "columns of one row stay together"
             );
+            assert_eq!(batch.next_teacher_action[r], i as f32 * 0.02);
             assert_eq!(
                 batch.takeover_next[r],
                 if !i.is_multiple_of(2) { 1.0 } else { 0.0 }
@@ -96,6 +98,7 @@ fn rejects_bad_transitions_and_stays_clean() {
         behavior_action: &[0.0],
         student_action: &[0.0],
         teacher_action: &[0.0],
+        next_teacher_action: &[0.0],
         reward: 0.0,
         cost: 0.0,
         terminated: false,
@@ -192,5 +195,5 @@ fn save_and_restore_round_trip() {
         (7.0, 8.0)
     );
     assert!(ReplayStore::<f64>::load(&path, 6).is_err());
-    assert_eq!(ReplayStore::<f32>::bytes_per_transition(259, 2), 2108);
+    assert_eq!(ReplayStore::<f32>::bytes_per_transition(259, 2), 2116);
 }

@@ -125,6 +125,7 @@ fn setup(lambda: f64) -> (Value, Sac<f64>, Batch<f64>) {
         act_dim: 2,
         obs: flat(&b["obs"]),
         action: flat(&b["action"]),
+        next_teacher_action: vec![0.0; 10],
         reward: flat(&b["reward"]),
         cost: vec![0.0; 5],
         next_obs: flat(&b["next_obs"]),

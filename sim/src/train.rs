@@ -174,6 +174,7 @@ pub fn train_sac(
                 behavior_action: a,
                 student_action: a,
                 teacher_action: a,
+                next_teacher_action: a,
                 reward: out.reward[i],
                 cost: out.cost[i],
                 terminated: out.terminated[i],
