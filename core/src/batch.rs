@@ -58,7 +58,11 @@ impl<T: Real> Batch<T> {
         let cols: [(&str, usize, usize); 8] = [
             ("obs", self.obs.len(), self.size * self.obs_dim),
             ("action", self.action.len(), self.size * self.act_dim),
-            ("next_teacher_action", self.next_teacher_action.len(), self.size * self.act_dim),
+            (
+                "next_teacher_action",
+                self.next_teacher_action.len(),
+                self.size * self.act_dim,
+            ),
             ("reward", self.reward.len(), self.size),
             ("cost", self.cost.len(), self.size),
             ("next_obs", self.next_obs.len(), self.size * self.obs_dim),

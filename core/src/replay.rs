@@ -280,7 +280,12 @@ impl<T: Real> ReplayStore<T> {
             self.column("behavior_action", &self.behavior_action, ad, T::DTYPE),
             self.column("student_action", &self.student_action, ad, T::DTYPE),
             self.column("teacher_action", &self.teacher_action, ad, T::DTYPE),
-            self.column("next_teacher_action", &self.next_teacher_action, ad, T::DTYPE),
+            self.column(
+                "next_teacher_action",
+                &self.next_teacher_action,
+                ad,
+                T::DTYPE,
+            ),
             self.column("reward", &self.reward, 1, T::DTYPE),
             self.column("cost", &self.cost, 1, T::DTYPE),
             self.column("flags", &self.flags, 1, Dtype::U8),

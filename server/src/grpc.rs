@@ -1,0 +1,149 @@
+//! gRPC front ends (tonic): thin adapters that decode, call the service, encode
+//! and map errors to a status; plus health and reflection on every server.
+
+use std::net::SocketAddr;
+use std::pin::Pin;
+
+use prost::Message;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+use ts2c_proto::v1 as pb;
+use ts2c_proto::v1::arbiter_server::{Arbiter, ArbiterServer};
+
+use crate::error::{Result, ServiceError};
+use crate::service::ArbiterHandle;
+
+/// Largest encoded request the services accept (4 MiB); larger ones get RESOURCE_EXHAUSTED.
+pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
+
+/// tonic's own decode limit, above ours so that our check answers with a clear message.
+const TRANSPORT_LIMIT_BYTES: usize = 64 << 20;
+
+/// The `ts2c.v1.Arbiter` service.
+pub struct ArbiterGrpc {
+    handle: ArbiterHandle,
+}
+
+fn check_size(req: &pb::DecideRequest) -> Result<()> {
+    let len = req.encoded_len();
+    if len > MAX_MESSAGE_BYTES {
+        return Err(ServiceError::ResourceExhausted(format!(
+            "request of {len} bytes exceeds the limit of {MAX_MESSAGE_BYTES}"
+        )));
+    }
+    Ok(())
+}
+
+impl ArbiterGrpc {
+    async fn decide_one(
+        handle: &ArbiterHandle,
+        req: &pb::DecideRequest,
+    ) -> Result<pb::DecideResponse> {
+        if let Err(e) = check_size(req) {
+            handle
+                .rejects
+                .resource_exhausted
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            return Err(e);
+        }
+        handle.decide(req).await
+    }
+}
+
+type DecideStreamOut = Pin<Box<dyn Stream<Item = Result<pb::DecideResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Arbiter for ArbiterGrpc {
+    async fn decide(
+        &self,
+        request: Request<pb::DecideRequest>,
+    ) -> Result<Response<pb::DecideResponse>, Status> {
+        let reply = Self::decide_one(&self.handle, request.get_ref()).await?;
+        Ok(Response::new(reply))
+    }
+
+    type DecideStreamStream = DecideStreamOut;
+
+    async fn decide_stream(
+        &self,
+        request: Request<Streaming<pb::DecideRequest>>,
+    ) -> Result<Response<Self::DecideStreamStream>, Status> {
+        let handle = self.handle.clone();
+        let mut inbound = request.into_inner();
+        // One answer per request, in order; a refused request ends the stream with its status.
+        let out = async_stream_from(move |tx| async move {
+            while let Some(msg) = inbound.next().await {
+                let reply = match msg {
+                    Ok(req) => Self::decide_one(&handle, &req).await.map_err(Status::from),
+                    Err(status) => Err(status),
+                };
+                let failed = reply.is_err();
+                if tx.send(reply).await.is_err() || failed {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(out))
+    }
+}
+
+/// A stream fed by a task through a bounded channel (depth 16).
+fn async_stream_from<F, Fut>(producer: F) -> DecideStreamOut
+where
+    F: FnOnce(tokio::sync::mpsc::Sender<Result<pb::DecideResponse, Status>>) -> Fut,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    let (tx, rx) = tokio::sync::mpsc::channel(16);
+    tokio::spawn(producer(tx));
+    Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
+}
+
+/// Serves the arbiter (plus grpc.health.v1 and server reflection) on `listener`
+/// until `shutdown` resolves.
+///
+/// # Errors
+/// [`ServiceError::Transport`] when the server fails.
+///
+/// # Cancel safety
+/// Not cancel safe: resolve `shutdown` to stop the server gracefully.
+pub async fn serve_arbiter(
+    handle: ArbiterHandle,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<()> {
+    let (reporter, health) = tonic_health::server::health_reporter();
+    reporter.set_serving::<ArbiterServer<ArbiterGrpc>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(ts2c_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| ServiceError::Transport(format!("reflection: {e}")))?;
+    let arbiter = ArbiterServer::new(ArbiterGrpc { handle })
+        .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
+        .max_encoding_message_size(TRANSPORT_LIMIT_BYTES);
+    tonic::transport::Server::builder()
+        .timeout(std::time::Duration::from_secs(30))
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(arbiter)
+        .serve_with_incoming_shutdown(
+            tokio_stream::wrappers::TcpListenerStream::new(listener),
+            shutdown,
+        )
+        .await
+        .map_err(|e| ServiceError::Transport(e.to_string()))
+}
+
+/// Binds `addr` (use port 0 for any free port) and returns the listener and its address.
+///
+/// # Errors
+/// [`ServiceError::Transport`] when the address cannot be bound.
+pub async fn bind(addr: SocketAddr) -> Result<(tokio::net::TcpListener, SocketAddr)> {
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| ServiceError::Transport(format!("binding {addr}: {e}")))?;
+    let local = listener
+        .local_addr()
+        .map_err(|e| ServiceError::Transport(e.to_string()))?;
+    Ok((listener, local))
+}

@@ -1,0 +1,156 @@
+//! The arbiter as a service: its domain object on a dedicated thread behind a
+//! bounded queue, shared by the gRPC and zenoh front ends.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use tokio::sync::{mpsc, oneshot};
+use ts2c_proto::v1 as pb;
+
+use crate::arbiter::{Arbiter, DecideQuery};
+use crate::convert::{self, Limits};
+use crate::error::{Result, ServiceError};
+
+/// Requests the arbiter thread serves.
+enum Job {
+    Decide(DecideQuery, oneshot::Sender<Result<pb::DecideResponse>>),
+}
+
+/// Counts of refused requests, by gRPC code.
+#[derive(Debug, Default)]
+pub struct RejectCounters {
+    /// INVALID_ARGUMENT answers.
+    pub invalid_argument: AtomicU64,
+    /// RESOURCE_EXHAUSTED answers.
+    pub resource_exhausted: AtomicU64,
+    /// NOT_FOUND answers.
+    pub not_found: AtomicU64,
+}
+
+impl RejectCounters {
+    fn count(&self, e: &ServiceError) {
+        let c = match e {
+            ServiceError::InvalidArgument(_) => &self.invalid_argument,
+            ServiceError::ResourceExhausted(_) => &self.resource_exhausted,
+            ServiceError::NotFound(_) => &self.not_found,
+            _ => return,
+        };
+        c.fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// Total refused requests.
+    pub fn total(&self) -> u64 {
+        [
+            &self.invalid_argument,
+            &self.resource_exhausted,
+            &self.not_found,
+        ]
+        .iter()
+        .map(|c| c.load(Ordering::Relaxed))
+        .sum()
+    }
+}
+
+/// A cloneable handle to a running arbiter.
+#[derive(Clone)]
+pub struct ArbiterHandle {
+    tx: mpsc::Sender<Job>,
+    run_id: Arc<str>,
+    limits: Limits,
+    timeout: Duration,
+    /// Refused requests.
+    pub rejects: Arc<RejectCounters>,
+}
+
+/// Queue depth between the front ends and the arbiter thread.
+pub const QUEUE_DEPTH: usize = 64;
+
+impl ArbiterHandle {
+    /// Moves `arbiter` onto its own thread; requests queue (at most
+    /// [`QUEUE_DEPTH`]) and each waits at most `timeout` for its answer.
+    pub fn spawn(arbiter: Arbiter, timeout: Duration) -> Self {
+        let cfg = arbiter.config();
+        let run_id: Arc<str> = cfg.run_id.as_str().into();
+        let limits = Limits {
+            obs_dim: cfg.obs_dim,
+            act_dim: cfg.act_dim,
+            max_batch: cfg.max_batch,
+        };
+        let (tx, mut rx) = mpsc::channel::<Job>(QUEUE_DEPTH);
+        let thread_run = run_id.clone();
+        std::thread::Builder::new()
+            .name("ts2c-arbiter".into())
+            .spawn(move || {
+                let mut arbiter = arbiter;
+                while let Some(job) = rx.blocking_recv() {
+                    match job {
+                        Job::Decide(q, reply) => {
+                            let span =
+                                tracing::debug_span!("decide", run = %thread_run, items = q.batch);
+                            let _enter = span.enter();
+                            let _ = reply.send(decide(&mut arbiter, &q));
+                        }
+                    }
+                }
+            })
+            .expect("spawning the arbiter thread");
+        Self {
+            tx,
+            run_id,
+            limits,
+            timeout,
+            rejects: Arc::default(),
+        }
+    }
+
+    /// Run id served.
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    /// Decides a batch.
+    ///
+    /// # Errors
+    /// Refusals as [`convert::decide_query`]; [`ServiceError::DeadlineExceeded`]
+    /// when the queue or the arbiter does not answer within the timeout;
+    /// [`ServiceError::Unavailable`] when the arbiter thread is gone.
+    ///
+    /// # Cancel safety
+    /// Cancelling drops the reply; the arbiter still decides the batch.
+    pub async fn decide(&self, req: &pb::DecideRequest) -> Result<pb::DecideResponse> {
+        // Refuse bad input before it takes a queue slot.
+        let q = match convert::decide_query(req, &self.run_id, self.limits) {
+            Ok(q) => q,
+            Err(e) => {
+                self.rejects.count(&e);
+                tracing::warn!(error = %e, worker = %req.worker_id, "decide refused");
+                return Err(e);
+            }
+        };
+        let (reply_tx, reply_rx) = oneshot::channel();
+        let send = tokio::time::timeout(self.timeout, self.tx.send(Job::Decide(q, reply_tx)));
+        match send.await {
+            Err(_) => return Err(ServiceError::DeadlineExceeded("arbiter queue full".into())),
+            Ok(Err(_)) => return Err(ServiceError::Unavailable("arbiter stopped".into())),
+            Ok(Ok(())) => {}
+        }
+        match tokio::time::timeout(self.timeout, reply_rx).await {
+            Err(_) => Err(ServiceError::DeadlineExceeded(
+                "arbiter did not answer in time".into(),
+            )),
+            Ok(Err(_)) => Err(ServiceError::Unavailable("arbiter stopped".into())),
+            Ok(Ok(result)) => result,
+        }
+    }
+}
+
+fn decide(arbiter: &mut Arbiter, q: &DecideQuery) -> Result<pb::DecideResponse> {
+    let warmup = arbiter.in_warmup();
+    let decisions = arbiter.decide(q)?;
+    Ok(convert::decide_response(
+        decisions,
+        warmup,
+        arbiter.counters().ensemble_updates,
+    ))
+}
