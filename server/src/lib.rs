@@ -12,5 +12,6 @@ pub mod convert;
 pub mod error;
 pub mod grpc;
 pub mod service;
+pub mod zenoh_io;
 
 pub use error::{Result, ServiceError};
