@@ -34,22 +34,27 @@ enum Suite {
     Learn,
     /// Driving env steps per second on one core, and reset time.
     Sim,
+    /// Arbiter decisions over zenoh and gRPC on loopback.
+    Decide,
 }
 
 /// One reported figure; the field names are a contract (`ts2c bench ... --json`).
 #[derive(Serialize)]
-struct Figure {
-    bench: &'static str,
-    value: f64,
-    unit: &'static str,
-    threads: usize,
+pub(crate) struct Figure {
+    pub(crate) bench: &'static str,
+    pub(crate) value: f64,
+    pub(crate) unit: &'static str,
+    pub(crate) threads: usize,
 }
 
 pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let budget = Duration::from_secs_f64(args.seconds);
-    if let Suite::Sim = args.suite {
+    match args.suite {
         // The env steps on one core by construction; the thread list does not apply.
-        return print_figures(&sim(budget)?, args.json);
+        Suite::Sim => return print_figures(&sim(budget)?, args.json),
+        // The arbiter uses the default pool (both cores for the ensemble).
+        Suite::Decide => return print_figures(&crate::bench_decide::run(budget)?, args.json),
+        Suite::Learn => {}
     }
     for &threads in &args.threads {
         let pool = rayon::ThreadPoolBuilder::new()

@@ -1,0 +1,177 @@
+//! `ts2c bench decide`: latency of arbiter decisions over zenoh and gRPC, on
+//! loopback, with the default ensemble of 10 critics on obs 259 / act 2.
+
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use ts2c_core::{EnsembleConfig, RuleConfig};
+use ts2c_proto::v1 as pb;
+use ts2c_proto::v1::arbiter_client::ArbiterClient;
+use ts2c_server::arbiter::{Arbiter, ArbiterConfig};
+use ts2c_server::service::ArbiterHandle;
+use ts2c_server::zenoh_io::{DecideClient, free_loopback_port, open_session, serve_decide};
+
+use crate::bench::Figure;
+
+const OBS: usize = 259;
+const ACT: usize = 2;
+
+fn request(n: usize) -> pb::DecideRequest {
+    pb::DecideRequest {
+        run_id: "bench".into(),
+        worker_id: "bench".into(),
+        items: (0..n)
+            .map(|i| pb::DecideItem {
+                env_id: i as u32,
+                step: 0,
+                obs: (0..OBS)
+                    .map(|j| ((i * OBS + j) as f32 * 0.01).sin())
+                    .collect(),
+                student_action: vec![0.1, -0.2],
+                teacher_action: vec![0.3, 0.0],
+                ..Default::default()
+            })
+            .collect(),
+    }
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Times `call` for `budget` (at least 200 calls) after 50 warm-up calls; returns sorted microseconds.
+async fn latencies<F, Fut>(budget: Duration, mut call: F) -> anyhow::Result<Vec<f64>>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = anyhow::Result<()>>,
+{
+    for _ in 0..50 {
+        call().await?;
+    }
+    let mut lat = Vec::new();
+    let start = Instant::now();
+    while start.elapsed() < budget || lat.len() < 200 {
+        let t = Instant::now();
+        call().await?;
+        lat.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    lat.sort_by(f64::total_cmp);
+    Ok(lat)
+}
+
+pub(crate) fn run(budget: Duration) -> anyhow::Result<Vec<Figure>> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .context("starting the runtime")?;
+    rt.block_on(measure(budget))
+}
+
+async fn measure(budget: Duration) -> anyhow::Result<Vec<Figure>> {
+    let config = ArbiterConfig {
+        run_id: "bench".into(),
+        obs_dim: OBS,
+        act_dim: ACT,
+        rule: RuleConfig::ts2c(),
+        ensemble: EnsembleConfig::default(),
+        warmup_steps: 0,
+        replay_capacity: 1,
+        ..ArbiterConfig::default()
+    };
+    let handle = ArbiterHandle::spawn(Arbiter::new(config, None)?, Duration::from_secs(5));
+    let threads = rayon::current_num_threads();
+    let mut out = Vec::new();
+
+    // In process: the arbiter thread and the ensemble, no transport.
+    let req16 = request(16);
+    let lat = latencies(budget, || async {
+        handle.decide(&req16).await?;
+        Ok(())
+    })
+    .await?;
+    out.push(Figure { bench: "decide_inproc_b16_p50_us", value: percentile(&lat, 0.5), unit: "us", threads });
+
+    // zenoh: the arbiter's session listens, the worker's connects, over TCP loopback.
+    let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port()?);
+    let arbiter_session = open_session(std::slice::from_ref(&endpoint), &[]).await?;
+    let worker_session = open_session(&[], std::slice::from_ref(&endpoint)).await?;
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let served = handle.clone();
+    let server = tokio::spawn(async move {
+        serve_decide(&arbiter_session, served, async {
+            let _ = stopped.await;
+        })
+        .await
+    });
+    let client = DecideClient::new(worker_session, "bench", Duration::from_secs(2));
+    let mut connected = false;
+    for _ in 0..100 {
+        if client.decide(&req16).await.is_ok() {
+            connected = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    anyhow::ensure!(connected, "the zenoh peers did not connect on {endpoint}");
+    let lat = latencies(budget, || async {
+        client.decide(&req16).await?;
+        Ok(())
+    })
+    .await?;
+    out.push(Figure {
+        bench: "decide_zenoh_b16_p50_us",
+        value: percentile(&lat, 0.5),
+        unit: "us",
+        threads,
+    });
+    out.push(Figure {
+        bench: "decide_zenoh_b16_p99_us",
+        value: percentile(&lat, 0.99),
+        unit: "us",
+        threads,
+    });
+    let _ = stop.send(());
+    server.await??;
+
+    // gRPC: one item per call over a loopback connection.
+    let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into()).await?;
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let served = handle.clone();
+    let grpc = tokio::spawn(async move {
+        ts2c_server::grpc::serve_arbiter(served, listener, async {
+            let _ = stopped.await;
+        })
+        .await
+    });
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?
+        .connect()
+        .await
+        .context("connecting to the gRPC arbiter")?;
+    let grpc_client = ArbiterClient::new(channel);
+    let req1 = request(1);
+    let lat = latencies(budget, || {
+        let mut c = grpc_client.clone();
+        let r = req1.clone();
+        async move {
+            c.decide(r).await?;
+            Ok(())
+        }
+    })
+    .await?;
+    out.push(Figure {
+        bench: "decide_grpc_b1_p50_us",
+        value: percentile(&lat, 0.5),
+        unit: "us",
+        threads,
+    });
+    out.push(Figure {
+        bench: "decide_grpc_b1_p99_us",
+        value: percentile(&lat, 0.99),
+        unit: "us",
+        threads,
+    });
+    let _ = stop.send(());
+    grpc.await??;
+    Ok(out)
+}
