@@ -199,6 +199,24 @@ impl Checkpoint {
         Ok(())
     }
 
+    /// The checkpoint as safetensors bytes (for the wire: `Learner.GetPolicy`).
+    ///
+    /// # Errors
+    /// [`Error::Format`] on a serialisation failure.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
+        let tensors = self.tensors.iter().map(|(k, t)| (k.as_str(), t));
+        safetensors::serialize(tensors, Some(meta)).map_err(|e| Error::Format(e.to_string()))
+    }
+
+    /// Parses safetensors bytes.
+    ///
+    /// # Errors
+    /// [`Error::Format`] when they are not safetensors.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        Self::parse(bytes, "bytes")
+    }
+
     /// Writes the checkpoint atomically (a temporary file renamed over `path`).
     ///
     /// # Errors
@@ -218,10 +236,14 @@ impl Checkpoint {
     /// [`Error::Io`] when the file cannot be read; [`Error::Format`] when it is not safetensors.
     pub fn load(path: &Path) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
-            .map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
-        let st = safetensors::SafeTensors::deserialize(&bytes)
-            .map_err(|e| Error::Format(format!("{}: {e}", path.display())))?;
+        Self::parse(&bytes, &path.display().to_string())
+    }
+
+    fn parse(bytes: &[u8], origin: &str) -> Result<Self> {
+        let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
+            .map_err(|e| Error::Format(format!("{origin}: {e}")))?;
+        let st = safetensors::SafeTensors::deserialize(bytes)
+            .map_err(|e| Error::Format(format!("{origin}: {e}")))?;
         let mut ck = Self::default();
         if let Some(meta) = header.metadata() {
             ck.metadata = meta.clone().into_iter().collect();

@@ -115,7 +115,14 @@ impl<T: Real> SquashedGaussian<T> {
     /// # Errors
     /// [`Error::Io`] when unreadable, [`Error::Format`] when it holds no policy.
     pub fn load(path: &std::path::Path) -> Result<Self> {
-        let ck = crate::checkpoint::Checkpoint::load(path)?;
+        Self::from_checkpoint(&crate::checkpoint::Checkpoint::load(path)?)
+    }
+
+    /// A policy from a checkpoint holding `policy.{l}.weight|bias` (e.g. `Learner.GetPolicy`'s bytes).
+    ///
+    /// # Errors
+    /// [`Error::Format`] when it holds no policy.
+    pub fn from_checkpoint(ck: &crate::checkpoint::Checkpoint) -> Result<Self> {
         let shape = ck.mlp_shape("policy")?;
         let mut net = Mlp::from_params(shape.clone(), vec![T::zero(); shape.num_params()])?;
         ck.get_mlp_into("policy", &mut net)?;

@@ -90,7 +90,12 @@ async fn measure(budget: Duration) -> anyhow::Result<Vec<Figure>> {
         Ok(())
     })
     .await?;
-    out.push(Figure { bench: "decide_inproc_b16_p50_us", value: percentile(&lat, 0.5), unit: "us", threads });
+    out.push(Figure {
+        bench: "decide_inproc_b16_p50_us",
+        value: percentile(&lat, 0.5),
+        unit: "us",
+        threads,
+    });
 
     // zenoh: the arbiter's session listens, the worker's connects, over TCP loopback.
     let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port()?);

@@ -154,3 +154,84 @@ fn decision(d: ArbiterDecision) -> pb::Decision {
         mean_dq: d.decision.mean_dq.unwrap_or(0.0),
     }
 }
+
+/// Checks a push against the run and converts every transition; nothing is
+/// returned (or stored) unless all of them are well-formed.
+///
+/// # Errors
+/// [`ServiceError::NotFound`] for another run id, [`ServiceError::ResourceExhausted`]
+/// for more than `max_push` transitions, [`ServiceError::InvalidArgument`] for an
+/// empty push, a missing worker id, wrong lengths, non-finite values or actions
+/// outside [-1, 1].
+pub fn transitions(
+    req: &pb::PushTransitionsRequest,
+    run_id: &str,
+    limits: Limits,
+    max_push: usize,
+) -> Result<Vec<crate::learner::OwnedTransition>> {
+    if req.run_id != run_id {
+        return Err(ServiceError::NotFound(format!(
+            "run {:?} (this learner serves run {run_id:?})",
+            req.run_id
+        )));
+    }
+    let n = req.transitions.len();
+    if n == 0 {
+        return Err(ServiceError::InvalidArgument("empty push".into()));
+    }
+    if n > max_push {
+        return Err(ServiceError::ResourceExhausted(format!(
+            "push of {n} transitions exceeds the limit of {max_push}"
+        )));
+    }
+    let (od, ad) = (limits.obs_dim, limits.act_dim);
+    req.transitions
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            if t.worker_id.is_empty() {
+                return Err(ServiceError::InvalidArgument(format!(
+                    "item {i}: worker_id is empty"
+                )));
+            }
+            check_floats("obs", i, &t.obs, od)?;
+            check_floats("next_obs", i, &t.next_obs, od)?;
+            for (name, v) in [
+                ("behavior_action", &t.behavior_action),
+                ("student_action", &t.student_action),
+                ("teacher_action", &t.teacher_action),
+            ] {
+                check_floats(name, i, v, ad)?;
+                if v.iter().any(|a| a.abs() > 1.0) {
+                    return Err(ServiceError::InvalidArgument(format!(
+                        "item {i}: {name} outside [-1, 1]"
+                    )));
+                }
+            }
+            for (name, v) in [("reward", t.reward), ("cost", t.cost)] {
+                if !v.is_finite() {
+                    return Err(ServiceError::InvalidArgument(format!(
+                        "item {i}: {name} is {v} (must be finite)"
+                    )));
+                }
+            }
+            Ok(crate::learner::OwnedTransition {
+                worker_id: t.worker_id.clone(),
+                env_id: t.env_id,
+                seq: t.seq,
+                obs: t.obs.clone(),
+                next_obs: t.next_obs.clone(),
+                behavior_action: t.behavior_action.clone(),
+                student_action: t.student_action.clone(),
+                teacher_action: t.teacher_action.clone(),
+                next_teacher_action: Vec::new(),
+                reward: t.reward,
+                cost: t.cost,
+                terminated: t.terminated,
+                truncated: t.truncated,
+                takeover: t.takeover,
+                takeover_next: t.takeover_next,
+            })
+        })
+        .collect()
+}

@@ -9,8 +9,10 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 use ts2c_proto::v1 as pb;
 use ts2c_proto::v1::arbiter_server::{Arbiter, ArbiterServer};
+use ts2c_proto::v1::learner_server::{Learner, LearnerServer};
 
 use crate::error::{Result, ServiceError};
+use crate::learner_service::LearnerHandle;
 use crate::service::ArbiterHandle;
 
 /// Largest encoded request the services accept (4 MiB); larger ones get RESOURCE_EXHAUSTED.
@@ -24,7 +26,7 @@ pub struct ArbiterGrpc {
     handle: ArbiterHandle,
 }
 
-fn check_size(req: &pb::DecideRequest) -> Result<()> {
+fn check_size(req: &impl Message) -> Result<()> {
     let len = req.encoded_len();
     if len > MAX_MESSAGE_BYTES {
         return Err(ServiceError::ResourceExhausted(format!(
@@ -98,7 +100,59 @@ where
     Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))
 }
 
-/// Serves the arbiter (plus grpc.health.v1 and server reflection) on `listener`
+/// The `ts2c.v1.Learner` service.
+pub struct LearnerGrpc {
+    handle: LearnerHandle,
+}
+
+#[tonic::async_trait]
+impl Learner for LearnerGrpc {
+    async fn push_transitions(
+        &self,
+        request: Request<pb::PushTransitionsRequest>,
+    ) -> Result<Response<pb::PushTransitionsResponse>, Status> {
+        check_size(request.get_ref()).inspect_err(|_| {
+            self.handle
+                .rejected
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        })?;
+        Ok(Response::new(self.handle.push(request.get_ref()).await?))
+    }
+
+    async fn get_policy(
+        &self,
+        request: Request<pb::GetPolicyRequest>,
+    ) -> Result<Response<pb::Policy>, Status> {
+        let req = request.get_ref();
+        if req.run_id != self.handle.run_id() {
+            return Err(ServiceError::NotFound(format!("run {:?}", req.run_id)).into());
+        }
+        Ok(Response::new(self.handle.policy(req.newer_than).await?))
+    }
+
+    async fn stats(
+        &self,
+        request: Request<pb::StatsRequest>,
+    ) -> Result<Response<pb::LearnerStats>, Status> {
+        if request.get_ref().run_id != self.handle.run_id() {
+            return Err(
+                ServiceError::NotFound(format!("run {:?}", request.get_ref().run_id)).into(),
+            );
+        }
+        Ok(Response::new(self.handle.stats().await?))
+    }
+}
+
+/// The services one gRPC server hosts.
+#[derive(Clone, Default)]
+pub struct Services {
+    /// `ts2c.v1.Arbiter`, when this process runs the arbiter.
+    pub arbiter: Option<ArbiterHandle>,
+    /// `ts2c.v1.Learner`, when this process runs the learner.
+    pub learner: Option<LearnerHandle>,
+}
+
+/// Serves `services` (plus grpc.health.v1 and server reflection) on `listener`
 /// until `shutdown` resolves.
 ///
 /// # Errors
@@ -106,32 +160,74 @@ where
 ///
 /// # Cancel safety
 /// Not cancel safe: resolve `shutdown` to stop the server gracefully.
-pub async fn serve_arbiter(
-    handle: ArbiterHandle,
+pub async fn serve(
+    services: Services,
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<()> {
     let (reporter, health) = tonic_health::server::health_reporter();
-    reporter.set_serving::<ArbiterServer<ArbiterGrpc>>().await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(ts2c_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .map_err(|e| ServiceError::Transport(format!("reflection: {e}")))?;
-    let arbiter = ArbiterServer::new(ArbiterGrpc { handle })
-        .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
-        .max_encoding_message_size(TRANSPORT_LIMIT_BYTES);
+    let arbiter = match services.arbiter {
+        Some(handle) => {
+            reporter.set_serving::<ArbiterServer<ArbiterGrpc>>().await;
+            Some(
+                ArbiterServer::new(ArbiterGrpc { handle })
+                    .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
+                    .max_encoding_message_size(TRANSPORT_LIMIT_BYTES),
+            )
+        }
+        None => None,
+    };
+    let learner = match services.learner {
+        Some(handle) => {
+            reporter.set_serving::<LearnerServer<LearnerGrpc>>().await;
+            Some(
+                LearnerServer::new(LearnerGrpc { handle })
+                    .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
+                    .max_encoding_message_size(TRANSPORT_LIMIT_BYTES),
+            )
+        }
+        None => None,
+    };
     tonic::transport::Server::builder()
         .timeout(std::time::Duration::from_secs(30))
         .add_service(health)
         .add_service(reflection)
-        .add_service(arbiter)
+        .add_optional_service(arbiter)
+        .add_optional_service(learner)
         .serve_with_incoming_shutdown(
             tokio_stream::wrappers::TcpListenerStream::new(listener),
             shutdown,
         )
         .await
         .map_err(|e| ServiceError::Transport(e.to_string()))
+}
+
+/// Serves the arbiter alone; see [`serve`].
+///
+/// # Errors
+/// As [`serve`].
+///
+/// # Cancel safety
+/// As [`serve`].
+pub async fn serve_arbiter(
+    handle: ArbiterHandle,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<()> {
+    serve(
+        Services {
+            arbiter: Some(handle),
+            learner: None,
+        },
+        listener,
+        shutdown,
+    )
+    .await
 }
 
 /// Binds `addr` (use port 0 for any free port) and returns the listener and its address.

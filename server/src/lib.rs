@@ -11,6 +11,8 @@ pub mod arbiter;
 pub mod convert;
 pub mod error;
 pub mod grpc;
+pub mod learner;
+pub mod learner_service;
 pub mod service;
 pub mod zenoh_io;
 

@@ -49,6 +49,34 @@ pub async fn start_arbiter(config: ArbiterConfig) -> ArbiterServerGuard {
     }
 }
 
+/// A learner served over gRPC in this process.
+pub async fn start_learner(
+    config: ts2c_server::learner::LearnerConfig,
+) -> (
+    SocketAddr,
+    ts2c_server::learner_service::LearnerHandle,
+    oneshot::Sender<()>,
+) {
+    let learner = ts2c_server::learner::Learner::new(config).expect("learner config");
+    let handle =
+        ts2c_server::learner_service::LearnerHandle::spawn(learner, Duration::from_secs(30));
+    let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
+        .await
+        .expect("bind loopback");
+    let (stop, stopped) = oneshot::channel::<()>();
+    let services = ts2c_server::grpc::Services {
+        arbiter: None,
+        learner: Some(handle.clone()),
+    };
+    tokio::spawn(async move {
+        let _ = ts2c_server::grpc::serve(services, listener, async {
+            let _ = stopped.await;
+        })
+        .await;
+    });
+    (addr, handle, stop)
+}
+
 /// A gRPC channel to `addr`.
 pub async fn channel(addr: SocketAddr) -> tonic::transport::Channel {
     tonic::transport::Endpoint::from_shared(format!("http://{addr}"))

@@ -1,0 +1,316 @@
+//! The learner's domain logic: the shared replay store, the SAC student with
+//! the intervention penalty, duplicate detection and the update-to-data ratio.
+//!
+//! Transitions are tagged `(worker, env, seq)`; one whose seq is not above the
+//! last seen for its `(worker, env)` is a duplicate (a resend after a
+//! reconnect) and is dropped. The learner owes `ratio` updates per stored
+//! transition after `learning_starts`; a service holds a worker's
+//! acknowledgement while it is more than `max_ahead` steps ahead of training.
+
+use std::collections::HashMap;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use ts2c_core::{Batch, Checkpoint, ReplayStore, Sac, SacConfig, SacStats, Transition};
+
+use crate::error::{Result, ServiceError};
+
+/// Settings of a learner.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct LearnerConfig {
+    /// Run id served.
+    pub run_id: String,
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+    /// The student's hyper-parameters.
+    pub sac: SacConfig,
+    /// Replay capacity. Default 1,000,000.
+    pub replay_capacity: usize,
+    /// Transitions stored before the first update. Default 1,000.
+    pub learning_starts: u64,
+    /// Updates per stored transition (the update-to-data ratio). Default 1.
+    pub ratio: f64,
+    /// Steps workers may run ahead of training before acknowledgements wait. Default 1,000.
+    pub max_ahead: u64,
+    /// A new policy version every this many updates. Default 100.
+    pub sync_every: u64,
+    /// Largest number of transitions in one push. Default 4096.
+    pub max_push: usize,
+    /// Seed of the student and of sampling. Default 0.
+    pub seed: u64,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            run_id: "default".into(),
+            obs_dim: 0,
+            act_dim: 0,
+            sac: SacConfig::default(),
+            replay_capacity: ts2c_core::replay::DEFAULT_CAPACITY,
+            learning_starts: 1_000,
+            ratio: 1.0,
+            max_ahead: 1_000,
+            sync_every: 100,
+            max_push: 4096,
+            seed: 0,
+        }
+    }
+}
+
+/// One transition in owned form, already checked.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct OwnedTransition {
+    /// Sending worker.
+    pub worker_id: String,
+    /// Env within the worker.
+    pub env_id: u32,
+    /// Sequence number within that env.
+    pub seq: u64,
+    /// `s`.
+    pub obs: Vec<f32>,
+    /// `s'`.
+    pub next_obs: Vec<f32>,
+    /// `a_b`.
+    pub behavior_action: Vec<f32>,
+    /// `a_s`.
+    pub student_action: Vec<f32>,
+    /// `a_t`.
+    pub teacher_action: Vec<f32>,
+    /// `a_t` at `s'` (empty when unknown; stored as `a_t`).
+    pub next_teacher_action: Vec<f32>,
+    /// `r`.
+    pub reward: f32,
+    /// Safety cost.
+    pub cost: f32,
+    /// `s'` is terminal.
+    pub terminated: bool,
+    /// Cut by the horizon.
+    pub truncated: bool,
+    /// Teacher took over at `s`.
+    pub takeover: bool,
+    /// Teacher took over at `s'`.
+    pub takeover_next: bool,
+}
+
+/// Counters a learner reports.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct LearnerCounters {
+    /// Transitions stored.
+    pub accepted: u64,
+    /// Transitions dropped as duplicates.
+    pub duplicates: u64,
+    /// Gradient updates done.
+    pub updates: u64,
+    /// Policy version (bumped every `sync_every` updates).
+    pub policy_version: u64,
+}
+
+/// Replay store and student.
+pub struct Learner {
+    config: LearnerConfig,
+    sac: Sac<f32>,
+    store: ReplayStore<f32>,
+    last_seq: HashMap<(String, u32), u64>,
+    batch: Batch<f32>,
+    rng: ChaCha8Rng,
+    counters: LearnerCounters,
+    last_stats: SacStats,
+}
+
+impl Learner {
+    /// A fresh learner.
+    ///
+    /// # Errors
+    /// [`ServiceError::Core`] on a bad SAC or replay configuration.
+    pub fn new(config: LearnerConfig) -> Result<Self> {
+        if !(config.ratio.is_finite() && config.ratio > 0.0) || config.sync_every == 0 {
+            return Err(ServiceError::InvalidArgument(
+                "learner ratio and sync_every must be positive".into(),
+            ));
+        }
+        let sac = Sac::new(
+            config.obs_dim,
+            config.act_dim,
+            config.sac.clone(),
+            config.seed,
+        )?;
+        let store = ReplayStore::new(config.obs_dim, config.act_dim, config.replay_capacity)?;
+        Ok(Self {
+            batch: Batch::zeros(config.sac.batch_size, config.obs_dim, config.act_dim),
+            rng: ChaCha8Rng::seed_from_u64(config.seed ^ 0x1ea5_0e55),
+            sac,
+            store,
+            config,
+            last_seq: HashMap::new(),
+            counters: LearnerCounters::default(),
+            last_stats: SacStats::default(),
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &LearnerConfig {
+        &self.config
+    }
+
+    /// Counters so far.
+    pub fn counters(&self) -> LearnerCounters {
+        self.counters
+    }
+
+    /// Transitions held.
+    pub fn replay_len(&self) -> usize {
+        self.store.len()
+    }
+
+    /// Statistics of the last update.
+    pub fn last_stats(&self) -> SacStats {
+        self.last_stats
+    }
+
+    /// The student.
+    pub fn student(&self) -> &Sac<f32> {
+        &self.sac
+    }
+
+    /// Stores a checked batch; returns `(accepted, duplicates)`.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when the store refuses a transition;
+    /// transitions before it in the batch stay stored.
+    pub fn push(&mut self, transitions: &[OwnedTransition]) -> Result<(u64, u64)> {
+        let (mut accepted, mut duplicates) = (0, 0);
+        for t in transitions {
+            let key = (t.worker_id.clone(), t.env_id);
+            if self.last_seq.get(&key).is_some_and(|&last| t.seq <= last) {
+                duplicates += 1;
+                continue;
+            }
+            let next_teacher = if t.next_teacher_action.is_empty() {
+                &t.teacher_action
+            } else {
+                &t.next_teacher_action
+            };
+            self.store
+                .push(&Transition {
+                    obs: &t.obs,
+                    next_obs: &t.next_obs,
+                    behavior_action: &t.behavior_action,
+                    student_action: &t.student_action,
+                    teacher_action: &t.teacher_action,
+                    next_teacher_action: next_teacher,
+                    reward: t.reward,
+                    cost: t.cost,
+                    terminated: t.terminated,
+                    truncated: t.truncated,
+                    takeover: t.takeover,
+                    takeover_next: t.takeover_next,
+                })
+                .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
+            self.last_seq.insert(key, t.seq);
+            accepted += 1;
+        }
+        self.counters.accepted += accepted;
+        self.counters.duplicates += duplicates;
+        Ok((accepted, duplicates))
+    }
+
+    /// Updates owed to keep the update-to-data ratio.
+    pub fn updates_owed(&self) -> u64 {
+        let data = self
+            .counters
+            .accepted
+            .saturating_sub(self.config.learning_starts);
+        if self.counters.accepted < self.config.learning_starts || self.store.is_empty() {
+            return 0;
+        }
+        let target = (data as f64 * self.config.ratio).ceil() as u64;
+        target.saturating_sub(self.counters.updates)
+    }
+
+    /// Whether workers are further ahead of training than `max_ahead` steps.
+    pub fn too_far_ahead(&self) -> bool {
+        (self.updates_owed() as f64 / self.config.ratio) as u64 > self.config.max_ahead
+    }
+
+    /// One gradient update on a uniform batch; returns true when the policy version moved.
+    ///
+    /// # Errors
+    /// [`ServiceError::Core`] when the update fails (a bug, not input).
+    pub fn update(&mut self) -> Result<bool> {
+        self.store.sample(&mut self.rng, &mut self.batch)?;
+        self.last_stats = self.sac.update(&self.batch)?;
+        self.counters.updates += 1;
+        if self.counters.updates.is_multiple_of(self.config.sync_every) {
+            self.counters.policy_version += 1;
+            return Ok(true);
+        }
+        Ok(false)
+    }
+
+    /// The current policy as safetensors bytes with its version.
+    ///
+    /// # Errors
+    /// [`ServiceError::Core`] on a serialisation failure.
+    pub fn policy(&self) -> Result<(u64, Vec<u8>)> {
+        let mut ck = self.sac.policy_checkpoint();
+        ck.set_meta("version", self.counters.policy_version);
+        Ok((self.counters.policy_version, ck.to_bytes()?))
+    }
+
+    /// Writes a checkpoint of the student, counters and the replay store into `dir`.
+    ///
+    /// # Errors
+    /// [`ServiceError::Core`] when a file cannot be written.
+    pub fn save(&self, dir: &std::path::Path) -> Result<()> {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| ServiceError::Transport(format!("{}: {e}", dir.display())))?;
+        let mut ck = Checkpoint::default();
+        self.sac.save_into(&mut ck, "student");
+        ck.set_meta("learner.accepted", self.counters.accepted);
+        ck.set_meta("learner.duplicates", self.counters.duplicates);
+        ck.set_meta("learner.policy_version", self.counters.policy_version);
+        let seqs: Vec<String> = self
+            .last_seq
+            .iter()
+            .map(|((w, e), s)| format!("{w}\u{1f}{e}\u{1f}{s}"))
+            .collect();
+        ck.set_meta("learner.last_seq", seqs.join("\u{1e}"));
+        ck.save(&dir.join("learner.safetensors"))?;
+        self.store.save(&dir.join("replay.safetensors"))?;
+        Ok(())
+    }
+
+    /// Restores what [`Learner::save`] wrote into a learner of the same config.
+    ///
+    /// # Errors
+    /// [`ServiceError::Core`] when the files are missing or from another run shape.
+    pub fn restore(&mut self, dir: &std::path::Path) -> Result<()> {
+        let ck = Checkpoint::load(&dir.join("learner.safetensors"))?;
+        self.sac.restore_from(&ck, "student")?;
+        self.store =
+            ReplayStore::load(&dir.join("replay.safetensors"), self.config.replay_capacity)?;
+        self.counters = LearnerCounters {
+            accepted: ck.meta("learner.accepted")?,
+            duplicates: ck.meta("learner.duplicates")?,
+            updates: self.sac.updates,
+            policy_version: ck.meta("learner.policy_version")?,
+        };
+        let raw: String = ck.meta("learner.last_seq")?;
+        self.last_seq = raw
+            .split('\u{1e}')
+            .filter(|r| !r.is_empty())
+            .filter_map(|r| {
+                let mut parts = r.split('\u{1f}');
+                let w = parts.next()?.to_string();
+                let e = parts.next()?.parse().ok()?;
+                let s = parts.next()?.parse().ok()?;
+                Some(((w, e), s))
+            })
+            .collect();
+        Ok(())
+    }
+}
