@@ -150,6 +150,8 @@ pub struct Services {
     pub arbiter: Option<ArbiterHandle>,
     /// `ts2c.v1.Learner`, when this process runs the learner.
     pub learner: Option<LearnerHandle>,
+    /// `ts2c.v1.Teacher`, where external teachers dial in.
+    pub teacher: Option<crate::teacher_link::TeacherLink>,
 }
 
 /// Serves `services` (plus grpc.health.v1 and server reflection) on `listener`
@@ -193,12 +195,26 @@ pub async fn serve(
         }
         None => None,
     };
+    let teacher = match services.teacher {
+        Some(link) => {
+            use ts2c_proto::v1::teacher_server::TeacherServer;
+            reporter
+                .set_serving::<TeacherServer<crate::teacher_link::TeacherGrpc>>()
+                .await;
+            Some(TeacherServer::new(crate::teacher_link::TeacherGrpc::new(
+                link,
+            )))
+        }
+        None => None,
+    };
+    // No per-request timeout: Teacher.Connect and DecideStream are long-lived
+    // streams; unary calls are bounded by the services' own deadlines.
     tonic::transport::Server::builder()
-        .timeout(std::time::Duration::from_secs(30))
         .add_service(health)
         .add_service(reflection)
         .add_optional_service(arbiter)
         .add_optional_service(learner)
+        .add_optional_service(teacher)
         .serve_with_incoming_shutdown(
             tokio_stream::wrappers::TcpListenerStream::new(listener),
             shutdown,
@@ -219,15 +235,13 @@ pub async fn serve_arbiter(
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<()> {
-    serve(
-        Services {
-            arbiter: Some(handle),
-            learner: None,
-        },
-        listener,
-        shutdown,
-    )
-    .await
+    let teacher = handle.teacher_link().cloned();
+    let services = Services {
+        arbiter: Some(handle),
+        learner: None,
+        teacher,
+    };
+    serve(services, listener, shutdown).await
 }
 
 /// Binds `addr` (use port 0 for any free port) and returns the listener and its address.

@@ -14,6 +14,7 @@ pub mod grpc;
 pub mod learner;
 pub mod learner_service;
 pub mod service;
+pub mod teacher_link;
 pub mod zenoh_io;
 
 pub use error::{Result, ServiceError};

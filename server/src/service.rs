@@ -11,6 +11,7 @@ use ts2c_proto::v1 as pb;
 use crate::arbiter::{Arbiter, DecideQuery};
 use crate::convert::{self, Limits};
 use crate::error::{Result, ServiceError};
+use crate::teacher_link::TeacherLink;
 
 /// Requests the arbiter thread serves.
 enum Job {
@@ -61,6 +62,17 @@ pub struct ArbiterHandle {
     timeout: Duration,
     /// Refused requests.
     pub rejects: Arc<RejectCounters>,
+    external: Option<ExternalTeacher>,
+}
+
+/// An external teacher and what drives when it cannot.
+#[derive(Clone)]
+struct ExternalTeacher {
+    link: TeacherLink,
+    deadline: Duration,
+    /// Action per item when the teacher is late or gone (e.g. braking);
+    /// `None`: the arbiter's hosted teacher answers.
+    fallback: Option<Vec<f32>>,
 }
 
 /// Queue depth between the front ends and the arbiter thread.
@@ -101,7 +113,41 @@ impl ArbiterHandle {
             limits,
             timeout,
             rejects: Arc::default(),
+            external: None,
         }
+    }
+
+    /// Asks the teacher connected to `link` for items that carry no teacher
+    /// action; when it does not answer within `deadline`, `fallback` (one
+    /// action, used for every item) drives, or the hosted teacher when `None`.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when the fallback has the wrong length or leaves [-1, 1].
+    pub fn with_external_teacher(
+        mut self,
+        link: TeacherLink,
+        deadline: Duration,
+        fallback: Option<Vec<f32>>,
+    ) -> Result<Self> {
+        if let Some(f) = &fallback
+            && (f.len() != self.limits.act_dim || f.iter().any(|a| !a.is_finite() || a.abs() > 1.0))
+        {
+            return Err(ServiceError::InvalidArgument(format!(
+                "fallback action {f:?} must have {} values in [-1, 1]",
+                self.limits.act_dim
+            )));
+        }
+        self.external = Some(ExternalTeacher {
+            link,
+            deadline,
+            fallback,
+        });
+        Ok(self)
+    }
+
+    /// The external teacher's link, when one is configured.
+    pub fn teacher_link(&self) -> Option<&TeacherLink> {
+        self.external.as_ref().map(|e| &e.link)
     }
 
     /// Run id served.
@@ -128,6 +174,14 @@ impl ArbiterHandle {
                 return Err(e);
             }
         };
+        let mut q = q;
+        if let (None, Some(ext)) = (&q.teacher_action, &self.external) {
+            let ad = self.limits.act_dim;
+            q.teacher_action = match ext.link.ask(&q.obs, q.batch, ad, ext.deadline).await {
+                Some(actions) => Some(actions),
+                None => ext.fallback.as_ref().map(|f| f.repeat(q.batch)),
+            };
+        }
         let (reply_tx, reply_rx) = oneshot::channel();
         let send = tokio::time::timeout(self.timeout, self.tx.send(Job::Decide(q, reply_tx)));
         match send.await {

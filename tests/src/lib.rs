@@ -65,8 +65,8 @@ pub async fn start_learner(
         .expect("bind loopback");
     let (stop, stopped) = oneshot::channel::<()>();
     let services = ts2c_server::grpc::Services {
-        arbiter: None,
         learner: Some(handle.clone()),
+        ..Default::default()
     };
     tokio::spawn(async move {
         let _ = ts2c_server::grpc::serve(services, listener, async {

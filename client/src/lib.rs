@@ -1,0 +1,202 @@
+//! Client SDK for ts2c services over gRPC.
+//!
+//! [`RemoteEnv`] is for environments that run elsewhere (any simulator, a
+//! robot): it sends state/action pairs to the arbiter (`Arbiter.Decide`) and
+//! transitions to the learner (`Learner.PushTransitions`). [`ExternalTeacher`]
+//! dials into the arbiter (`Teacher.Connect`, so it works from behind NAT) and
+//! answers the states it is sent, reconnecting with backoff when the link drops.
+//! Depends only on the wire types, never on the learning core.
+
+use std::time::Duration;
+
+use tokio_stream::StreamExt;
+use tonic::transport::{Channel, Endpoint};
+use ts2c_proto::v1 as pb;
+use ts2c_proto::v1::arbiter_client::ArbiterClient;
+use ts2c_proto::v1::learner_client::LearnerClient;
+use ts2c_proto::v1::teacher_client::TeacherClient;
+
+/// What a client call can fail with.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The address is malformed or the connection failed.
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// The service answered with an error status (INVALID_ARGUMENT, ...).
+    #[error("{}: {}", .0.code(), .0.message())]
+    Status(#[from] tonic::Status),
+    /// The address is not a valid URI.
+    #[error("bad address {0:?}")]
+    BadAddress(String),
+}
+
+/// Result alias for the client.
+pub type Result<T, E = ClientError> = std::result::Result<T, E>;
+
+/// Connects a channel to `url` (`http://127.0.0.1:50051`) with a connect timeout.
+///
+/// # Errors
+/// [`ClientError::BadAddress`] or [`ClientError::Transport`].
+///
+/// # Cancel safety
+/// Cancel safe.
+pub async fn connect(url: &str, timeout: Duration) -> Result<Channel> {
+    let endpoint = Endpoint::from_shared(url.to_string())
+        .map_err(|_| ClientError::BadAddress(url.to_string()))?
+        .connect_timeout(timeout)
+        .tcp_nodelay(true);
+    Ok(endpoint.connect().await?)
+}
+
+/// An environment running outside ts2c, talking to the arbiter and the learner.
+#[derive(Clone)]
+pub struct RemoteEnv {
+    run_id: String,
+    worker_id: String,
+    arbiter: ArbiterClient<Channel>,
+    learner: Option<LearnerClient<Channel>>,
+}
+
+impl RemoteEnv {
+    /// A client for `run_id` over `arbiter` (and `learner`, when transitions are pushed).
+    pub fn new(run_id: &str, worker_id: &str, arbiter: Channel, learner: Option<Channel>) -> Self {
+        Self {
+            run_id: run_id.into(),
+            worker_id: worker_id.into(),
+            arbiter: ArbiterClient::new(arbiter),
+            learner: learner.map(LearnerClient::new),
+        }
+    }
+
+    /// Decides one batch of `(obs, student_action)` pairs (teacher actions optional).
+    ///
+    /// # Errors
+    /// [`ClientError::Status`] with the arbiter's refusal.
+    ///
+    /// # Cancel safety
+    /// Cancel safe (the arbiter may still decide the batch).
+    pub async fn decide(&mut self, items: Vec<pb::DecideItem>) -> Result<pb::DecideResponse> {
+        let req = pb::DecideRequest {
+            run_id: self.run_id.clone(),
+            worker_id: self.worker_id.clone(),
+            items,
+        };
+        Ok(self.arbiter.decide(req).await?.into_inner())
+    }
+
+    /// Pushes transitions (tagged with this client's worker id) to the learner.
+    ///
+    /// # Errors
+    /// [`ClientError::Status`] with the learner's refusal, or
+    /// `FAILED_PRECONDITION` when no learner channel was given.
+    ///
+    /// # Cancel safety
+    /// Cancel safe; an unacknowledged push may be resent (duplicates are dropped by seq).
+    pub async fn push(
+        &mut self,
+        mut transitions: Vec<pb::Transition>,
+    ) -> Result<pb::PushTransitionsResponse> {
+        let Some(learner) = self.learner.as_mut() else {
+            return Err(tonic::Status::failed_precondition("no learner channel").into());
+        };
+        for t in &mut transitions {
+            t.worker_id.clone_from(&self.worker_id);
+        }
+        let req = pb::PushTransitionsRequest {
+            run_id: self.run_id.clone(),
+            transitions,
+        };
+        Ok(learner.push_transitions(req).await?.into_inner())
+    }
+}
+
+/// An external teacher: answers `[batch, obs_dim]` observations with `[batch, act_dim]` actions.
+pub struct ExternalTeacher<F> {
+    name: String,
+    act: F,
+}
+
+impl<F> ExternalTeacher<F>
+where
+    F: FnMut(&[f32], usize, usize) -> Vec<f32> + Send,
+{
+    /// A teacher called `name`; `act(obs, batch, obs_dim)` computes its actions.
+    pub fn new(name: &str, act: F) -> Self {
+        Self {
+            name: name.into(),
+            act,
+        }
+    }
+
+    /// Serves one connection over `channel` until the arbiter closes it or `stop` resolves.
+    ///
+    /// # Errors
+    /// [`ClientError::Status`] when the stream fails.
+    ///
+    /// # Cancel safety
+    /// Cancel safe: the arbiter falls back for queries left unanswered.
+    pub async fn serve_once(
+        &mut self,
+        channel: Channel,
+        stop: impl std::future::Future<Output = ()>,
+    ) -> Result<()> {
+        let (tx, rx) = tokio::sync::mpsc::channel::<pb::TeacherReply>(16);
+        tx.send(pb::TeacherReply {
+            query_id: 0,
+            action: Vec::new(),
+            name: self.name.clone(),
+        })
+        .await
+        .map_err(|_| tonic::Status::internal("reply channel closed"))?;
+        let mut queries = TeacherClient::new(channel)
+            .connect(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .await?
+            .into_inner();
+        tokio::pin!(stop);
+        loop {
+            tokio::select! {
+                _ = &mut stop => return Ok(()),
+                q = queries.next() => match q {
+                    None => return Ok(()),
+                    Some(Err(status)) => return Err(status.into()),
+                    Some(Ok(q)) => {
+                        let action = (self.act)(&q.obs, q.batch as usize, q.obs_dim as usize);
+                        if tx.send(pb::TeacherReply { query_id: q.query_id, action, name: String::new() }).await.is_err() {
+                            return Ok(());
+                        }
+                    }
+                },
+            }
+        }
+    }
+
+    /// Serves `url` until `stop` resolves, reconnecting with exponential backoff
+    /// (100 ms doubling to 10 s) whenever the connection fails or ends.
+    ///
+    /// # Cancel safety
+    /// Cancel safe.
+    pub async fn run(&mut self, url: &str, stop: impl std::future::Future<Output = ()>) {
+        tokio::pin!(stop);
+        let mut backoff = Duration::from_millis(100);
+        loop {
+            let attempt = async {
+                let channel = connect(url, Duration::from_secs(5)).await?;
+                self.serve_once(channel, std::future::pending::<()>()).await
+            };
+            tokio::select! {
+                _ = &mut stop => return,
+                result = attempt => {
+                    match result {
+                        Ok(()) => backoff = Duration::from_millis(100),
+                        Err(e) => tracing::warn!(error = %e, ?backoff, "teacher link failed; reconnecting"),
+                    }
+                }
+            }
+            tokio::select! {
+                _ = &mut stop => return,
+                _ = tokio::time::sleep(backoff) => {}
+            }
+            backoff = (backoff * 2).min(Duration::from_secs(10));
+        }
+    }
+}

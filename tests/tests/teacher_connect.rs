@@ -1,0 +1,187 @@
+//! An external teacher dials in over Teacher.Connect, answers, then disconnects;
+//! the fallback takes over within the deadline.
+
+use std::time::{Duration, Instant};
+
+use ts2c_client::{ExternalTeacher, RemoteEnv, connect};
+use ts2c_core::{EnsembleConfig, RuleConfig};
+use ts2c_proto::v1 as pb;
+use ts2c_server::arbiter::{Arbiter, ArbiterConfig};
+use ts2c_server::service::ArbiterHandle;
+use ts2c_server::teacher_link::TeacherLink;
+
+const DEADLINE: Duration = Duration::from_millis(50);
+const BRAKE: [f32; 1] = [-0.5];
+
+fn items(n: usize) -> Vec<pb::DecideItem> {
+    (0..n)
+        .map(|i| pb::DecideItem {
+            env_id: i as u32,
+            obs: vec![0.1 * i as f32, 0.2, 0.3],
+            student_action: vec![0.0],
+            ..Default::default()
+        })
+        .collect()
+}
+
+async fn wait_until(what: &str, mut cond: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !cond() {
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "timed out waiting for {what}"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn external_teacher_answers_then_the_fallback_takes_over() {
+    let config = ArbiterConfig {
+        run_id: "ext".into(),
+        obs_dim: 3,
+        act_dim: 1,
+        rule: RuleConfig::Always,
+        ensemble: EnsembleConfig {
+            members: 2,
+            hidden: vec![8],
+            ..EnsembleConfig::default()
+        },
+        warmup_steps: 0,
+        replay_capacity: 10,
+        ..ArbiterConfig::default()
+    };
+    let link = TeacherLink::default();
+    let handle = ArbiterHandle::spawn(Arbiter::new(config, None).unwrap(), Duration::from_secs(5))
+        .with_external_teacher(link.clone(), DEADLINE, Some(BRAKE.to_vec()))
+        .unwrap();
+    let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
+        .await
+        .unwrap();
+    let (_stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    tokio::spawn(ts2c_server::grpc::serve_arbiter(
+        handle.clone(),
+        listener,
+        async {
+            let _ = stopped.await;
+        },
+    ));
+    let url = format!("http://{addr}");
+
+    // Before any teacher connects, the fallback drives.
+    let mut env = RemoteEnv::new(
+        "ext",
+        "remote-0",
+        connect(&url, Duration::from_secs(5)).await.unwrap(),
+        None,
+    );
+    let reply = env.decide(items(2)).await.unwrap();
+    assert!(reply.decisions.iter().all(|d| d.teacher_action == BRAKE));
+
+    // The teacher answers 0.7 for every state, seeing real observations.
+    let (leave, left) = tokio::sync::oneshot::channel::<()>();
+    let teacher_url = url.clone();
+    let teacher = tokio::spawn(async move {
+        let mut t = ExternalTeacher::new("steady", |obs: &[f32], batch: usize, obs_dim: usize| {
+            assert_eq!(obs.len(), batch * obs_dim);
+            vec![0.7; batch]
+        });
+        let channel = connect(&teacher_url, Duration::from_secs(5)).await.unwrap();
+        t.serve_once(channel, async {
+            let _ = left.await;
+        })
+        .await
+        .unwrap();
+    });
+    wait_until("the teacher to connect", || link.connected()).await;
+    let reply = env.decide(items(3)).await.unwrap();
+    assert_eq!(reply.decisions.len(), 3);
+    assert!(
+        reply
+            .decisions
+            .iter()
+            .all(|d| d.teacher_action == [0.7] && d.action == [0.7] && d.takeover)
+    );
+
+    // It disconnects: the next decision comes from the fallback within the deadline.
+    let _ = leave.send(());
+    teacher.await.unwrap();
+    wait_until("the arbiter to notice", || !link.connected()).await;
+    let start = Instant::now();
+    let reply = env.decide(items(3)).await.unwrap();
+    let took = start.elapsed();
+    assert!(
+        reply.decisions.iter().all(|d| d.teacher_action == BRAKE),
+        "{:?}",
+        reply.decisions
+    );
+    assert!(
+        took < DEADLINE + Duration::from_millis(200),
+        "fallback took {took:?}"
+    );
+    let c = &link.counters;
+    assert_eq!(c.answered.load(std::sync::atomic::Ordering::Relaxed), 1);
+    assert!(
+        c.absent.load(std::sync::atomic::Ordering::Relaxed) >= 2,
+        "fallbacks are counted"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_late_teacher_is_replaced_by_the_fallback_at_the_deadline() {
+    let config = ArbiterConfig {
+        run_id: "slow".into(),
+        obs_dim: 3,
+        act_dim: 1,
+        rule: RuleConfig::Always,
+        ensemble: EnsembleConfig {
+            members: 2,
+            hidden: vec![8],
+            ..EnsembleConfig::default()
+        },
+        warmup_steps: 0,
+        replay_capacity: 10,
+        ..ArbiterConfig::default()
+    };
+    let link = TeacherLink::default();
+    let handle = ArbiterHandle::spawn(Arbiter::new(config, None).unwrap(), Duration::from_secs(5))
+        .with_external_teacher(link.clone(), DEADLINE, Some(BRAKE.to_vec()))
+        .unwrap();
+    let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
+        .await
+        .unwrap();
+    let (_stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    tokio::spawn(ts2c_server::grpc::serve_arbiter(handle, listener, async {
+        let _ = stopped.await;
+    }));
+    let url = format!("http://{addr}");
+    let teacher_url = url.clone();
+    tokio::spawn(async move {
+        let mut t = ExternalTeacher::new("sleepy", |_: &[f32], batch: usize, _: usize| {
+            std::thread::sleep(Duration::from_millis(200));
+            vec![0.9; batch]
+        });
+        let channel = connect(&teacher_url, Duration::from_secs(5)).await.unwrap();
+        let _ = t.serve_once(channel, std::future::pending::<()>()).await;
+    });
+    wait_until("the teacher to connect", || link.connected()).await;
+    let mut env = RemoteEnv::new(
+        "slow",
+        "remote-1",
+        connect(&url, Duration::from_secs(5)).await.unwrap(),
+        None,
+    );
+    let start = Instant::now();
+    let reply = env.decide(items(1)).await.unwrap();
+    assert_eq!(reply.decisions[0].teacher_action, BRAKE);
+    assert!(
+        start.elapsed() < Duration::from_millis(190),
+        "did not wait for the late answer"
+    );
+    assert_eq!(
+        link.counters
+            .late
+            .load(std::sync::atomic::Ordering::Relaxed),
+        1
+    );
+}
