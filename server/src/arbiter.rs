@@ -110,12 +110,37 @@ pub struct ArbiterCounters {
     pub ensemble_updates: u64,
 }
 
+/// A teacher the arbiter can run itself, from observations alone.
+pub enum HostedTeacher {
+    /// A policy checkpoint, driven deterministically (`tanh(mean)`).
+    Policy(SquashedGaussian<f32>),
+    /// The rule-based Pendulum controller.
+    Pendulum(ts2c_sim::pendulum_teacher::PendulumTeacher),
+}
+
+impl HostedTeacher {
+    fn dims(&self) -> Option<(usize, usize)> {
+        match self {
+            Self::Policy(p) => Some((p.obs_dim(), p.act_dim())),
+            Self::Pendulum(_) => Some((3, 1)),
+        }
+    }
+
+    /// Writes `[batch, act_dim]` actions for `[batch, obs_dim]` observations.
+    pub fn act(&self, obs: &[f32], batch: usize, cache: &mut PolicyCache<f32>, out: &mut [f32]) {
+        match self {
+            Self::Policy(p) => p.deterministic(obs, batch, cache, out),
+            Self::Pendulum(t) => t.act(obs, batch, out),
+        }
+    }
+}
+
 /// Teacher, ensemble and rule.
 pub struct Arbiter {
     config: ArbiterConfig,
     ensemble: QEnsemble<f32>,
     rule: Box<dyn InterventionRule<f32>>,
-    teacher: Option<SquashedGaussian<f32>>,
+    teacher: Option<HostedTeacher>,
     teacher_cache: PolicyCache<f32>,
     store: ReplayStore<f32>,
     batch: Batch<f32>,
@@ -131,21 +156,18 @@ impl Arbiter {
     ///
     /// # Errors
     /// [`ServiceError::InvalidArgument`] on zero dimensions or a teacher of other dimensions.
-    pub fn new(config: ArbiterConfig, teacher: Option<SquashedGaussian<f32>>) -> Result<Self> {
+    pub fn new(config: ArbiterConfig, teacher: Option<HostedTeacher>) -> Result<Self> {
         if config.obs_dim == 0 || config.act_dim == 0 || config.max_batch == 0 {
             return Err(ServiceError::InvalidArgument(
                 "arbiter needs positive obs_dim, act_dim and max_batch".into(),
             ));
         }
-        if let Some(t) = &teacher
-            && (t.obs_dim(), t.act_dim()) != (config.obs_dim, config.act_dim)
+        if let Some((od, ad)) = teacher.as_ref().and_then(HostedTeacher::dims)
+            && (od, ad) != (config.obs_dim, config.act_dim)
         {
             return Err(ServiceError::InvalidArgument(format!(
-                "teacher is obs {} / act {}, the run is obs {} / act {}",
-                t.obs_dim(),
-                t.act_dim(),
-                config.obs_dim,
-                config.act_dim
+                "teacher is obs {od} / act {ad}, the run is obs {} / act {}",
+                config.obs_dim, config.act_dim
             )));
         }
         let ensemble = QEnsemble::new(
@@ -207,7 +229,7 @@ impl Arbiter {
             (Some(t), _) => t,
             (None, Some(policy)) => {
                 self.teacher_buf.resize(q.batch * ad, 0.0);
-                policy.deterministic(
+                policy.act(
                     &q.obs,
                     q.batch,
                     &mut self.teacher_cache,
@@ -330,9 +352,8 @@ impl Arbiter {
         match &self.teacher {
             Some(policy) => {
                 let cache = &mut self.teacher_cache;
-                let mut ask = |obs: &[f32], n: usize, out: &mut [f32]| {
-                    policy.deterministic(obs, n, cache, out)
-                };
+                let mut ask =
+                    |obs: &[f32], n: usize, out: &mut [f32]| policy.act(obs, n, cache, out);
                 self.ensemble
                     .update(&self.batch, NextAction::Teacher(&mut ask))?;
             }

@@ -96,6 +96,31 @@ pub struct OwnedTransition {
     pub takeover_next: bool,
 }
 
+impl OwnedTransition {
+    /// The borrowed form the replay store takes (`next_teacher_action` falls back to `teacher_action`).
+    pub fn as_transition(&self) -> Transition<'_, f32> {
+        let next_teacher = if self.next_teacher_action.is_empty() {
+            &self.teacher_action
+        } else {
+            &self.next_teacher_action
+        };
+        Transition {
+            obs: &self.obs,
+            next_obs: &self.next_obs,
+            behavior_action: &self.behavior_action,
+            student_action: &self.student_action,
+            teacher_action: &self.teacher_action,
+            next_teacher_action: next_teacher,
+            reward: self.reward,
+            cost: self.cost,
+            terminated: self.terminated,
+            truncated: self.truncated,
+            takeover: self.takeover,
+            takeover_next: self.takeover_next,
+        }
+    }
+}
+
 /// Counters a learner reports.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct LearnerCounters {
@@ -189,26 +214,8 @@ impl Learner {
                 duplicates += 1;
                 continue;
             }
-            let next_teacher = if t.next_teacher_action.is_empty() {
-                &t.teacher_action
-            } else {
-                &t.next_teacher_action
-            };
             self.store
-                .push(&Transition {
-                    obs: &t.obs,
-                    next_obs: &t.next_obs,
-                    behavior_action: &t.behavior_action,
-                    student_action: &t.student_action,
-                    teacher_action: &t.teacher_action,
-                    next_teacher_action: next_teacher,
-                    reward: t.reward,
-                    cost: t.cost,
-                    terminated: t.terminated,
-                    truncated: t.truncated,
-                    takeover: t.takeover,
-                    takeover_next: t.takeover_next,
-                })
+                .push(&t.as_transition())
                 .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
             self.last_seq.insert(key, t.seq);
             accepted += 1;

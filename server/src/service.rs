@@ -16,6 +16,7 @@ use crate::teacher_link::TeacherLink;
 /// Requests the arbiter thread serves.
 enum Job {
     Decide(DecideQuery, oneshot::Sender<Result<pb::DecideResponse>>),
+    Observe(Vec<crate::learner::OwnedTransition>),
 }
 
 /// Counts of refused requests, by gRPC code.
@@ -103,6 +104,13 @@ impl ArbiterHandle {
                             let _enter = span.enter();
                             let _ = reply.send(decide(&mut arbiter, &q));
                         }
+                        Job::Observe(batch) => {
+                            for t in &batch {
+                                if let Err(e) = arbiter.observe(&t.as_transition()) {
+                                    tracing::warn!(error = %e, "transition refused by the arbiter");
+                                }
+                            }
+                        }
                     }
                 }
             })
@@ -148,6 +156,21 @@ impl ArbiterHandle {
     /// The external teacher's link, when one is configured.
     pub fn teacher_link(&self) -> Option<&TeacherLink> {
         self.external.as_ref().map(|e| &e.link)
+    }
+
+    /// Feeds transitions to the ensemble's store (it trains on them during warmup).
+    ///
+    /// # Errors
+    /// [`ServiceError::DeadlineExceeded`] when the queue stays full; [`ServiceError::Unavailable`] after shutdown.
+    ///
+    /// # Cancel safety
+    /// Cancel safe: nothing is queued unless the send completes.
+    pub async fn observe(&self, batch: Vec<crate::learner::OwnedTransition>) -> Result<()> {
+        match tokio::time::timeout(self.timeout, self.tx.send(Job::Observe(batch))).await {
+            Err(_) => Err(ServiceError::DeadlineExceeded("arbiter queue full".into())),
+            Ok(Err(_)) => Err(ServiceError::Unavailable("arbiter stopped".into())),
+            Ok(Ok(())) => Ok(()),
+        }
     }
 
     /// Run id served.

@@ -10,6 +10,7 @@ pub mod driving;
 pub mod env;
 pub mod error;
 pub mod pendulum;
+pub mod pendulum_teacher;
 pub mod train;
 
 pub use env::{BatchedEnv, BoxSpace, StepBatch};
