@@ -208,6 +208,9 @@ pub fn transitions(
                     )));
                 }
             }
+            if !t.next_teacher_action.is_empty() {
+                check_floats("next_teacher_action", i, &t.next_teacher_action, ad)?;
+            }
             for (name, v) in [("reward", t.reward), ("cost", t.cost)] {
                 if !v.is_finite() {
                     return Err(ServiceError::InvalidArgument(format!(
@@ -224,7 +227,7 @@ pub fn transitions(
                 behavior_action: t.behavior_action.clone(),
                 student_action: t.student_action.clone(),
                 teacher_action: t.teacher_action.clone(),
-                next_teacher_action: Vec::new(),
+                next_teacher_action: t.next_teacher_action.clone(),
                 reward: t.reward,
                 cost: t.cost,
                 terminated: t.terminated,

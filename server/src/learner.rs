@@ -132,6 +132,8 @@ pub struct LearnerCounters {
     pub updates: u64,
     /// Policy version (bumped every `sync_every` updates).
     pub policy_version: u64,
+    /// Stored transitions with `takeover(s')` set: the ones the penalty applies to.
+    pub takeover_next: u64,
 }
 
 /// Replay store and student.
@@ -218,6 +220,7 @@ impl Learner {
                 .push(&t.as_transition())
                 .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
             self.last_seq.insert(key, t.seq);
+            self.counters.takeover_next += u64::from(t.takeover_next);
             accepted += 1;
         }
         self.counters.accepted += accepted;
@@ -280,6 +283,7 @@ impl Learner {
         ck.set_meta("learner.accepted", self.counters.accepted);
         ck.set_meta("learner.duplicates", self.counters.duplicates);
         ck.set_meta("learner.policy_version", self.counters.policy_version);
+        ck.set_meta("learner.takeover_next", self.counters.takeover_next);
         let seqs: Vec<String> = self
             .last_seq
             .iter()
@@ -305,6 +309,7 @@ impl Learner {
             duplicates: ck.meta("learner.duplicates")?,
             updates: self.sac.updates,
             policy_version: ck.meta("learner.policy_version")?,
+            takeover_next: ck.meta("learner.takeover_next")?,
         };
         let raw: String = ck.meta("learner.last_seq")?;
         self.last_seq = raw

@@ -146,6 +146,8 @@ fn stats(learner: &Learner, rejected: u64) -> pb::LearnerStats {
         actor_loss: s.actor_loss,
         alpha: s.alpha,
         rejected,
+        takeover_next: c.takeover_next,
+        policy_version: c.policy_version,
     }
 }
 

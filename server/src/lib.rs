@@ -9,12 +9,14 @@
 
 pub mod arbiter;
 pub mod convert;
+pub mod embedded;
 pub mod error;
 pub mod grpc;
 pub mod learner;
 pub mod learner_service;
 pub mod service;
 pub mod teacher_link;
+pub mod worker;
 pub mod zenoh_io;
 
 pub use error::{Result, ServiceError};

@@ -9,6 +9,7 @@ mod bench_decide;
 mod cli;
 mod eval;
 mod render;
+mod train;
 
 /// Guarded policy optimisation with imperfect teachers.
 #[derive(Parser)]
@@ -26,6 +27,8 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Draw an episode (GIF) or a scene (PNG) from above.
     Render(render::RenderArgs),
+    /// Train with every role in this process (the embedded default).
+    Train(train::TrainArgs),
 }
 
 fn run() -> anyhow::Result<ExitCode> {
@@ -34,6 +37,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Command::Bench(args) => bench::run(&args)?,
         Command::Eval(args) => eval::run(&args)?,
         Command::Render(args) => render::run(&args)?,
+        Command::Train(args) => train::run(&args)?,
     }
     Ok(ExitCode::SUCCESS)
 }

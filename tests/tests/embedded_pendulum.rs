@@ -1,0 +1,90 @@
+//! An embedded run on Pendulum with in-process servers: a short warmup, then
+//! TS2C; transitions, takeover flags, the penalty and policy updates all flow,
+//! and the run directory is complete.
+
+use ts2c_core::{Checkpoint, EnsembleConfig, RuleConfig, SacConfig, SquashedGaussian};
+use ts2c_server::embedded::{Task, TrainConfig, train};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn embedded_pendulum_run_flows_end_to_end() {
+    let runs = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        name: "pendulum-ci".into(),
+        runs_dir: runs.path().to_path_buf(),
+        task: Task::Pendulum,
+        teacher: "pendulum-mediocre".into(),
+        rule: RuleConfig::ts2c(),
+        total_steps: 1200,
+        num_envs: 2,
+        warmup_steps: 400,
+        sac: SacConfig {
+            hidden: vec![32, 32],
+            batch_size: 64,
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            alpha_lr: 1e-3,
+            ..SacConfig::default()
+        },
+        ensemble: EnsembleConfig {
+            members: 3,
+            hidden: vec![32],
+            batch_size: 64,
+            ..EnsembleConfig::default()
+        },
+        learning_starts: 200,
+        max_ahead: 64,
+        sync_every: 50,
+        eval_every: 400,
+        eval_episodes: 1,
+        final_eval_episodes: 2,
+        ..TrainConfig::default()
+    };
+    let mut lines = Vec::new();
+    let report = train(&cfg, |l| lines.push(l.to_string()))
+        .await
+        .expect("run");
+    assert_eq!(report.env_steps, 1200);
+    assert!(
+        report.updates >= 1000 - 64,
+        "one update per step after learning_starts: {}",
+        report.updates
+    );
+    assert!(
+        report.penalised_transitions > 0,
+        "warmup takeovers reach the learner as takeover(s')"
+    );
+    assert!(
+        report.policy_version >= 10 && report.worker_policy_version > 0,
+        "policies flow to the worker"
+    );
+    assert!(report.student.reward.is_finite() && report.teacher.reward < 0.0);
+    assert_eq!(
+        lines.len(),
+        3,
+        "one progress line per evaluation: {lines:?}"
+    );
+
+    let dir = runs.path().join("pendulum-ci");
+    let config = std::fs::read_to_string(dir.join("config.toml")).unwrap();
+    let back: TrainConfig = toml::from_str(&config).unwrap();
+    assert_eq!(back, cfg, "the resolved config round-trips");
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert!(rows[0].starts_with(
+        "step,train_reward,train_cost,takeover_rate,test_reward,test_success,test_cost,alpha"
+    ));
+    assert_eq!(rows.len(), 4, "{csv}");
+    let report_md = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    assert!(
+        report_md.contains("| student |")
+            && report_md
+                .trim_end()
+                .lines()
+                .last()
+                .unwrap()
+                .starts_with("| teacher |")
+    );
+    let ck = Checkpoint::load(&dir.join("checkpoints").join("policy.safetensors")).unwrap();
+    let policy: SquashedGaussian<f32> = SquashedGaussian::from_checkpoint(&ck).unwrap();
+    assert_eq!((policy.obs_dim(), policy.act_dim()), (3, 1));
+}
