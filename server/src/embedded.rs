@@ -372,6 +372,7 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
     let (mut steps, mut next_eval, mut takeovers_after, mut steps_after) =
         (0u64, cfg.eval_every, 0u64, 0u64);
     let mut train_cost = 0.0;
+    let (mut gap_sum, mut var_sum, mut decided) = (0.0f64, 0.0f64, 0u64);
     let mut warmup_end: Option<Instant> = None;
     let n = cfg.num_envs as u64;
     while steps < cfg.total_steps {
@@ -384,6 +385,11 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
             warmup_end.get_or_insert_with(Instant::now);
             takeovers_after += out.takeovers as u64;
             steps_after += n;
+            for d in &resp.decisions {
+                gap_sum += d.mean_dq;
+                var_sum += d.q_student_var;
+                decided += 1;
+            }
         }
         if !out.transitions.is_empty() {
             let push = pb::PushTransitionsRequest {
@@ -440,15 +446,19 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
             )
             .map_err(|e| io_err(&csv_path, e))?;
             csv.flush().map_err(|e| io_err(&csv_path, e))?;
+            let k = decided.max(1) as f64;
             progress(&format!(
-                "step {steps}/{}  test reward {:.1}  success {:.2}  takeover {:.3}  updates {}  {:.0}s",
+                "step {steps}/{}  test reward {:.1}  success {:.2}  takeover {:.3}  mean dQ {:.3}  var Q {:.3}  updates {}  {:.0}s",
                 cfg.total_steps,
                 test.reward,
                 test.success,
                 row.takeover_rate,
+                gap_sum / k,
+                var_sum / k,
                 stats.updates,
                 start.elapsed().as_secs_f64()
             ));
+            (gap_sum, var_sum, decided) = (0.0, 0.0, 0);
         }
     }
     let final_student = evaluate_student(cfg, &student, cfg.final_eval_episodes)?;

@@ -110,7 +110,8 @@ impl LearnerHandle {
         self.call(Job::Push(batch, tx), rx).await?
     }
 
-    /// The current policy; its bytes are empty when its version is not above `newer_than`.
+    /// The current policy; its bytes are empty when its version is not above `newer_than`
+    /// (`newer_than = 0` always gets the bytes).
     ///
     /// # Errors
     /// Deadline or shutdown errors.
@@ -192,7 +193,7 @@ fn serve(mut learner: Learner, mut rx: mpsc::Receiver<Job>, rejected: Arc<Atomic
             Some(Job::Policy(newer_than, reply)) => {
                 let policy = learner.policy().map(|(version, bytes)| pb::Policy {
                     version,
-                    safetensors: if version > newer_than {
+                    safetensors: if newer_than == 0 || version > newer_than {
                         bytes
                     } else {
                         Vec::new()
