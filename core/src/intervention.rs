@@ -136,8 +136,8 @@ impl RuleConfig {
                     pairs: Pairs::default(),
                 })
             }
-            Self::None => Box::new(NeverRule),
-            Self::Always => Box::new(AlwaysRule),
+            Self::None => Box::new(ConstantRule { takeover: false }),
+            Self::Always => Box::new(ConstantRule { takeover: true }),
         })
     }
 }
@@ -504,33 +504,14 @@ impl<T: Real> InterventionRule<T> for ImportanceRule<T> {
     }
 }
 
-/// The teacher never takes over (plain SAC).
-struct NeverRule;
-
-impl<T: Real> InterventionRule<T> for NeverRule {
-    fn name(&self) -> &'static str {
-        "none"
-    }
-
-    fn decide(
-        &mut self,
-        ens: &mut QEnsemble<T>,
-        q: &DecisionQuery<'_, T>,
-        out: &mut Vec<Decision>,
-    ) -> Result<()> {
-        check_query(q, ens.obs_dim(), ens.act_dim())?;
-        out.clear();
-        out.extend((0..q.batch).map(|_| Decision::plain(false, Branch::Student)));
-        Ok(())
-    }
+/// A rule with a fixed answer: `none` (plain SAC) and `always` (the teacher drives).
+struct ConstantRule {
+    takeover: bool,
 }
 
-/// The teacher always takes over.
-struct AlwaysRule;
-
-impl<T: Real> InterventionRule<T> for AlwaysRule {
+impl<T: Real> InterventionRule<T> for ConstantRule {
     fn name(&self) -> &'static str {
-        "always"
+        if self.takeover { "always" } else { "none" }
     }
 
     fn decide(
@@ -540,8 +521,13 @@ impl<T: Real> InterventionRule<T> for AlwaysRule {
         out: &mut Vec<Decision>,
     ) -> Result<()> {
         check_query(q, ens.obs_dim(), ens.act_dim())?;
+        let branch = if self.takeover {
+            Branch::Always
+        } else {
+            Branch::Student
+        };
         out.clear();
-        out.extend((0..q.batch).map(|_| Decision::plain(true, Branch::Always)));
+        out.extend((0..q.batch).map(|_| Decision::plain(self.takeover, branch)));
         Ok(())
     }
 }

@@ -238,3 +238,27 @@ pub fn transitions(
         })
         .collect()
 }
+
+/// Converts transitions to their wire form (for `Learner.PushTransitions` or zenoh).
+pub fn transitions_to_wire(transitions: &[crate::learner::OwnedTransition]) -> Vec<pb::Transition> {
+    transitions
+        .iter()
+        .map(|t| pb::Transition {
+            worker_id: t.worker_id.clone(),
+            env_id: t.env_id,
+            seq: t.seq,
+            obs: t.obs.clone(),
+            next_obs: t.next_obs.clone(),
+            behavior_action: t.behavior_action.clone(),
+            student_action: t.student_action.clone(),
+            teacher_action: t.teacher_action.clone(),
+            reward: t.reward,
+            cost: t.cost,
+            terminated: t.terminated,
+            truncated: t.truncated,
+            takeover: t.takeover,
+            takeover_next: t.takeover_next,
+            next_teacher_action: t.next_teacher_action.clone(),
+        })
+        .collect()
+}

@@ -17,7 +17,7 @@ use crate::error::{Result, ServiceError};
 use crate::learner::{Learner, LearnerConfig};
 use crate::learner_service::LearnerHandle;
 use crate::service::ArbiterHandle;
-use crate::worker::{EpisodeStats, Worker, WorkerEnv, to_wire};
+use crate::worker::{EpisodeStats, Worker, WorkerEnv};
 
 /// Which task a run trains on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -394,7 +394,7 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
         if !out.transitions.is_empty() {
             let push = pb::PushTransitionsRequest {
                 run_id: cfg.name.clone(),
-                transitions: to_wire(&out.transitions),
+                transitions: crate::convert::transitions_to_wire(&out.transitions),
             };
             learner.push(&push).await?;
         }

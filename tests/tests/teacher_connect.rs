@@ -115,10 +115,7 @@ async fn external_teacher_answers_then_the_fallback_takes_over() {
         "{:?}",
         reply.decisions
     );
-    assert!(
-        took < Duration::from_secs(1),
-        "fallback took {took:?}"
-    );
+    assert!(took < Duration::from_secs(1), "fallback took {took:?}");
     let c = &link.counters;
     assert_eq!(c.answered.load(std::sync::atomic::Ordering::Relaxed), 1);
     assert!(
