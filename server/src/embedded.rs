@@ -369,6 +369,7 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
     let mut csv = std::fs::File::create(&csv_path).map_err(|e| io_err(&csv_path, e))?;
     writeln!(csv, "{CSV_HEADER}").map_err(|e| io_err(&csv_path, e))?;
     let mut window: Vec<EpisodeStats> = Vec::new();
+    let mut rows: Vec<Row> = Vec::new();
     let (mut steps, mut next_eval, mut takeovers_after, mut steps_after) =
         (0u64, cfg.eval_every, 0u64, 0u64);
     let mut train_cost = 0.0;
@@ -446,6 +447,8 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
             )
             .map_err(|e| io_err(&csv_path, e))?;
             csv.flush().map_err(|e| io_err(&csv_path, e))?;
+            rows.push(row);
+            write_plots(&dir, &rows)?;
             let k = decided.max(1) as f64;
             progress(&format!(
                 "step {steps}/{}  test reward {:.1}  success {:.2}  takeover {:.3}  mean dQ {:.3}  var Q {:.3}  updates {}  {:.0}s",
@@ -501,6 +504,33 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
     Ok(report)
 }
 
+/// The three curves of a run as PNG files: test reward, training cost and takeover rate against steps.
+fn write_plots(dir: &Path, rows: &[Row]) -> Result<()> {
+    let xs: Vec<f64> = rows.iter().map(|r| r.step as f64).collect();
+    let curves: [(&str, &str, Vec<f64>); 3] = [
+        (
+            "test_reward.png",
+            "TEST REWARD",
+            rows.iter().map(|r| r.test.reward).collect(),
+        ),
+        (
+            "train_cost.png",
+            "TRAINING COST PER EPISODE",
+            rows.iter().map(|r| r.train_cost).collect(),
+        ),
+        (
+            "takeover_rate.png",
+            "TAKEOVER RATE",
+            rows.iter().map(|r| r.takeover_rate).collect(),
+        ),
+    ];
+    for (file, title, ys) in curves {
+        ts2c_sim::plot::line_plot(title, &xs, &ys, &dir.join(file))
+            .map_err(|e| ServiceError::Transport(format!("{file}: {e}")))?;
+    }
+    Ok(())
+}
+
 fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> {
     let path = dir.join("report.md");
     let text = format!(
@@ -509,7 +539,8 @@ fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> {
          {updates} student updates, {wall:.0} s wall ({sps:.1} env steps/s after warmup).\n\n\
          Training: takeover rate after warmup {to:.3}, total training cost {cost:.1}, \
          {pen} transitions penalised for a takeover at s'.\n\
-         Per-evaluation metrics: `metrics.csv`; resolved config: `config.toml`; \
+         Per-evaluation metrics: `metrics.csv` (plots: `test_reward.png`, `train_cost.png`, \
+         `takeover_rate.png`); resolved config: `config.toml`; \
          policy: `checkpoints/policy.safetensors`.\n\n\
          ## Test scores ({eps} held-out episodes)\n\n\
          | | reward | success | cost |\n|---|---|---|---|\n\

@@ -11,6 +11,7 @@ pub mod env;
 pub mod error;
 pub mod pendulum;
 pub mod pendulum_teacher;
+pub mod plot;
 pub mod train;
 
 pub use env::{BatchedEnv, BoxSpace, StepBatch};

@@ -84,6 +84,13 @@ async fn embedded_pendulum_run_flows_end_to_end() {
                 .unwrap()
                 .starts_with("| teacher |")
     );
+    for plot in ["test_reward.png", "train_cost.png", "takeover_rate.png"] {
+        assert_eq!(
+            &std::fs::read(dir.join(plot)).unwrap()[1..4],
+            b"PNG",
+            "{plot}"
+        );
+    }
     let ck = Checkpoint::load(&dir.join("checkpoints").join("policy.safetensors")).unwrap();
     let policy: SquashedGaussian<f32> = SquashedGaussian::from_checkpoint(&ck).unwrap();
     assert_eq!((policy.obs_dim(), policy.act_dim()), (3, 1));

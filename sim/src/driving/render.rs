@@ -104,7 +104,7 @@ pub struct Frame {
 }
 
 impl Frame {
-    fn new(width: usize, height: usize) -> Self {
+    pub(crate) fn new(width: usize, height: usize) -> Self {
         Self {
             width,
             height,
@@ -146,7 +146,7 @@ impl Frame {
     }
 
     /// Draws a line of `width` pixels between two pixel positions.
-    fn line(&mut self, a: [f32; 2], b: [f32; 2], width: f32, color: Color) {
+    pub(crate) fn line(&mut self, a: [f32; 2], b: [f32; 2], width: f32, color: Color) {
         let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
         let len = (dx * dx + dy * dy).sqrt().max(1e-3);
         let (nx, ny) = (-dy / len * 0.5 * width, dx / len * 0.5 * width);
@@ -162,7 +162,7 @@ impl Frame {
     }
 
     /// Writes `text` with its top-left corner at pixel `(x, y)`, `scale` pixels per font dot.
-    fn text(&mut self, x: usize, y: usize, text: &str, scale: usize, color: Color) {
+    pub(crate) fn text(&mut self, x: usize, y: usize, text: &str, scale: usize, color: Color) {
         let mut cx = x;
         for ch in text.chars() {
             let g = glyph(ch.to_ascii_uppercase());
@@ -185,7 +185,7 @@ impl Frame {
     }
 
     /// Fills a pixel rectangle.
-    fn rect(&mut self, x: usize, y: usize, w: usize, h: usize, color: Color) {
+    pub(crate) fn rect(&mut self, x: usize, y: usize, w: usize, h: usize, color: Color) {
         for yy in y..(y + h).min(self.height) {
             let row = yy * self.width;
             self.pixels[row + x.min(self.width)..row + (x + w).min(self.width)].fill(color as u8);
