@@ -138,6 +138,8 @@ pub struct RunReport {
     pub penalised_transitions: u64,
     /// Final policy version.
     pub policy_version: u64,
+    /// Teacher Q-ensemble updates (all in warmup unless configured otherwise).
+    pub ensemble_updates: u64,
     /// Policy version the worker acted with at the end.
     pub worker_policy_version: u64,
     /// The student's final test score.
@@ -374,12 +376,14 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
         (0u64, cfg.eval_every, 0u64, 0u64);
     let mut train_cost = 0.0;
     let (mut gap_sum, mut var_sum, mut decided) = (0.0f64, 0.0f64, 0u64);
+    let mut ensemble_updates = 0;
     let mut warmup_end: Option<Instant> = None;
     let n = cfg.num_envs as u64;
     while steps < cfg.total_steps {
         let req = worker.propose();
         let resp = arbiter.decide(&req).await?;
         let out = worker.apply(&req, &resp)?;
+        ensemble_updates = resp.ensemble_updates;
         if resp.warmup {
             arbiter.observe(out.transitions.clone()).await?;
         } else {
@@ -491,6 +495,7 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
         train_cost,
         penalised_transitions: stats.takeover_next,
         policy_version: stats.policy_version,
+        ensemble_updates,
         worker_policy_version: worker.policy_version(),
         student: final_student,
         teacher,
