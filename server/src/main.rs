@@ -33,6 +33,13 @@ enum Command {
 
 fn run() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
+    // Logs go to stderr; RUST_LOG overrides the default of warnings and errors.
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
     match cli.command {
         Command::Bench(args) => bench::run(&args)?,
         Command::Eval(args) => eval::run(&args)?,
