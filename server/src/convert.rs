@@ -32,6 +32,19 @@ fn check_floats(what: &str, index: usize, v: &[f32], want: usize) -> Result<()> 
     Ok(())
 }
 
+/// NOT_FOUND unless a request's run id is the one this `service` serves.
+///
+/// # Errors
+/// [`ServiceError::NotFound`] naming both ids.
+pub fn check_run(requested: &str, served: &str, service: &str) -> Result<()> {
+    if requested == served {
+        return Ok(());
+    }
+    Err(ServiceError::NotFound(format!(
+        "run {requested:?} (this {service} serves run {served:?})"
+    )))
+}
+
 /// Checks a decide request against the run and flattens it into a [`DecideQuery`].
 ///
 /// # Errors
@@ -40,12 +53,7 @@ fn check_floats(what: &str, index: usize, v: &[f32], want: usize) -> Result<()> 
 /// wrong lengths, non-finite values, actions outside [-1, 1], or teacher actions
 /// or samples given for some items only.
 pub fn decide_query(req: &pb::DecideRequest, run_id: &str, limits: Limits) -> Result<DecideQuery> {
-    if req.run_id != run_id {
-        return Err(ServiceError::NotFound(format!(
-            "run {:?} (this arbiter serves run {run_id:?})",
-            req.run_id
-        )));
-    }
+    check_run(&req.run_id, run_id, "arbiter")?;
     let n = req.items.len();
     if n == 0 {
         return Err(ServiceError::InvalidArgument("empty batch".into()));
@@ -169,12 +177,7 @@ pub fn transitions(
     limits: Limits,
     max_push: usize,
 ) -> Result<Vec<crate::learner::OwnedTransition>> {
-    if req.run_id != run_id {
-        return Err(ServiceError::NotFound(format!(
-            "run {:?} (this learner serves run {run_id:?})",
-            req.run_id
-        )));
-    }
+    check_run(&req.run_id, run_id, "learner")?;
     let n = req.transitions.len();
     if n == 0 {
         return Err(ServiceError::InvalidArgument("empty push".into()));

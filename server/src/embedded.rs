@@ -119,6 +119,16 @@ pub struct Score {
     pub cost: f64,
 }
 
+impl From<&driving::EvalSummary> for Score {
+    fn from(s: &driving::EvalSummary) -> Self {
+        Self {
+            reward: s.mean_reward,
+            success: s.success_rate,
+            cost: s.mean_cost,
+        }
+    }
+}
+
 /// What a run did.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
 pub struct RunReport {
@@ -190,11 +200,7 @@ fn evaluate(
                 || {},
             )
             .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
-            Ok(Score {
-                reward: s.mean_reward,
-                success: s.success_rate,
-                cost: s.mean_cost,
-            })
+            Ok(Score::from(&s))
         }
         Task::Pendulum => {
             let mut total = 0.0;
@@ -243,11 +249,7 @@ fn evaluate_teacher(cfg: &TrainConfig) -> Result<Score> {
                 &cfg.teacher,
             )
             .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
-            Ok(Score {
-                reward: s.mean_reward,
-                success: s.success_rate,
-                cost: s.mean_cost,
-            })
+            Ok(Score::from(&s))
         }
         Task::Pendulum => {
             let t = pendulum_teacher(&cfg.teacher)?;

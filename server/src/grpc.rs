@@ -124,9 +124,7 @@ impl Learner for LearnerGrpc {
         request: Request<pb::GetPolicyRequest>,
     ) -> Result<Response<pb::Policy>, Status> {
         let req = request.get_ref();
-        if req.run_id != self.handle.run_id() {
-            return Err(ServiceError::NotFound(format!("run {:?}", req.run_id)).into());
-        }
+        crate::convert::check_run(&req.run_id, self.handle.run_id(), "learner")?;
         Ok(Response::new(self.handle.policy(req.newer_than).await?))
     }
 
@@ -134,11 +132,7 @@ impl Learner for LearnerGrpc {
         &self,
         request: Request<pb::StatsRequest>,
     ) -> Result<Response<pb::LearnerStats>, Status> {
-        if request.get_ref().run_id != self.handle.run_id() {
-            return Err(
-                ServiceError::NotFound(format!("run {:?}", request.get_ref().run_id)).into(),
-            );
-        }
+        crate::convert::check_run(&request.get_ref().run_id, self.handle.run_id(), "learner")?;
         Ok(Response::new(self.handle.stats().await?))
     }
 }
