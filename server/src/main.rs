@@ -34,8 +34,10 @@ enum Command {
 fn run() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
     // Logs go to stderr; RUST_LOG overrides the default of warnings and errors.
+    // zenoh's router warns that gossip is off on every session: ts2c turns it off on
+    // purpose (peers only use the explicit endpoints), so that notice is silenced.
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,zenoh::net::routing=error"));
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
