@@ -9,6 +9,7 @@ mod bench_decide;
 mod cli;
 mod eval;
 mod render;
+mod teacher_cmd;
 mod train;
 
 /// Guarded policy optimisation with imperfect teachers.
@@ -29,6 +30,8 @@ enum Command {
     Render(render::RenderArgs),
     /// Train with every role in this process (the embedded default).
     Train(train::TrainArgs),
+    /// Run an external teacher that dials into an arbiter (`ts2c teacher serve`).
+    Teacher(teacher_cmd::TeacherArgs),
 }
 
 fn run() -> anyhow::Result<ExitCode> {
@@ -47,6 +50,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Command::Eval(args) => eval::run(&args)?,
         Command::Render(args) => render::run(&args)?,
         Command::Train(args) => train::run(&args)?,
+        Command::Teacher(args) => teacher_cmd::run(&args)?,
     }
     Ok(ExitCode::SUCCESS)
 }
