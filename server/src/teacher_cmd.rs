@@ -37,12 +37,12 @@ struct ServeArgs {
     name: String,
 }
 
+/// Answers `[batch, obs_dim]` observations with `[batch, act_dim]` actions.
+type ActFn = Box<dyn FnMut(&[f32], usize, usize) -> Vec<f32> + Send>;
+
 pub(crate) fn run(args: &TeacherArgs) -> anyhow::Result<()> {
     let TeacherCommand::Serve(args) = &args.command;
-    let mut act: Box<dyn FnMut(&[f32], usize, usize) -> Vec<f32> + Send> = match (
-        &args.policy,
-        &args.teacher,
-    ) {
+    let mut act: ActFn = match (&args.policy, &args.teacher) {
         (Some(path), _) => {
             let policy: SquashedGaussian<f32> = SquashedGaussian::load(path)
                 .with_context(|| format!("loading policy {}", path.display()))?;
