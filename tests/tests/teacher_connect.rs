@@ -153,13 +153,21 @@ async fn a_late_teacher_is_replaced_by_the_fallback_at_the_deadline() {
     }));
     let url = format!("http://{addr}");
     let teacher_url = url.clone();
-    tokio::spawn(async move {
-        let mut t = ExternalTeacher::new("sleepy", |_: &[f32], batch: usize, _: usize| {
-            std::thread::sleep(Duration::from_millis(2000));
-            vec![0.9; batch]
+    // The slow teacher gets its own thread and runtime, as it would be its own
+    // process: its blocking answer must not stall the arbiter's runtime.
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async move {
+            let mut t = ExternalTeacher::new("sleepy", |_: &[f32], batch: usize, _: usize| {
+                std::thread::sleep(Duration::from_millis(2000));
+                vec![0.9; batch]
+            });
+            let channel = connect(&teacher_url, Duration::from_secs(5)).await.unwrap();
+            let _ = t.serve_once(channel, std::future::pending::<()>()).await;
         });
-        let channel = connect(&teacher_url, Duration::from_secs(5)).await.unwrap();
-        let _ = t.serve_once(channel, std::future::pending::<()>()).await;
     });
     wait_until("the teacher to connect", || link.connected()).await;
     let mut env = RemoteEnv::new(
