@@ -338,13 +338,7 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
         ),
         Task::Driving => WorkerEnv::driving(cfg.num_envs, driving_config(cfg), &cfg.teacher)?,
     };
-    let mut worker = Worker::new(
-        "embedded-0",
-        &cfg.name,
-        env,
-        initial_policy.clone(),
-        cfg.seed,
-    );
+    let mut worker = Worker::new("embedded-0", &cfg.name, env, initial_policy, cfg.seed);
     let (stop_grpc, grpc_stopped) = tokio::sync::oneshot::channel::<()>();
     let grpc_task = if cfg.grpc.is_empty() {
         None
@@ -367,7 +361,6 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
             },
         )))
     };
-    let mut student = initial_policy;
 
     let csv_path = dir.join("metrics.csv");
     let mut csv = std::fs::File::create(&csv_path).map_err(|e| io_err(&csv_path, e))?;
@@ -408,22 +401,15 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
         train_cost += out.episodes.iter().map(|e| e.cost).sum::<f64>();
         window.extend(out.episodes);
         steps += n;
-        if steps % (n * 50) == 0 {
+        let evaluating = steps >= next_eval || steps >= cfg.total_steps;
+        // Sync the worker every 50 steps, and before each evaluation so it scores the newest policy.
+        if evaluating || steps % (n * 50) == 0 {
             let policy = learner.policy(worker.policy_version()).await?;
             worker.set_policy(&policy)?;
-            if !policy.safetensors.is_empty() {
-                student = SquashedGaussian::from_checkpoint(&ts2c_core::Checkpoint::from_bytes(
-                    &policy.safetensors,
-                )?)?;
-            }
         }
-        if steps >= next_eval || steps >= cfg.total_steps {
+        if evaluating {
             next_eval += cfg.eval_every;
-            let policy = learner.policy(0).await?;
-            student = SquashedGaussian::from_checkpoint(&ts2c_core::Checkpoint::from_bytes(
-                &policy.safetensors,
-            )?)?;
-            let test = evaluate_student(cfg, &student, cfg.eval_episodes)?;
+            let test = evaluate_student(cfg, worker.policy(), cfg.eval_episodes)?;
             let stats = learner.stats().await?;
             let recent = &window[window.len().saturating_sub(20)..];
             let k = recent.len().max(1) as f64;
@@ -470,7 +456,7 @@ pub async fn train(cfg: &TrainConfig, mut progress: impl FnMut(&str)) -> Result<
             (gap_sum, var_sum, decided) = (0.0, 0.0, 0);
         }
     }
-    let final_student = evaluate_student(cfg, &student, cfg.final_eval_episodes)?;
+    let final_student = evaluate_student(cfg, worker.policy(), cfg.final_eval_episodes)?;
     let teacher = evaluate_teacher(cfg)?;
     let stats = learner.stats().await?;
     let policy = learner.policy(0).await?;

@@ -151,6 +151,11 @@ impl Worker {
         self.pending.len()
     }
 
+    /// The local policy (the student as of [`Worker::policy_version`]).
+    pub fn policy(&self) -> &SquashedGaussian<f32> {
+        &self.policy
+    }
+
     /// Version of the local policy.
     pub fn policy_version(&self) -> u64 {
         self.policy_version
