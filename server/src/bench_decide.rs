@@ -9,7 +9,7 @@ use ts2c_proto::v1 as pb;
 use ts2c_proto::v1::arbiter_client::ArbiterClient;
 use ts2c_server::arbiter::{Arbiter, ArbiterConfig};
 use ts2c_server::service::ArbiterHandle;
-use ts2c_server::zenoh_io::{DecideClient, free_loopback_port, open_session, serve_decide};
+use ts2c_server::zenoh_io::{DecideClient, open_loopback_pair, serve_decide};
 
 use crate::bench::Figure;
 
@@ -98,9 +98,7 @@ async fn measure(budget: Duration) -> anyhow::Result<Vec<Figure>> {
     });
 
     // zenoh: the arbiter's session listens, the worker's connects, over TCP loopback.
-    let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port()?);
-    let arbiter_session = open_session(std::slice::from_ref(&endpoint), &[]).await?;
-    let worker_session = open_session(&[], std::slice::from_ref(&endpoint)).await?;
+    let (arbiter_session, worker_session) = open_loopback_pair().await?;
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let served = handle.clone();
     let server = tokio::spawn(async move {
@@ -110,15 +108,10 @@ async fn measure(budget: Duration) -> anyhow::Result<Vec<Figure>> {
         .await
     });
     let client = DecideClient::new(worker_session, "bench", Duration::from_secs(2));
-    let mut connected = false;
-    for _ in 0..100 {
-        if client.decide(&req16).await.is_ok() {
-            connected = true;
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    anyhow::ensure!(connected, "the zenoh peers did not connect on {endpoint}");
+    client
+        .decide_when_ready(&req16, 100)
+        .await
+        .context("the zenoh peers did not connect")?;
     let lat = latencies(budget, || async {
         client.decide(&req16).await?;
         Ok(())

@@ -158,6 +158,30 @@ impl DecideClient {
         }
     }
 
+    /// Sends `req` until an arbiter answers (peers may still be connecting),
+    /// trying `tries` times 50 ms apart; returns the first answer.
+    ///
+    /// # Errors
+    /// The last error when no arbiter answered.
+    ///
+    /// # Cancel safety
+    /// As [`DecideClient::decide`].
+    pub async fn decide_when_ready(
+        &self,
+        req: &pb::DecideRequest,
+        tries: usize,
+    ) -> Result<pb::DecideResponse> {
+        let mut last = ServiceError::Unavailable(format!("no try on {}", self.key));
+        for _ in 0..tries.max(1) {
+            match self.decide(req).await {
+                Ok(reply) => return Ok(reply),
+                Err(e) => last = e,
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        Err(last)
+    }
+
     /// Decides one batch.
     ///
     /// # Errors
@@ -188,6 +212,18 @@ impl DecideClient {
             )),
         }
     }
+}
+
+/// Two peer sessions on TCP loopback: the first listens on a free port, the
+/// second connects to it (an arbiter and a worker in tests and benchmarks).
+///
+/// # Errors
+/// [`ServiceError::Transport`] when no port is free or a session cannot open.
+pub async fn open_loopback_pair() -> Result<(zenoh::Session, zenoh::Session)> {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port()?);
+    let listener = open_session(std::slice::from_ref(&endpoint), &[]).await?;
+    let connector = open_session(&[], std::slice::from_ref(&endpoint)).await?;
+    Ok((listener, connector))
 }
 
 /// A free TCP port on 127.0.0.1, for an explicit zenoh endpoint in tests and benchmarks.

@@ -8,7 +8,7 @@ use ts2c_proto::v1 as pb;
 use ts2c_server::ServiceError;
 use ts2c_server::arbiter::{Arbiter, ArbiterConfig};
 use ts2c_server::service::ArbiterHandle;
-use ts2c_server::zenoh_io::{DecideClient, free_loopback_port, open_session, serve_decide};
+use ts2c_server::zenoh_io::{DecideClient, open_loopback_pair, serve_decide};
 
 fn item(i: usize) -> pb::DecideItem {
     let x = i as f32 * 0.1;
@@ -38,13 +38,7 @@ async fn worker_batch_decided_over_zenoh_and_bad_input_refused() {
         ..ArbiterConfig::default()
     };
     let handle = ArbiterHandle::spawn(Arbiter::new(config, None).unwrap(), Duration::from_secs(5));
-    let endpoint = format!("tcp/127.0.0.1:{}", free_loopback_port().unwrap());
-    let arbiter_session = open_session(std::slice::from_ref(&endpoint), &[])
-        .await
-        .unwrap();
-    let worker_session = open_session(&[], std::slice::from_ref(&endpoint))
-        .await
-        .unwrap();
+    let (arbiter_session, worker_session) = open_loopback_pair().await.unwrap();
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let served = handle.clone();
     let server = tokio::spawn(async move {
@@ -59,18 +53,10 @@ async fn worker_batch_decided_over_zenoh_and_bad_input_refused() {
         worker_id: "w".into(),
         items: (0..16).map(item).collect(),
     };
-    // The peers may still be connecting: retry briefly until the queryable answers.
-    let mut reply = None;
-    for _ in 0..50 {
-        match client.decide(&req).await {
-            Ok(r) => {
-                reply = Some(r);
-                break;
-            }
-            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
-        }
-    }
-    let reply = reply.expect("arbiter answers over zenoh");
+    let reply = client
+        .decide_when_ready(&req, 100)
+        .await
+        .expect("arbiter answers over zenoh");
     assert_eq!(reply.decisions.len(), 16);
 
     let mut bad = req.clone();
