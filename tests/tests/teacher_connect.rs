@@ -35,10 +35,12 @@ async fn wait_until(what: &str, mut cond: impl FnMut() -> bool) {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn external_teacher_answers_then_the_fallback_takes_over() {
+/// An arbiter for `run_id` (obs 3, act 1, the `always` rule) whose teacher
+/// dials in on the returned link, falling back to [`BRAKE`] after [`DEADLINE`];
+/// served over gRPC on loopback at the returned URL until the test ends.
+async fn start_arbiter(run_id: &str) -> (TeacherLink, String) {
     let config = ArbiterConfig {
-        run_id: "ext".into(),
+        run_id: run_id.into(),
         obs_dim: 3,
         act_dim: 1,
         rule: RuleConfig::Always,
@@ -58,15 +60,17 @@ async fn external_teacher_answers_then_the_fallback_takes_over() {
     let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
         .await
         .unwrap();
-    let (_stop, stopped) = tokio::sync::oneshot::channel::<()>();
     tokio::spawn(ts2c_server::grpc::serve_arbiter(
-        handle.clone(),
+        handle,
         listener,
-        async {
-            let _ = stopped.await;
-        },
+        std::future::pending(),
     ));
-    let url = format!("http://{addr}");
+    (link, format!("http://{addr}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn external_teacher_answers_then_the_fallback_takes_over() {
+    let (link, url) = start_arbiter("ext").await;
 
     // Before any teacher connects, the fallback drives.
     let mut env = RemoteEnv::new(
@@ -126,32 +130,7 @@ async fn external_teacher_answers_then_the_fallback_takes_over() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_late_teacher_is_replaced_by_the_fallback_at_the_deadline() {
-    let config = ArbiterConfig {
-        run_id: "slow".into(),
-        obs_dim: 3,
-        act_dim: 1,
-        rule: RuleConfig::Always,
-        ensemble: EnsembleConfig {
-            members: 2,
-            hidden: vec![8],
-            ..EnsembleConfig::default()
-        },
-        warmup_steps: 0,
-        replay_capacity: 10,
-        ..ArbiterConfig::default()
-    };
-    let link = TeacherLink::default();
-    let handle = ArbiterHandle::spawn(Arbiter::new(config, None).unwrap(), Duration::from_secs(5))
-        .with_external_teacher(link.clone(), DEADLINE, Some(BRAKE.to_vec()))
-        .unwrap();
-    let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
-        .await
-        .unwrap();
-    let (_stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    tokio::spawn(ts2c_server::grpc::serve_arbiter(handle, listener, async {
-        let _ = stopped.await;
-    }));
-    let url = format!("http://{addr}");
+    let (link, url) = start_arbiter("slow").await;
     let teacher_url = url.clone();
     // The slow teacher gets its own thread and runtime, as it would be its own
     // process: its blocking answer must not stall the arbiter's runtime.
