@@ -105,6 +105,7 @@ impl RemoteEnv {
         let req = pb::PushTransitionsRequest {
             run_id: self.run_id.clone(),
             transitions,
+            ..Default::default()
         };
         Ok(learner.push_transitions(req).await?.into_inner())
     }

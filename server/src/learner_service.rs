@@ -24,6 +24,7 @@ enum Job {
     ),
     Policy(u64, oneshot::Sender<Result<pb::Policy>>),
     Stats(oneshot::Sender<pb::LearnerStats>),
+    Checkpoint(std::path::PathBuf, oneshot::Sender<Result<()>>),
 }
 
 /// A cloneable handle to a running learner.
@@ -136,6 +137,22 @@ impl LearnerHandle {
     }
 }
 
+impl LearnerHandle {
+    /// Writes the learner's checkpoint (student, optimisers, counters, seqs, replay) into `dir`,
+    /// between two updates.
+    ///
+    /// # Errors
+    /// I/O errors; deadline or shutdown errors.
+    ///
+    /// # Cancel safety
+    /// Cancelling drops the answer; the checkpoint may still be written.
+    pub async fn checkpoint(&self, dir: &std::path::Path) -> Result<()> {
+        let (tx, rx) = oneshot::channel();
+        self.call(Job::Checkpoint(dir.to_path_buf(), tx), rx)
+            .await?
+    }
+}
+
 fn stats(learner: &Learner, rejected: u64) -> pb::LearnerStats {
     let c = learner.counters();
     let s = learner.last_stats();
@@ -149,6 +166,8 @@ fn stats(learner: &Learner, rejected: u64) -> pb::LearnerStats {
         rejected,
         takeover_next: c.takeover_next,
         policy_version: c.policy_version,
+        updates_owed: learner.updates_owed(),
+        finished: false,
     }
 }
 
@@ -200,6 +219,9 @@ fn serve(mut learner: Learner, mut rx: mpsc::Receiver<Job>, rejected: Arc<Atomic
                     },
                 });
                 let _ = reply.send(policy);
+            }
+            Some(Job::Checkpoint(dir, reply)) => {
+                let _ = reply.send(learner.save(&dir));
             }
             Some(Job::Stats(reply)) => {
                 let _ = reply.send(stats(&learner, rejected.load(Ordering::Relaxed)));

@@ -8,12 +8,15 @@
 //! gRPC status and counted; it never reaches the arbiter or a replay store.
 
 pub mod arbiter;
+pub mod bus;
+pub mod config;
 pub mod convert;
 pub mod embedded;
 pub mod error;
 pub mod grpc;
 pub mod learner;
 pub mod learner_service;
+pub mod recorder;
 pub mod service;
 pub mod teacher_link;
 pub mod worker;

@@ -9,6 +9,7 @@ mod bench_decide;
 mod cli;
 mod eval;
 mod render;
+mod roles_cmd;
 mod teacher_cmd;
 mod train;
 
@@ -30,6 +31,12 @@ enum Command {
     Render(render::RenderArgs),
     /// Train with every role in this process (the embedded default).
     Train(train::TrainArgs),
+    /// Run a run's arbiter (teacher, Q-ensemble, intervention rule) as its own process.
+    Arbiter(roles_cmd::ArbiterArgs),
+    /// Run a run's learner (replay store, SAC student, recorder, evaluator) as its own process.
+    Learner(roles_cmd::LearnerArgs),
+    /// Run one of a run's simulator workers as its own process.
+    Worker(roles_cmd::WorkerArgs),
     /// Run an external teacher that dials into an arbiter (`ts2c teacher serve`).
     Teacher(teacher_cmd::TeacherArgs),
 }
@@ -51,6 +58,9 @@ fn run() -> anyhow::Result<ExitCode> {
         Command::Render(args) => render::run(&args)?,
         Command::Train(args) => train::run(&args)?,
         Command::Teacher(args) => teacher_cmd::run(&args)?,
+        Command::Arbiter(args) => roles_cmd::arbiter(&args)?,
+        Command::Learner(args) => roles_cmd::learner(&args)?,
+        Command::Worker(args) => roles_cmd::worker(&args)?,
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -173,6 +173,23 @@ impl ArbiterHandle {
         }
     }
 
+    /// Checks transitions from the wire (as the learner does) and feeds them to the ensemble's store.
+    ///
+    /// # Errors
+    /// Refusals as [`convert::transitions`] (counted); as [`ArbiterHandle::observe`].
+    ///
+    /// # Cancel safety
+    /// As [`ArbiterHandle::observe`].
+    pub async fn observe_wire(&self, req: &pb::PushTransitionsRequest) -> Result<()> {
+        let limits = Limits {
+            max_batch: usize::MAX,
+            ..self.limits
+        };
+        let batch = convert::transitions(req, &self.run_id, limits, usize::MAX)
+            .inspect_err(|e| self.rejects.count(e))?;
+        self.observe(batch).await
+    }
+
     /// Run id served.
     pub fn run_id(&self) -> &str {
         &self.run_id

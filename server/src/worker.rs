@@ -114,27 +114,39 @@ pub struct Worker {
 }
 
 impl Worker {
-    /// A worker over `env`, starting from `policy`, its episodes seeded from `seed`.
+    /// A worker over `env`, starting from the learner's `policy`, its episodes seeded from `seed`.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when `policy` holds no policy for `env`'s spaces.
     pub fn new(
         worker_id: &str,
         run_id: &str,
         mut env: WorkerEnv,
-        policy: SquashedGaussian<f32>,
+        policy: &pb::Policy,
         seed: u64,
-    ) -> Self {
+    ) -> Result<Self> {
+        let actor = decode_policy(policy)?;
         let e = env.env();
         let n = e.num_envs();
-        let mut obs = vec![0.0; n * e.observation_space().dim()];
+        let (od, ad) = (e.observation_space().dim(), e.action_space().dim());
+        if (actor.obs_dim(), actor.act_dim()) != (od, ad) {
+            return Err(ServiceError::InvalidArgument(format!(
+                "policy for obs {} / act {}, envs have {od} / {ad}",
+                actor.obs_dim(),
+                actor.act_dim()
+            )));
+        }
+        let mut obs = vec![0.0; n * od];
         e.reset(seed, &mut obs);
         for i in 0..n {
             env.episode_started(i);
         }
-        Self {
+        Ok(Self {
             worker_id: worker_id.into(),
             run_id: run_id.into(),
             env,
-            policy,
-            policy_version: 0,
+            policy: actor,
+            policy_version: policy.version,
             cache: PolicyCache::default(),
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x0bad_cafe),
             obs,
@@ -143,7 +155,12 @@ impl Worker {
             pending: (0..n).map(|_| None).collect(),
             seq: vec![0; n],
             episode: vec![(0.0, 0.0, 0, 0); n],
-        }
+        })
+    }
+
+    /// This worker's id (tags its transitions).
+    pub fn worker_id(&self) -> &str {
+        &self.worker_id
     }
 
     /// Envs in the batch.
@@ -169,8 +186,7 @@ impl Worker {
         if policy.version <= self.policy_version || policy.safetensors.is_empty() {
             return Ok(());
         }
-        let ck = Checkpoint::from_bytes(&policy.safetensors)?;
-        let actor = SquashedGaussian::from_checkpoint(&ck)?;
+        let actor = decode_policy(policy)?;
         if actor.net.shape() != self.policy.net.shape() {
             return Err(ServiceError::InvalidArgument(
                 "policy of another shape".into(),
@@ -209,6 +225,32 @@ impl Worker {
             worker_id: self.worker_id.clone(),
             items,
         }
+    }
+
+    /// Ends the run: completes the transitions still waiting for `takeover(s')`
+    /// with the arbiter's decisions on the current states, without stepping.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when the response does not match the batch.
+    pub fn finish(&mut self, resp: &pb::DecideResponse) -> Result<Vec<OwnedTransition>> {
+        if resp.decisions.len() != self.num_envs() {
+            return Err(ServiceError::InvalidArgument(format!(
+                "{} decisions for {} envs",
+                resp.decisions.len(),
+                self.num_envs()
+            )));
+        }
+        Ok(resp
+            .decisions
+            .iter()
+            .zip(&mut self.pending)
+            .filter_map(|(d, pending)| {
+                let mut t = pending.take()?;
+                t.takeover_next = d.takeover;
+                t.next_teacher_action = d.teacher_action.clone();
+                Some(t)
+            })
+            .collect())
     }
 
     /// Applies the arbiter's decisions to the request from [`Worker::propose`]:
@@ -300,4 +342,9 @@ impl Worker {
         self.obs.copy_from_slice(&self.out.obs);
         Ok(output)
     }
+}
+
+fn decode_policy(policy: &pb::Policy) -> Result<SquashedGaussian<f32>> {
+    let ck = Checkpoint::from_bytes(&policy.safetensors)?;
+    Ok(SquashedGaussian::from_checkpoint(&ck)?)
 }

@@ -3,7 +3,7 @@
 //! and the run directory is complete.
 
 use ts2c_core::{Checkpoint, EnsembleConfig, RuleConfig, SacConfig, SquashedGaussian};
-use ts2c_server::embedded::{Task, TrainConfig, train};
+use ts2c_server::embedded::{Progress, Task, TrainConfig, train};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn embedded_pendulum_run_flows_end_to_end() {
@@ -37,12 +37,19 @@ async fn embedded_pendulum_run_flows_end_to_end() {
         eval_every: 400,
         eval_episodes: 1,
         final_eval_episodes: 2,
+        grpc: String::new(),
         ..TrainConfig::default()
     };
     let mut lines = Vec::new();
-    let report = train(&cfg, |l| lines.push(l.to_string()))
-        .await
-        .expect("run");
+    let report = train(&cfg, false, std::future::pending(), |p| {
+        if let Progress::Line(l) = p
+            && l.starts_with("step ")
+        {
+            lines.push(l.to_string());
+        }
+    })
+    .await
+    .expect("run");
     assert_eq!(report.env_steps, 1200);
     assert!(
         report.updates >= 1000 - 64,
@@ -54,10 +61,16 @@ async fn embedded_pendulum_run_flows_end_to_end() {
         "warmup takeovers reach the learner as takeover(s')"
     );
     assert!(
-        report.policy_version >= 10 && report.worker_policy_version > 0,
+        report.policy_version >= 10
+            && report.worker_policy_version > 0
+            && report.resent_batches == 0,
         "policies flow to the worker"
     );
     assert!(report.student.reward.is_finite() && report.teacher.reward < 0.0);
+    assert!(
+        report.ensemble_updates > 0,
+        "warmup transitions train the ensemble"
+    );
     assert_eq!(
         lines.len(),
         3,

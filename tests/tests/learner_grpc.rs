@@ -48,6 +48,7 @@ fn push(seqs: std::ops::Range<u64>) -> pb::PushTransitionsRequest {
     pb::PushTransitionsRequest {
         run_id: "lt".into(),
         transitions: seqs.map(|s| transition(0, s)).collect(),
+        ..Default::default()
     }
 }
 
