@@ -19,24 +19,31 @@ pub enum RuleConfig {
     /// TS2C value-based rule (`ts2c-paper.tex`, eq. `ts2c_to`).
     Ts2c {
         /// Threshold on the mean value gap. Default 1.2 (paper).
+        #[serde(default = "defaults::eps1")]
         eps1: f64,
         /// Threshold on the ensemble variance of the student's value. Default 2.5 (paper).
+        #[serde(default = "defaults::eps2")]
         eps2: f64,
         /// K samples per policy to estimate the expectations; 0 uses the proposed actions. Default 0.
+        #[serde(default)]
         samples: usize,
     },
     /// EGPO-like action-based rule.
     Action {
         /// Takeover when the teacher's density of the student's action is below `1 - free_level`. Default 0.95.
+        #[serde(default = "defaults::free_level")]
         free_level: f64,
         /// Std used for a deterministic teacher. Default 0.2.
+        #[serde(default = "defaults::teacher_std")]
         teacher_std: f64,
     },
     /// Importance Advising: range of Q over sampled teacher actions.
     Importance {
         /// Threshold on `max - min` of Q. Default 2.8 (paper).
+        #[serde(default = "defaults::importance_eps")]
         eps: f64,
         /// Teacher actions sampled per state. Default 10.
+        #[serde(default = "defaults::importance_samples")]
         samples: usize,
     },
     /// Plain SAC: the teacher never takes over.
@@ -45,12 +52,34 @@ pub enum RuleConfig {
     Always,
 }
 
+/// Field defaults of [`RuleConfig`], so a config may name a rule by its `kind` alone.
+mod defaults {
+    pub(super) fn eps1() -> f64 {
+        1.2
+    }
+    pub(super) fn eps2() -> f64 {
+        2.5
+    }
+    pub(super) fn free_level() -> f64 {
+        0.95
+    }
+    pub(super) fn teacher_std() -> f64 {
+        0.2
+    }
+    pub(super) fn importance_eps() -> f64 {
+        2.8
+    }
+    pub(super) fn importance_samples() -> usize {
+        10
+    }
+}
+
 impl RuleConfig {
     /// The TS2C rule with the paper's thresholds.
     pub fn ts2c() -> Self {
         Self::Ts2c {
-            eps1: 1.2,
-            eps2: 2.5,
+            eps1: defaults::eps1(),
+            eps2: defaults::eps2(),
             samples: 0,
         }
     }
@@ -58,16 +87,16 @@ impl RuleConfig {
     /// The action rule with EGPO's free level.
     pub fn action() -> Self {
         Self::Action {
-            free_level: 0.95,
-            teacher_std: 0.2,
+            free_level: defaults::free_level(),
+            teacher_std: defaults::teacher_std(),
         }
     }
 
     /// Importance Advising with the paper's threshold.
     pub fn importance() -> Self {
         Self::Importance {
-            eps: 2.8,
-            samples: 10,
+            eps: defaults::importance_eps(),
+            samples: defaults::importance_samples(),
         }
     }
 

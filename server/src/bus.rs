@@ -33,10 +33,8 @@ use crate::zenoh_io::{self, DecideClient};
 pub const STATUS_PERIOD: Duration = Duration::from_millis(100);
 /// Transition batches a worker may have published without an ack.
 pub const MAX_UNACKED_BATCHES: usize = 4;
-/// A worker re-publishes its unacked batches when none was acked for this long
-/// (the learner drops the duplicates); the wait doubles up to [`MAX_RESEND_AFTER`].
-pub const RESEND_AFTER: Duration = Duration::from_secs(30);
-/// Longest wait between re-publications.
+/// Longest wait between re-publications of unacked batches (the first wait is
+/// the config's `resend_after_s`; each silent wait doubles it).
 pub const MAX_RESEND_AFTER: Duration = Duration::from_secs(300);
 /// How long a role waits for its peers to appear (the arbiter's decide, the learner's policy).
 pub const PEER_WAIT: Duration = Duration::from_secs(120);
@@ -363,6 +361,7 @@ struct Outbox {
     key: String,
     next_batch: u64,
     unacked: VecDeque<(u64, Vec<u8>)>,
+    first_resend_after: Duration,
     resend_after: Duration,
     resent: u64,
 }
@@ -406,7 +405,7 @@ impl Outbox {
                         )));
                     }
                     self.unacked.retain(|(b, _)| *b != ack.batch);
-                    self.resend_after = RESEND_AFTER;
+                    self.resend_after = self.first_resend_after;
                 }
                 Ok(Err(_)) => {
                     return Err(ServiceError::Unavailable("ack subscriber closed".into()));
@@ -425,7 +424,8 @@ impl Outbox {
                             .map_err(transport("re-publishing transitions"))?;
                         self.resent += 1;
                     }
-                    self.resend_after = (self.resend_after * 2).min(MAX_RESEND_AFTER);
+                    self.resend_after =
+                        (self.resend_after * 2).min(MAX_RESEND_AFTER.max(self.first_resend_after));
                 }
             }
         }
@@ -465,11 +465,13 @@ pub async fn run_worker(
         .await
         .map_err(transport("declaring the ack subscriber"))?;
     let decide = DecideClient::new(session.clone(), &cfg.name, crate::config::ARBITER_TIMEOUT);
+    let resend_after = Duration::from_secs_f64(cfg.resend_after_s.max(0.001));
     let mut outbox = Outbox {
         key: keys.transitions(),
         next_batch: 0,
         unacked: VecDeque::new(),
-        resend_after: RESEND_AFTER,
+        first_resend_after: resend_after,
+        resend_after,
         resent: 0,
     };
     let mut counters = WorkerCounters {

@@ -75,6 +75,9 @@ pub struct TrainConfig {
     /// Learner checkpoint (student, optimisers, replay) every this many updates, and on
     /// SIGINT/SIGTERM; 0: only at the end and on signals. Default 10,000.
     pub checkpoint_every: u64,
+    /// A worker publishes its unacknowledged transitions again after this many
+    /// seconds without an ack (a restarted learner drops what it already has). Default 30.
+    pub resend_after_s: f64,
     /// Evaluate the student every this many env steps. Default 10,000.
     pub eval_every: u64,
     /// Evaluation episodes (driving: held-out seeds from 100). Default 10.
@@ -111,6 +114,7 @@ impl Default for TrainConfig {
             max_ahead: 256,
             sync_every: 100,
             checkpoint_every: 10_000,
+            resend_after_s: 30.0,
             eval_every: 10_000,
             eval_episodes: 10,
             final_eval_episodes: 50,
@@ -158,6 +162,12 @@ impl TrainConfig {
         }
         if self.workers == 0 || self.num_envs == 0 {
             return bad("workers and num_envs must be at least 1".into());
+        }
+        if self.resend_after_s.is_nan() || self.resend_after_s <= 0.0 {
+            return bad(format!(
+                "resend_after_s {} must be positive",
+                self.resend_after_s
+            ));
         }
         if self.total_steps == 0 || self.eval_every == 0 {
             return bad("total_steps and eval_every must be at least 1".into());

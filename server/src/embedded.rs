@@ -53,7 +53,8 @@ pub async fn train(
     let arbiter = ArbiterHandle::spawn(cfg.arbiter()?, ARBITER_TIMEOUT);
     let mut learner = cfg.learner()?;
     let ckpt = cfg.learner_checkpoint_dir();
-    if resume && ckpt.join("learner.safetensors").exists() {
+    let resumed = resume && ckpt.join("learner.safetensors").exists();
+    if resumed {
         learner.restore(&ckpt)?;
         progress(Progress::Line(&format!(
             "resumed the learner from {} ({} env steps)",
@@ -101,7 +102,7 @@ pub async fn train(
         })
         .collect();
     let recorded = tokio::select! {
-        r = recorder::run_recorder(&session, cfg, &mut progress) => r,
+        r = recorder::run_recorder(&session, cfg, resumed, &mut progress) => r,
         () = shutdown => Err(ServiceError::Unavailable(format!(
             "interrupted; the learner checkpoints into {}",
             ckpt.display()

@@ -192,7 +192,8 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T> + Send + 'sta
 const WORKERS_DONE_WAIT: Duration = Duration::from_secs(10);
 
 /// Records and evaluates run `cfg` until the learner reports it finished, then
-/// scores the student and the teacher and writes the report.
+/// scores the student and the teacher and writes the report. With `resume`,
+/// rows already in `metrics.csv` are kept and new ones appended.
 ///
 /// # Errors
 /// I/O errors as [`ServiceError::Transport`]; [`ServiceError::Unavailable`]
@@ -203,6 +204,7 @@ const WORKERS_DONE_WAIT: Duration = Duration::from_secs(10);
 pub async fn run_recorder(
     session: &zenoh::Session,
     cfg: &TrainConfig,
+    resume: bool,
     mut progress: impl FnMut(Progress<'_>),
 ) -> Result<RunReport> {
     let start = Instant::now();
@@ -223,13 +225,28 @@ pub async fn run_recorder(
         .map_err(|e| ServiceError::Transport(format!("declaring the status subscriber: {e}")))?;
 
     let csv_path = dir.join("metrics.csv");
-    let mut csv = std::fs::File::create(&csv_path).map_err(|e| io_err(&csv_path, e))?;
-    writeln!(csv, "{CSV_HEADER}").map_err(|e| io_err(&csv_path, e))?;
-    let mut rows: Vec<Row> = Vec::new();
+    let mut rows: Vec<Row> = if resume {
+        read_rows(&csv_path)
+    } else {
+        Vec::new()
+    };
+    let mut csv = if rows.is_empty() {
+        let mut f = std::fs::File::create(&csv_path).map_err(|e| io_err(&csv_path, e))?;
+        writeln!(f, "{CSV_HEADER}").map_err(|e| io_err(&csv_path, e))?;
+        f
+    } else {
+        std::fs::OpenOptions::new()
+            .append(true)
+            .open(&csv_path)
+            .map_err(|e| io_err(&csv_path, e))?
+    };
     let mut episodes: Vec<EpisodeStats> = Vec::new();
     let mut workers: BTreeMap<String, WorkerCounters> = BTreeMap::new();
     let mut after_warmup_since: Option<(Instant, u64)> = None;
     let mut next_eval = cfg.eval_every;
+    while next_eval <= rows.last().map_or(0, |r| r.step) {
+        next_eval += cfg.eval_every;
+    }
     let mut last = pb::LearnerStats::default();
     let mut finished_at: Option<Instant> = None;
     loop {
@@ -395,6 +412,40 @@ async fn evaluate_row(
         critic_loss: stats.critic_loss,
         actor_loss: stats.actor_loss,
     })
+}
+
+/// The rows of an existing `metrics.csv` (none when it is missing or not ours).
+fn read_rows(path: &Path) -> Vec<Row> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Vec::new();
+    };
+    let mut lines = text.lines();
+    if lines.next() != Some(CSV_HEADER) {
+        return Vec::new();
+    }
+    lines
+        .filter_map(|l| {
+            let v: Vec<f64> = l
+                .split(',')
+                .map(str::parse)
+                .collect::<std::result::Result<_, _>>()
+                .ok()?;
+            (v.len() == 10).then(|| Row {
+                step: v[0] as u64,
+                train_reward: v[1],
+                train_cost: v[2],
+                takeover_rate: v[3],
+                test: Score {
+                    reward: v[4],
+                    success: v[5],
+                    cost: v[6],
+                },
+                alpha: v[7],
+                critic_loss: v[8],
+                actor_loss: v[9],
+            })
+        })
+        .collect()
 }
 
 fn append_row(csv: &mut std::fs::File, path: &Path, row: &Row) -> Result<()> {

@@ -120,7 +120,8 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
         let session = session(&args.role).await?;
         let mut learner = cfg.learner()?;
         let ckpt = cfg.learner_checkpoint_dir();
-        if !args.fresh && ckpt.join("learner.safetensors").exists() {
+        let resumed = !args.fresh && ckpt.join("learner.safetensors").exists();
+        if resumed {
             learner
                 .restore(&ckpt)
                 .with_context(|| format!("resuming from {}", ckpt.display()))?;
@@ -161,7 +162,7 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
         );
         let bar = crate::train::progress_bar();
         let recorded = tokio::select! {
-            r = recorder::run_recorder(&session, &cfg, |p| crate::train::show(&bar, p)) => Some(r),
+            r = recorder::run_recorder(&session, &cfg, resumed, |p| crate::train::show(&bar, p)) => Some(r),
             () = cli::shutdown_signal() => None,
         };
         bar.finish_and_clear();

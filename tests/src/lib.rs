@@ -86,3 +86,107 @@ pub async fn channel(addr: SocketAddr) -> tonic::transport::Channel {
         .await
         .expect("connect to in-process server")
 }
+
+/// The `ts2c` binary of this build: `cargo test --workspace` builds it next to
+/// the test executables (`target/<profile>/ts2c`).
+///
+/// # Panics
+/// When it is not there (run `cargo build -p ts2c` or the whole workspace's tests).
+pub fn ts2c_binary() -> std::path::PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let profile_dir = exe
+        .parent()
+        .and_then(std::path::Path::parent)
+        .expect("target/<profile>/deps");
+    let bin = profile_dir.join(format!("ts2c{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        bin.exists(),
+        "{} is missing: run `cargo test --workspace` (it builds the binary) or `cargo build -p ts2c`",
+        bin.display()
+    );
+    bin
+}
+
+/// A `ts2c` role running as a child process, killed when dropped; its stdout
+/// and stderr go to files in `logs` so a failing test can show them.
+pub struct RoleProcess {
+    /// The process.
+    pub child: std::process::Child,
+    /// Its name (for messages).
+    pub name: String,
+    stdout: std::path::PathBuf,
+    stderr: std::path::PathBuf,
+}
+
+impl RoleProcess {
+    /// Starts `ts2c <args>`, logging into `logs/<name>.{out,err}`.
+    pub fn start(name: &str, args: &[String], logs: &std::path::Path) -> Self {
+        let stdout = logs.join(format!("{name}.out"));
+        let stderr = logs.join(format!("{name}.err"));
+        let child = std::process::Command::new(ts2c_binary())
+            .args(args)
+            .env("RUST_LOG", "warn,zenoh=error")
+            .stdout(std::fs::File::create(&stdout).expect("stdout log"))
+            .stderr(std::fs::File::create(&stderr).expect("stderr log"))
+            .spawn()
+            .unwrap_or_else(|e| panic!("starting ts2c {name}: {e}"));
+        Self {
+            child,
+            name: name.into(),
+            stdout,
+            stderr,
+        }
+    }
+
+    /// Its stdout and stderr so far.
+    pub fn output(&self) -> (String, String) {
+        (
+            std::fs::read_to_string(&self.stdout).unwrap_or_default(),
+            std::fs::read_to_string(&self.stderr).unwrap_or_default(),
+        )
+    }
+
+    /// Waits at most `limit` for the process to exit; panics, showing its output, when it
+    /// does not or when it fails. Returns its stdout.
+    pub fn expect_success(&mut self, limit: Duration) -> String {
+        let start = std::time::Instant::now();
+        loop {
+            if let Some(status) = self.child.try_wait().expect("waiting for a role") {
+                let (out, err) = self.output();
+                assert!(
+                    status.success(),
+                    "ts2c {} exited with {status}\nstdout:\n{out}\nstderr:\n{err}",
+                    self.name
+                );
+                return out;
+            }
+            if start.elapsed() > limit {
+                let _ = self.child.kill();
+                let (out, err) = self.output();
+                panic!(
+                    "ts2c {} still running after {limit:?}\nstdout:\n{out}\nstderr:\n{err}",
+                    self.name
+                );
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    /// Sends SIGTERM (a graceful stop).
+    pub fn terminate(&self) {
+        let status = std::process::Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status()
+            .expect("running kill");
+        assert!(status.success(), "kill -TERM {}", self.child.id());
+    }
+}
+
+impl Drop for RoleProcess {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
