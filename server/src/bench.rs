@@ -134,16 +134,26 @@ fn rate(budget: Duration, mut step: impl FnMut() -> anyhow::Result<()>) -> anyho
     Ok(n as f64 / start.elapsed().as_secs_f64())
 }
 
+/// Default SAC updates per second on a synthetic batch of 256.
+pub(crate) fn sac_update_rate(
+    rng: &mut ChaCha8Rng,
+    obs_dim: usize,
+    act_dim: usize,
+    budget: Duration,
+) -> anyhow::Result<f64> {
+    let mut sac: Sac<f32> = Sac::new(obs_dim, act_dim, SacConfig::default(), 0)?;
+    let batch = random_batch(rng, 256, obs_dim, act_dim);
+    rate(budget, || {
+        sac.update(&batch)?;
+        Ok(())
+    })
+}
+
 fn learn(threads: usize, budget: Duration) -> anyhow::Result<Vec<Figure>> {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut out = Vec::new();
     for (name, obs_dim, act_dim) in [("sac_update_obs259", 259, 2), ("sac_update_pendulum", 3, 1)] {
-        let mut sac: Sac<f32> = Sac::new(obs_dim, act_dim, SacConfig::default(), 0)?;
-        let batch = random_batch(&mut rng, 256, obs_dim, act_dim);
-        let value = rate(budget, || {
-            sac.update(&batch)?;
-            Ok(())
-        })?;
+        let value = sac_update_rate(&mut rng, obs_dim, act_dim, budget)?;
         out.push(Figure {
             bench: name,
             value,

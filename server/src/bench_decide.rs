@@ -1,5 +1,7 @@
 //! `ts2c bench decide`: latency of arbiter decisions over zenoh and gRPC, on
-//! loopback, with the default ensemble of 10 critics on obs 259 / act 2.
+//! loopback, with the default ensemble of 10 critics on obs 259 / act 2; and
+//! the embedded driving run's env steps per second after warmup next to what
+//! the learner alone sustains, measured in the same process.
 
 use std::time::{Duration, Instant};
 
@@ -65,7 +67,69 @@ pub(crate) fn run(budget: Duration) -> anyhow::Result<Vec<Figure>> {
         .enable_all()
         .build()
         .context("starting the runtime")?;
-    rt.block_on(measure(budget))
+    let mut out = rt.block_on(measure(budget))?;
+    drop(rt);
+    out.extend(train_rate(budget)?);
+    Ok(out)
+}
+
+/// Env steps after warmup per second of a short embedded driving run with the
+/// default networks (the `ts2c train` runtime), and `sac_update_obs259` alone.
+fn train_rate(budget: Duration) -> anyhow::Result<Vec<Figure>> {
+    let threads = rayon::current_num_threads();
+    let runs = tempfile_dir()?;
+    let after_warmup = (budget.as_secs_f64() * 400.0).max(1500.0) as u64;
+    let cfg = ts2c_server::config::TrainConfig {
+        name: "bench-train".into(),
+        runs_dir: runs.clone(),
+        warmup_steps: 400,
+        learning_starts: 400,
+        total_steps: 400 + after_warmup,
+        eval_every: u64::MAX / 2,
+        final_eval_episodes: 1,
+        checkpoint_every: 0,
+        grpc: String::new(),
+        ..ts2c_server::config::TrainConfig::default()
+    };
+    let report = crate::cli::runtime()?
+        .block_on(ts2c_server::embedded::train(
+            &cfg,
+            false,
+            std::future::pending(),
+            |_| {},
+        ))
+        .context("the embedded driving run")?;
+    let _ = std::fs::remove_dir_all(&runs);
+    let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+    let learner = crate::bench::sac_update_rate(&mut rng, 259, 2, budget)?;
+    let train = report.steps_per_s_after_warmup;
+    Ok(vec![
+        Figure {
+            bench: "train_steps_per_s",
+            value: train,
+            unit: "steps/s",
+            threads,
+        },
+        Figure {
+            bench: "sac_update_obs259",
+            value: learner,
+            unit: "updates/s",
+            threads,
+        },
+        Figure {
+            bench: "train_vs_learner_ratio",
+            value: train / learner,
+            unit: "ratio",
+            threads,
+        },
+    ])
+}
+
+/// A fresh directory for the benchmark's run, under the system's temp dir.
+fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
+    let dir = std::env::temp_dir().join(format!("ts2c-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    Ok(dir)
 }
 
 async fn measure(budget: Duration) -> anyhow::Result<Vec<Figure>> {

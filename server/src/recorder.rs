@@ -242,7 +242,9 @@ pub async fn run_recorder(
     };
     let mut episodes: Vec<EpisodeStats> = Vec::new();
     let mut workers: BTreeMap<String, WorkerCounters> = BTreeMap::new();
+    // Steady-state speed: the workers' counters after warmup, first and latest.
     let mut after_warmup_since: Option<(Instant, u64)> = None;
+    let mut after_warmup_last = (Instant::now(), 0u64);
     let mut next_eval = cfg.eval_every;
     while next_eval <= rows.last().map_or(0, |r| r.step) {
         next_eval += cfg.eval_every;
@@ -279,8 +281,10 @@ pub async fn run_recorder(
                         let c = WorkerCounters::from_metrics(&m);
                         workers.insert(m.source.clone(), c);
                         let after: u64 = workers.values().map(|w| w.steps_after_warmup).sum();
-                        if after > 0 && after_warmup_since.is_none() {
-                            after_warmup_since = Some((Instant::now(), after));
+                        if after > 0 {
+                            let now = Instant::now();
+                            after_warmup_since.get_or_insert((now, after));
+                            after_warmup_last = (now, after);
                         }
                     }
                     _ => {}
@@ -336,12 +340,10 @@ pub async fn run_recorder(
     let after: u64 = workers.values().map(|w| w.steps_after_warmup).sum();
     let takeovers: u64 = workers.values().map(|w| w.takeovers_after_warmup).sum();
     let steps_per_s_after_warmup = after_warmup_since.map_or(0.0, |(t0, s0)| {
-        let secs = finished_at
-            .unwrap_or_else(Instant::now)
-            .duration_since(t0)
-            .as_secs_f64();
+        let (t1, s1) = after_warmup_last;
+        let secs = t1.duration_since(t0).as_secs_f64();
         if secs > 0.0 {
-            (after - s0) as f64 / secs
+            (s1 - s0) as f64 / secs
         } else {
             0.0
         }

@@ -36,6 +36,8 @@ pub(crate) fn show(bar: &ProgressBar, p: Progress<'_>) {
             bar.set_length(total);
             bar.set_position(done);
         }
+        // A hidden bar (stderr is not a terminal) drops println: print the line ourselves.
+        Progress::Line(line) if bar.is_hidden() => eprintln!("[ts2c] {line}"),
         Progress::Line(line) => bar.println(format!("[ts2c] {line}")),
     }
 }
