@@ -224,14 +224,58 @@ impl<T: Real> QEnsemble<T> {
                 act.len()
             )));
         }
-        let n = self.members.len();
         let dims = (self.obs_dim, self.act_dim);
-        out.members = n;
-        out.batch = batch;
         let _flush = crate::parallel::FlushDenormals::new();
         crate::parallel::map(&mut self.members, |m| {
             m.q(false, obs, act, dims, batch);
         });
+        self.collect(batch, out);
+        Ok(())
+    }
+
+    /// Member values, mean and variance for pairs `(obs[state_of_row[r]], act[r])`
+    /// over `states` observations: the first layer's observation part is
+    /// computed once per state, not once per pair (the rules ask about several
+    /// actions in each state).
+    ///
+    /// # Errors
+    /// [`Error::Shape`] when the slices do not fit `states`, the rows or the ensemble.
+    pub fn evaluate_shared_obs(
+        &mut self,
+        obs: &[T],
+        states: usize,
+        act: &[T],
+        state_of_row: &[usize],
+        out: &mut EnsembleValues,
+    ) -> Result<()> {
+        let rows = state_of_row.len();
+        if obs.len() != states * self.obs_dim
+            || act.len() != rows * self.act_dim
+            || state_of_row.iter().any(|&s| s >= states)
+        {
+            return Err(Error::Shape(format!(
+                "ensemble query of {rows} pairs over {states} states needs {} obs and {} action \
+                 values and states below {states}, got {} and {}",
+                states * self.obs_dim,
+                rows * self.act_dim,
+                obs.len(),
+                act.len()
+            )));
+        }
+        let _flush = crate::parallel::FlushDenormals::new();
+        crate::parallel::map(&mut self.members, |m| {
+            m.net
+                .forward_shared_obs(obs, states, act, state_of_row, &mut m.cache);
+        });
+        self.collect(rows, out);
+        Ok(())
+    }
+
+    /// Gathers the members' outputs of the last pass over `batch` rows into `out`.
+    fn collect(&self, batch: usize, out: &mut EnsembleValues) {
+        let n = self.members.len();
+        out.members = n;
+        out.batch = batch;
         out.per_member.clear();
         for m in &self.members {
             out.per_member
@@ -248,7 +292,6 @@ impl<T: Real> QEnsemble<T> {
             out.mean.push(mean);
             out.var.push(var);
         }
-        Ok(())
     }
 
     /// The shared target `y = r + ((1 - d) gamma) mean_j Qtarget_j(s', a')` for `batch`,
@@ -457,6 +500,36 @@ mod tests {
             assert!((v.member(2)[b] - q[2]).abs() < 1e-12);
         }
         assert!(ens.evaluate(&obs, &act[..1], 2, &mut v).is_err());
+    }
+
+    #[test]
+    fn shared_observation_pass_equals_the_plain_one() {
+        let config = EnsembleConfig {
+            members: 3,
+            hidden: vec![5, 4],
+            ..EnsembleConfig::default()
+        };
+        let mut ens: QEnsemble<f64> = QEnsemble::new(3, 2, config, 7).unwrap();
+        let obs = [0.1, 0.2, -0.3, 0.4, -0.5, 0.6];
+        let act = [0.5, -0.5, 0.9, 0.1, -0.2, 0.3, 0.0, 1.0];
+        let state_of_row = [1, 0, 1, 0];
+        let mut shared = EnsembleValues::default();
+        ens.evaluate_shared_obs(&obs, 2, &act, &state_of_row, &mut shared)
+            .unwrap();
+        let repeated: Vec<f64> = state_of_row
+            .iter()
+            .flat_map(|&s| obs[3 * s..3 * s + 3].to_vec())
+            .collect();
+        let mut plain = EnsembleValues::default();
+        ens.evaluate(&repeated, &act, 4, &mut plain).unwrap();
+        for (a, b) in shared.per_member.iter().zip(&plain.per_member) {
+            assert!((a - b).abs() < 1e-12, "{a} vs {b}");
+        }
+        assert_eq!((shared.members, shared.batch), (3, 4));
+        assert!(
+            ens.evaluate_shared_obs(&obs, 2, &act, &[0, 1, 2, 0], &mut shared)
+                .is_err()
+        );
     }
 
     #[test]

@@ -298,38 +298,26 @@ fn samples_per_state<T>(buf: &[T], batch: usize, act_dim: usize, name: &str) -> 
 /// (s, a) pairs assembled for one batched ensemble pass.
 #[derive(Clone, Debug, Default)]
 struct Pairs<T> {
-    obs: Vec<T>,
+    /// The state (row of the query's observations) of each pair.
+    state: Vec<usize>,
     act: Vec<T>,
 }
 
 impl<T: Real> Pairs<T> {
     fn clear(&mut self) {
-        self.obs.clear();
+        self.state.clear();
         self.act.clear();
     }
 
     /// Appends `k` pairs (s_b, actions[b, j]) for every state b.
-    fn push_group(
-        &mut self,
-        obs: &[T],
-        obs_dim: usize,
-        actions: &[T],
-        act_dim: usize,
-        batch: usize,
-        k: usize,
-    ) {
+    fn push_group(&mut self, actions: &[T], act_dim: usize, batch: usize, k: usize) {
         for b in 0..batch {
             for j in 0..k {
-                self.obs
-                    .extend_from_slice(&obs[b * obs_dim..(b + 1) * obs_dim]);
+                self.state.push(b);
                 let a = (b * k + j) * act_dim;
                 self.act.extend_from_slice(&actions[a..a + act_dim]);
             }
         }
-    }
-
-    fn len(&self, act_dim: usize) -> usize {
-        self.act.len() / act_dim
     }
 }
 
@@ -414,10 +402,15 @@ impl<T: Real> InterventionRule<T> for Ts2cRule<T> {
             }
         };
         self.pairs.clear();
-        self.pairs.push_group(q.obs, od, teacher, ad, q.batch, kt);
-        self.pairs.push_group(q.obs, od, student, ad, q.batch, ks);
-        let rows = self.pairs.len(ad);
-        ens.evaluate(&self.pairs.obs, &self.pairs.act, rows, &mut self.values)?;
+        self.pairs.push_group(teacher, ad, q.batch, kt);
+        self.pairs.push_group(student, ad, q.batch, ks);
+        ens.evaluate_shared_obs(
+            q.obs,
+            q.batch,
+            &self.pairs.act,
+            &self.pairs.state,
+            &mut self.values,
+        )?;
         let n = self.values.members;
         let student_offset = q.batch * kt;
         out.clear();
@@ -509,9 +502,14 @@ impl<T: Real> InterventionRule<T> for ImportanceRule<T> {
         };
         let k = samples_per_state(samples, q.batch, ad, "teacher_samples")?;
         self.pairs.clear();
-        self.pairs.push_group(q.obs, od, samples, ad, q.batch, k);
-        let rows = self.pairs.len(ad);
-        ens.evaluate(&self.pairs.obs, &self.pairs.act, rows, &mut self.values)?;
+        self.pairs.push_group(samples, ad, q.batch, k);
+        ens.evaluate_shared_obs(
+            q.obs,
+            q.batch,
+            &self.pairs.act,
+            &self.pairs.state,
+            &mut self.values,
+        )?;
         out.clear();
         for b in 0..q.batch {
             let qs = &self.values.mean[b * k..(b + 1) * k];

@@ -143,6 +143,8 @@ pub struct MlpCache<T> {
     acts: Vec<Vec<T>>,
     delta: Vec<T>,
     delta_prev: Vec<T>,
+    /// First-layer observation part per state, in [`Mlp::forward_shared_obs`].
+    obs_part: Vec<T>,
 }
 
 impl<T: Real> MlpCache<T> {
@@ -225,10 +227,73 @@ impl<T: Real> Mlp<T> {
 
     /// Forward pass over the input already written with [`MlpCache::input_mut`].
     pub fn forward_cached<'c>(&self, cache: &'c mut MlpCache<T>) -> &'c [T] {
+        self.forward_layers(0, cache)
+    }
+
+    /// Forward pass of the rows `[obs[state_of_row[r]], act[r]]` (observation
+    /// columns first), computing the first layer's observation part once per
+    /// state: a critic asked about several actions in the same states (the
+    /// teacher's and the student's) does that GEMM once instead of per action.
+    /// Equal to [`Mlp::forward`] on the concatenated rows up to float rounding;
+    /// inference only: the cache does not hold the input for a backward pass.
+    ///
+    /// # Panics
+    /// When the slices do not match `states`, the row count or the input width.
+    pub fn forward_shared_obs<'c>(
+        &self,
+        obs: &[T],
+        states: usize,
+        act: &[T],
+        state_of_row: &[usize],
+        cache: &'c mut MlpCache<T>,
+    ) -> &'c [T] {
+        let rows = state_of_row.len();
+        let (fan_in, h) = (self.shape.input(), self.shape.sizes()[1]);
+        let od = obs.len() / states.max(1);
+        let ad = fan_in - od;
+        assert!(obs.len() == states * od && act.len() == rows * ad && od <= fan_in);
+        cache.input_mut(&self.shape, rows);
+        let w = &self.params[self.shape.weight_range(0)];
+        let bias = &self.params[self.shape.bias_range(0)];
+        cache.obs_part.clear();
+        cache.obs_part.resize(states * h, T::zero());
+        // Weights are [in, out]: the observation rows of W1 come first and are contiguous.
+        matmul(
+            &mut cache.obs_part,
+            MatRef::row_major(obs, states, od),
+            MatRef::row_major(&w[..od * h], od, h),
+            false,
+        );
+        let y = &mut cache.acts[0];
+        for (r, row) in y.chunks_exact_mut(h).enumerate() {
+            let state = state_of_row[r];
+            assert!(state < states, "row {r} names state {state} of {states}");
+            row.copy_from_slice(&cache.obs_part[state * h..(state + 1) * h]);
+            for (v, b) in row.iter_mut().zip(bias) {
+                *v = *v + *b;
+            }
+            for j in 0..ad {
+                let a = act[r * ad + j];
+                let wj = &w[(od + j) * h..(od + j + 1) * h];
+                for (v, wv) in row.iter_mut().zip(wj) {
+                    *v = *v + a * *wv;
+                }
+            }
+            if self.shape.num_layers() > 1 {
+                for v in row.iter_mut() {
+                    *v = v.max(T::zero());
+                }
+            }
+        }
+        self.forward_layers(1, cache)
+    }
+
+    /// Layers `first..` of a forward pass whose earlier layers are in `cache`.
+    fn forward_layers<'c>(&self, first: usize, cache: &'c mut MlpCache<T>) -> &'c [T] {
         let batch = cache.batch;
         let sizes = self.shape.sizes();
         let last = self.shape.num_layers() - 1;
-        for l in 0..=last {
+        for l in first..=last {
             let (fan_in, fan_out) = (sizes[l], sizes[l + 1]);
             let (before, rest) = cache.acts.split_at_mut(l);
             let x: &[T] = if l == 0 { &cache.input } else { &before[l - 1] };
