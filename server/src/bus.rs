@@ -259,12 +259,19 @@ async fn store_and_ack(
             duplicates: r.duplicates,
             error: String::new(),
         },
-        Err(e) => pb::TransitionsAck {
+        // A refusal is final: say so. A busy or stopping learner acks nothing,
+        // and the worker publishes the batch again.
+        Err(
+            e @ (ServiceError::InvalidArgument(_)
+            | ServiceError::ResourceExhausted(_)
+            | ServiceError::NotFound(_)),
+        ) => pb::TransitionsAck {
             worker_id: req.worker_id.clone(),
             batch: req.batch,
             error: e.to_string(),
             ..Default::default()
         },
+        Err(e) => return Err(e),
     };
     publish(session, &keys.acks(&req.worker_id), &ack).await
 }
@@ -486,7 +493,7 @@ pub async fn run_worker(
         let resp = if counters.steps == 0 {
             decide.decide_when_ready(&req, tries).await?
         } else {
-            decide.decide(&req).await?
+            decide_with_backoff(&decide, &req).await?
         };
         let out = worker.apply(&req, &resp)?;
         counters.steps += n;
@@ -527,7 +534,7 @@ pub async fn run_worker(
     }
     // The last step's transitions wait for takeover(s'): one more decision completes them.
     let req = worker.propose();
-    let resp = decide.decide(&req).await?;
+    let resp = decide_with_backoff(&decide, &req).await?;
     let last = worker.finish(&resp)?;
     if !last.is_empty() {
         outbox
@@ -544,6 +551,28 @@ pub async fn run_worker(
     )
     .await?;
     Ok(counters)
+}
+
+/// Decides `req`, retrying with backoff (100 ms doubling to 5 s, for at most
+/// [`PEER_WAIT`]) while no arbiter answers: a restarted arbiter does not stop the worker.
+async fn decide_with_backoff(
+    decide: &DecideClient,
+    req: &pb::DecideRequest,
+) -> Result<pb::DecideResponse> {
+    let deadline = Instant::now() + PEER_WAIT;
+    let mut wait = Duration::from_millis(100);
+    loop {
+        match decide.decide(req).await {
+            Err(e @ (ServiceError::Unavailable(_) | ServiceError::Transport(_)))
+                if Instant::now() < deadline =>
+            {
+                tracing::warn!(error = %e, retry_in = ?wait, "no decision; retrying");
+                tokio::time::sleep(wait).await;
+                wait = (wait * 2).min(Duration::from_secs(5));
+            }
+            other => return other,
+        }
+    }
 }
 
 fn push_request(

@@ -13,9 +13,13 @@ use crate::convert::{self, Limits};
 use crate::error::{Result, ServiceError};
 use crate::teacher_link::TeacherLink;
 
+/// Hands a decision to whoever asked, on the arbiter thread (e.g. a zenoh reply).
+pub type ReplyFn = Box<dyn FnOnce(Result<pb::DecideResponse>) + Send>;
+
 /// Requests the arbiter thread serves.
 enum Job {
     Decide(DecideQuery, oneshot::Sender<Result<pb::DecideResponse>>),
+    DecideThen(DecideQuery, ReplyFn),
     Observe(Vec<crate::learner::OwnedTransition>),
 }
 
@@ -64,6 +68,8 @@ pub struct ArbiterHandle {
     /// Refused requests.
     pub rejects: Arc<RejectCounters>,
     external: Option<ExternalTeacher>,
+    /// The runtime the handle was made on (asks to an external teacher run there).
+    runtime: Option<tokio::runtime::Handle>,
 }
 
 /// An external teacher and what drives when it cannot.
@@ -104,6 +110,12 @@ impl ArbiterHandle {
                             let _enter = span.enter();
                             let _ = reply.send(decide(&mut arbiter, &q));
                         }
+                        Job::DecideThen(q, reply) => {
+                            let span =
+                                tracing::debug_span!("decide", run = %thread_run, items = q.batch);
+                            let _enter = span.enter();
+                            reply(decide(&mut arbiter, &q));
+                        }
                         Job::Observe(batch) => {
                             for t in &batch {
                                 if let Err(e) = arbiter.observe(&t.as_transition()) {
@@ -122,6 +134,7 @@ impl ArbiterHandle {
             timeout,
             rejects: Arc::default(),
             external: None,
+            runtime: tokio::runtime::Handle::try_current().ok(),
         }
     }
 
@@ -193,6 +206,46 @@ impl ArbiterHandle {
     /// Run id served.
     pub fn run_id(&self) -> &str {
         &self.run_id
+    }
+
+    /// Decides `req` and calls `reply` with the answer, without waiting: the
+    /// arbiter thread calls it right after deciding (no async hop; zenoh replies
+    /// this way). Refusals, a full queue ([`ServiceError::ResourceExhausted`])
+    /// and a stopped arbiter call `reply` at once with the error. A batch that
+    /// needs the external teacher goes through [`ArbiterHandle::decide`] on a task.
+    pub fn decide_then(&self, req: &pb::DecideRequest, reply: ReplyFn) {
+        let q = match convert::decide_query(req, &self.run_id, self.limits) {
+            Ok(q) => q,
+            Err(e) => {
+                self.rejects.count(&e);
+                tracing::warn!(error = %e, worker = %req.worker_id, "decide refused");
+                return reply(Err(e));
+            }
+        };
+        if q.teacher_action.is_none() && self.external.is_some() {
+            let (handle, req) = (self.clone(), req.clone());
+            match self.runtime.clone().or_else(|| tokio::runtime::Handle::try_current().ok()) {
+                Some(rt) => {
+                    rt.spawn(async move { reply(handle.decide(&req).await) });
+                }
+                None => reply(Err(ServiceError::Unavailable(
+                    "no runtime to ask the external teacher from".into(),
+                ))),
+            }
+            return;
+        }
+        match self.tx.try_send(Job::DecideThen(q, reply)) {
+            Ok(()) => {}
+            Err(mpsc::error::TrySendError::Full(Job::DecideThen(_, reply))) => reply(Err(
+                ServiceError::ResourceExhausted(format!(
+                    "arbiter queue full ({QUEUE_DEPTH} requests)"
+                )),
+            )),
+            Err(mpsc::error::TrySendError::Closed(Job::DecideThen(_, reply))) => {
+                reply(Err(ServiceError::Unavailable("arbiter stopped".into())));
+            }
+            Err(_) => {}
+        }
     }
 
     /// Decides a batch.

@@ -9,6 +9,7 @@
 use std::time::Duration;
 
 use prost::Message;
+use zenoh::Wait;
 use ts2c_proto::v1 as pb;
 
 use crate::error::{Result, ServiceError};
@@ -78,22 +79,69 @@ fn error_from_reply(text: &str) -> ServiceError {
 /// Largest decide payload accepted over zenoh (same as gRPC).
 const MAX_PAYLOAD_BYTES: usize = crate::grpc::MAX_MESSAGE_BYTES;
 
-async fn answer(handle: &ArbiterHandle, payload: Option<Vec<u8>>) -> Result<Vec<u8>> {
-    let bytes = payload
-        .ok_or_else(|| ServiceError::InvalidArgument("decide query without payload".into()))?;
-    if bytes.len() > MAX_PAYLOAD_BYTES {
-        return Err(ServiceError::ResourceExhausted(format!(
-            "payload of {} bytes exceeds the limit of {MAX_PAYLOAD_BYTES}",
-            bytes.len()
-        )));
+fn refuse(query: &zenoh::query::Query, e: &ServiceError) {
+    if !matches!(
+        e,
+        ServiceError::InvalidArgument(_)
+            | ServiceError::ResourceExhausted(_)
+            | ServiceError::NotFound(_)
+    ) {
+        tracing::warn!(error = %e, "decide over zenoh failed");
     }
-    let req = pb::DecideRequest::decode(bytes.as_slice())
-        .map_err(|e| ServiceError::InvalidArgument(format!("not a DecideRequest: {e}")))?;
-    Ok(handle.decide(&req).await?.encode_to_vec())
+    if let Err(err) = query.reply_err(format!("{}: {e}", error_code(e))).wait() {
+        tracing::debug!(error = %err, "decide refusal not delivered");
+    }
 }
 
-/// Serves `ts2c/<run>/decide` on `session` until `shutdown` resolves; each
-/// query is answered by its own task, queued at the arbiter.
+/// Answers one decide query: checked and decoded here (on zenoh's thread),
+/// decided and replied to on the arbiter thread.
+fn answer(handle: &ArbiterHandle, query: zenoh::query::Query) {
+    let bytes = match query.payload() {
+        None => {
+            return refuse(
+                &query,
+                &ServiceError::InvalidArgument("decide query without payload".into()),
+            );
+        }
+        Some(p) => p.to_bytes(),
+    };
+    if bytes.len() > MAX_PAYLOAD_BYTES {
+        return refuse(
+            &query,
+            &ServiceError::ResourceExhausted(format!(
+                "payload of {} bytes exceeds the limit of {MAX_PAYLOAD_BYTES}",
+                bytes.len()
+            )),
+        );
+    }
+    let req = match pb::DecideRequest::decode(&*bytes) {
+        Ok(req) => req,
+        Err(e) => {
+            return refuse(
+                &query,
+                &ServiceError::InvalidArgument(format!("not a DecideRequest: {e}")),
+            );
+        }
+    };
+    handle.decide_then(
+        &req,
+        Box::new(move |result| match result {
+            Ok(resp) => {
+                if let Err(e) = query
+                    .reply(query.key_expr().clone(), resp.encode_to_vec())
+                    .wait()
+                {
+                    tracing::debug!(error = %e, "decide reply not delivered");
+                }
+            }
+            Err(e) => refuse(&query, &e),
+        }),
+    );
+}
+
+/// Serves `ts2c/<run>/decide` on `session` until `shutdown` resolves. Each
+/// query is decoded on zenoh's thread and queued at the arbiter (a full queue
+/// is refused with RESOURCE_EXHAUSTED), whose thread replies.
 ///
 /// # Errors
 /// [`ServiceError::Transport`] when the queryable cannot be declared.
@@ -108,33 +156,10 @@ pub async fn serve_decide(
     let key = decide_key(handle.run_id());
     let queryable = session
         .declare_queryable(&key)
+        .callback(move |query| answer(&handle, query))
         .await
         .map_err(|e| ServiceError::Transport(format!("declaring {key}: {e}")))?;
-    tokio::pin!(shutdown);
-    loop {
-        tokio::select! {
-            _ = &mut shutdown => break,
-            query = queryable.recv_async() => {
-                let Ok(query) = query else { break };
-                let handle = handle.clone();
-                tokio::spawn(async move {
-                    let payload = query.payload().map(|p| p.to_bytes().into_owned());
-                    let sent = match answer(&handle, payload).await {
-                        Ok(bytes) => query.reply(query.key_expr().clone(), bytes).await,
-                        Err(e) => {
-                            if !matches!(e, ServiceError::InvalidArgument(_) | ServiceError::ResourceExhausted(_) | ServiceError::NotFound(_)) {
-                                tracing::warn!(error = %e, "decide over zenoh failed");
-                            }
-                            query.reply_err(format!("{}: {e}", error_code(&e))).await
-                        }
-                    };
-                    if let Err(e) = sent {
-                        tracing::debug!(error = %e, "decide reply not delivered");
-                    }
-                });
-            }
-        }
-    }
+    shutdown.await;
     queryable
         .undeclare()
         .await
