@@ -464,6 +464,11 @@ pub async fn run_worker(
         .with(zenoh::handlers::RingChannel::new(1))
         .await
         .map_err(transport("declaring the policy subscriber"))?;
+    let status = session
+        .declare_subscriber(keys.learner_status())
+        .with(zenoh::handlers::RingChannel::new(1))
+        .await
+        .map_err(transport("declaring the status subscriber"))?;
     let initial = fetch_policy(session, &keys).await?;
     let mut worker = cfg.worker(index, &initial)?;
     let source = worker.worker_id().to_string();
@@ -488,7 +493,18 @@ pub async fn run_worker(
     let n = worker.num_envs() as u64;
     let tries = (PEER_WAIT.as_millis() / 50) as usize;
     let budget = cfg.worker_steps();
+    let mut learner_finished = false;
     while counters.steps < budget {
+        if let Ok(Some(sample)) = status.try_recv()
+            && decode::<pb::LearnerStats>(&sample, "LearnerStats").is_ok_and(|s| s.finished)
+        {
+            tracing::info!(
+                steps = counters.steps,
+                "the learner has the run's steps; stopping"
+            );
+            learner_finished = true;
+            break;
+        }
         let req = worker.propose();
         let resp = if counters.steps == 0 {
             decide.decide_when_ready(&req, tries).await?
@@ -532,16 +548,18 @@ pub async fn run_worker(
             .await?;
         }
     }
-    // The last step's transitions wait for takeover(s'): one more decision completes them.
-    let req = worker.propose();
-    let resp = decide_with_backoff(&decide, &req).await?;
-    let last = worker.finish(&resp)?;
-    if !last.is_empty() {
-        outbox
-            .publish(session, push_request(cfg, &source, &last))
-            .await?;
+    if !learner_finished {
+        // The last step's transitions wait for takeover(s'): one more decision completes them.
+        let req = worker.propose();
+        let resp = decide_with_backoff(&decide, &req).await?;
+        let last = worker.finish(&resp)?;
+        if !last.is_empty() {
+            outbox
+                .publish(session, push_request(cfg, &source, &last))
+                .await?;
+        }
+        outbox.drain_to(session, &acks, 0).await?;
     }
-    outbox.drain_to(session, &acks, 0).await?;
     counters.resent = outbox.resent;
     counters.done = true;
     publish(

@@ -229,7 +229,8 @@ impl TrainConfig {
         })
     }
 
-    /// Worker number `index` of this run (its id, envs and seed), acting with the learner's `policy`.
+    /// Worker number `index` of this run (its envs and seed; its id `worker-<index>-<incarnation>`),
+    /// acting with the learner's `policy`.
     ///
     /// # Errors
     /// [`ServiceError::InvalidArgument`] for a bad config or a policy of another shape.
@@ -250,7 +251,13 @@ impl TrainConfig {
             )?,
         };
         let seed = self.seed.wrapping_add(1_000_003 * index as u64);
-        Worker::new(&format!("worker-{index}"), &self.name, env, policy, seed)
+        // The id names this incarnation: a restarted worker's seqs start again at 0, and
+        // the learner must not take them for duplicates of its predecessor's.
+        let incarnation = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_micros() as u64 & 0xff_ffff_ffff);
+        let id = format!("worker-{index}-{incarnation:010x}");
+        Worker::new(&id, &self.name, env, policy, seed)
     }
 }
 

@@ -224,7 +224,11 @@ impl ArbiterHandle {
         };
         if q.teacher_action.is_none() && self.external.is_some() {
             let (handle, req) = (self.clone(), req.clone());
-            match self.runtime.clone().or_else(|| tokio::runtime::Handle::try_current().ok()) {
+            match self
+                .runtime
+                .clone()
+                .or_else(|| tokio::runtime::Handle::try_current().ok())
+            {
                 Some(rt) => {
                     rt.spawn(async move { reply(handle.decide(&req).await) });
                 }
@@ -236,11 +240,11 @@ impl ArbiterHandle {
         }
         match self.tx.try_send(Job::DecideThen(q, reply)) {
             Ok(()) => {}
-            Err(mpsc::error::TrySendError::Full(Job::DecideThen(_, reply))) => reply(Err(
-                ServiceError::ResourceExhausted(format!(
+            Err(mpsc::error::TrySendError::Full(Job::DecideThen(_, reply))) => {
+                reply(Err(ServiceError::ResourceExhausted(format!(
                     "arbiter queue full ({QUEUE_DEPTH} requests)"
-                )),
-            )),
+                ))))
+            }
             Err(mpsc::error::TrySendError::Closed(Job::DecideThen(_, reply))) => {
                 reply(Err(ServiceError::Unavailable("arbiter stopped".into())));
             }

@@ -9,8 +9,8 @@
 use std::time::Duration;
 
 use prost::Message;
-use zenoh::Wait;
 use ts2c_proto::v1 as pb;
+use zenoh::Wait;
 
 use crate::error::{Result, ServiceError};
 use crate::service::ArbiterHandle;
