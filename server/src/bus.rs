@@ -38,6 +38,8 @@ pub const MAX_UNACKED_BATCHES: usize = 4;
 pub const MAX_RESEND_AFTER: Duration = Duration::from_secs(300);
 /// How long a role waits for its peers to appear (the arbiter's decide, the learner's policy).
 pub const PEER_WAIT: Duration = Duration::from_secs(120);
+/// Workers whose batch numbers the arbiter remembers (to skip re-published batches).
+const MAX_TRACKED_WORKERS: usize = 4096;
 
 /// The zenoh keys of one run.
 #[derive(Clone, Debug)]
@@ -117,6 +119,7 @@ pub async fn serve_arbiter(
         .with(zenoh::handlers::RingChannel::new(1))
         .await
         .map_err(transport("declaring the status subscriber"))?;
+    let mut observed_batches: std::collections::HashMap<String, u64> = Default::default();
     let (stop_decide, decide_stopped) = tokio::sync::oneshot::channel::<()>();
     let decide = zenoh_io::serve_decide(session, handle.clone(), async {
         let _ = decide_stopped.await;
@@ -129,7 +132,14 @@ pub async fn serve_arbiter(
             sample = transitions.recv_async() => {
                 let Ok(sample) = sample else { break Ok(()) };
                 let observed = match decode::<pb::PushTransitionsRequest>(&sample, "PushTransitionsRequest") {
-                    Ok(req) => handle.observe_wire(&req).await,
+                    // A batch published again (its ack went missing) was already observed.
+                    Ok(req) if observed_batches.get(&req.worker_id).is_some_and(|&b| req.batch <= b) => Ok(()),
+                    Ok(req) => {
+                        if observed_batches.len() < MAX_TRACKED_WORKERS || observed_batches.contains_key(&req.worker_id) {
+                            observed_batches.insert(req.worker_id.clone(), req.batch);
+                        }
+                        handle.observe_wire(&req).await
+                    }
                     Err(e) => Err(e),
                 };
                 if let Err(e) = observed {
@@ -190,7 +200,12 @@ pub async fn serve_learner(
     let checkpoint_dir = cfg.learner_checkpoint_dir();
     let mut ticker = tokio::time::interval(STATUS_PERIOD);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let (mut published, mut next_checkpoint, mut finished) = (0u64, cfg.checkpoint_every, false);
+    let mut tick = LearnerTick {
+        published: 0,
+        next_checkpoint: cfg.checkpoint_every,
+        finished: false,
+        checkpoint_dir: checkpoint_dir.clone(),
+    };
     tokio::pin!(shutdown);
     let result = loop {
         tokio::select! {
@@ -210,33 +225,60 @@ pub async fn serve_learner(
                 }
             }
             _ = ticker.tick() => {
-                let mut stats = handle.stats().await?;
-                if stats.policy_version > published {
-                    let policy = handle.policy(published).await?;
-                    publish(session, &keys.policy(), &policy).await?;
-                    published = policy.version;
+                if let Err(e) = tick.run(session, &handle, &keys, cfg).await {
+                    break Err(e);
                 }
-                if cfg.checkpoint_every > 0 && stats.updates >= next_checkpoint {
-                    next_checkpoint = stats.updates + cfg.checkpoint_every;
-                    handle.checkpoint(&checkpoint_dir).await?;
-                    tracing::info!(updates = stats.updates, dir = %checkpoint_dir.display(), "learner checkpoint");
-                }
-                if !finished && stats.env_steps >= cfg.total_steps && stats.updates_owed == 0 {
-                    finished = true;
-                    handle.checkpoint(&checkpoint_dir).await?;
-                    tracing::info!(env_steps = stats.env_steps, updates = stats.updates, "run finished");
-                }
-                stats.finished = finished;
-                publish(session, &keys.learner_status(), &stats).await?;
             }
         }
     };
     store.abort();
-    if result.is_ok() {
-        handle.checkpoint(&checkpoint_dir).await?;
+    // Checkpoint on the way out, after an error too (what is stored is still good).
+    let saved = handle.checkpoint(&checkpoint_dir).await;
+    if saved.is_ok() {
         tracing::info!(dir = %checkpoint_dir.display(), "learner checkpoint at shutdown");
     }
-    result
+    result.and(saved)
+}
+
+/// The learner's periodic work: status, new policies, checkpoints, the end of the run.
+struct LearnerTick {
+    published: u64,
+    next_checkpoint: u64,
+    finished: bool,
+    checkpoint_dir: std::path::PathBuf,
+}
+
+impl LearnerTick {
+    async fn run(
+        &mut self,
+        session: &zenoh::Session,
+        handle: &LearnerHandle,
+        keys: &Keys,
+        cfg: &TrainConfig,
+    ) -> Result<()> {
+        let mut stats = handle.stats().await?;
+        if stats.policy_version > self.published {
+            let policy = handle.policy(self.published).await?;
+            publish(session, &keys.policy(), &policy).await?;
+            self.published = policy.version;
+        }
+        if cfg.checkpoint_every > 0 && stats.updates >= self.next_checkpoint {
+            self.next_checkpoint = stats.updates + cfg.checkpoint_every;
+            handle.checkpoint(&self.checkpoint_dir).await?;
+            tracing::info!(updates = stats.updates, dir = %self.checkpoint_dir.display(), "learner checkpoint");
+        }
+        if !self.finished && stats.env_steps >= cfg.expected_steps() && stats.updates_owed == 0 {
+            self.finished = true;
+            handle.checkpoint(&self.checkpoint_dir).await?;
+            tracing::info!(
+                env_steps = stats.env_steps,
+                updates = stats.updates,
+                "run finished"
+            );
+        }
+        stats.finished = self.finished;
+        publish(session, &keys.learner_status(), &stats).await
+    }
 }
 
 async fn store_and_ack(
@@ -404,7 +446,13 @@ impl Outbox {
         while self.unacked.len() > max_unacked {
             match tokio::time::timeout(self.resend_after, acks.recv_async()).await {
                 Ok(Ok(sample)) => {
-                    let ack: pb::TransitionsAck = decode(&sample, "TransitionsAck")?;
+                    let ack: pb::TransitionsAck = match decode(&sample, "TransitionsAck") {
+                        Ok(ack) => ack,
+                        Err(e) => {
+                            tracing::warn!(error = %e, "ignoring a malformed ack");
+                            continue;
+                        }
+                    };
                     if !ack.error.is_empty() {
                         return Err(ServiceError::InvalidArgument(format!(
                             "the learner refused batch {}: {}",
@@ -572,7 +620,8 @@ pub async fn run_worker(
 }
 
 /// Decides `req`, retrying with backoff (100 ms doubling to 5 s, for at most
-/// [`PEER_WAIT`]) while no arbiter answers: a restarted arbiter does not stop the worker.
+/// [`PEER_WAIT`]) while no arbiter answers or its queue is full: a restarted or
+/// busy arbiter does not stop the worker.
 async fn decide_with_backoff(
     decide: &DecideClient,
     req: &pb::DecideRequest,
@@ -581,9 +630,12 @@ async fn decide_with_backoff(
     let mut wait = Duration::from_millis(100);
     loop {
         match decide.decide(req).await {
-            Err(e @ (ServiceError::Unavailable(_) | ServiceError::Transport(_)))
-                if Instant::now() < deadline =>
-            {
+            Err(
+                e @ (ServiceError::Unavailable(_)
+                | ServiceError::Transport(_)
+                | ServiceError::DeadlineExceeded(_)
+                | ServiceError::ResourceExhausted(_)),
+            ) if Instant::now() < deadline => {
                 tracing::warn!(error = %e, retry_in = ?wait, "no decision; retrying");
                 tokio::time::sleep(wait).await;
                 wait = (wait * 2).min(Duration::from_secs(5));

@@ -148,6 +148,11 @@ impl TrainConfig {
         per_worker.div_ceil(self.num_envs.max(1) as u64) * self.num_envs.max(1) as u64
     }
 
+    /// Env steps the learner waits for before the run is finished: every worker's share.
+    pub fn expected_steps(&self) -> u64 {
+        self.worker_steps() * self.workers.max(1) as u64
+    }
+
     /// Checks what no single role would notice.
     ///
     /// # Errors

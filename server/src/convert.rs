@@ -16,6 +16,28 @@ pub struct Limits {
     pub max_batch: usize,
 }
 
+/// A worker id names a zenoh key (`ts2c/<run>/acks/<worker>`): letters, digits, `-`, `_`, `.`.
+///
+/// # Errors
+/// [`ServiceError::InvalidArgument`] naming the first bad character.
+pub fn check_worker_id(id: &str) -> Result<()> {
+    if id.len() > 128 {
+        return Err(ServiceError::InvalidArgument(format!(
+            "worker_id of {} bytes exceeds 128",
+            id.len()
+        )));
+    }
+    match id
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.')))
+    {
+        Some(c) => Err(ServiceError::InvalidArgument(format!(
+            "worker_id {id:?} has {c:?}; use letters, digits, '-', '_' and '.'"
+        ))),
+        None => Ok(()),
+    }
+}
+
 fn check_floats(what: &str, index: usize, v: &[f32], want: usize) -> Result<()> {
     if v.len() != want {
         return Err(ServiceError::InvalidArgument(format!(
@@ -197,6 +219,8 @@ pub fn transitions(
                     "item {i}: worker_id is empty"
                 )));
             }
+            check_worker_id(&t.worker_id)
+                .map_err(|e| ServiceError::InvalidArgument(format!("item {i}: {e}")))?;
             check_floats("obs", i, &t.obs, od)?;
             check_floats("next_obs", i, &t.next_obs, od)?;
             for (name, v) in [

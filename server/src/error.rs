@@ -18,6 +18,10 @@ pub enum ServiceError {
     /// The service did not answer in time.
     #[error("deadline exceeded: {0}")]
     DeadlineExceeded(String),
+    /// Transitions arrived with a gap in their (worker, env) seqs: the missing
+    /// ones must come first (they were lost in transit); nothing was stored.
+    #[error("aborted: {0}")]
+    OutOfOrder(String),
     /// The learning core failed (a bug or a bad checkpoint, not bad input).
     #[error(transparent)]
     Core(#[from] ts2c_core::Error),
@@ -38,6 +42,7 @@ impl From<ServiceError> for tonic::Status {
             ServiceError::NotFound(_) => tonic::Status::not_found(msg),
             ServiceError::Unavailable(_) => tonic::Status::unavailable(msg),
             ServiceError::DeadlineExceeded(_) => tonic::Status::deadline_exceeded(msg),
+            ServiceError::OutOfOrder(_) => tonic::Status::aborted(msg),
             ServiceError::Core(_) | ServiceError::Transport(_) => tonic::Status::internal(msg),
         }
     }

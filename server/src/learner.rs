@@ -203,12 +203,34 @@ impl Learner {
         &self.sac
     }
 
-    /// Stores a checked batch; returns `(accepted, duplicates)`.
+    /// Stores a checked batch; returns `(accepted, duplicates)`. Seqs of each
+    /// (worker, env) start at 0 and go up by one: a seen seq is a duplicate
+    /// (dropped), a gap means transitions were lost on the way and the batch is
+    /// refused whole, so the sender publishes the missing ones first.
     ///
     /// # Errors
-    /// [`ServiceError::InvalidArgument`] when the store refuses a transition;
-    /// transitions before it in the batch stay stored.
+    /// [`ServiceError::OutOfOrder`] on a gap (nothing stored);
+    /// [`ServiceError::InvalidArgument`] when the store refuses a transition
+    /// (transitions before it in the batch stay stored).
     pub fn push(&mut self, transitions: &[OwnedTransition]) -> Result<(u64, u64)> {
+        let mut next: HashMap<(&str, u32), u64> = HashMap::new();
+        for t in transitions {
+            let key = (t.worker_id.as_str(), t.env_id);
+            let expected = *next.entry(key).or_insert_with(|| {
+                self.last_seq
+                    .get(&(t.worker_id.clone(), t.env_id))
+                    .map_or(0, |&last| last + 1)
+            });
+            if t.seq > expected {
+                return Err(ServiceError::OutOfOrder(format!(
+                    "worker {} env {}: seq {} arrived before seq {expected}",
+                    t.worker_id, t.env_id, t.seq
+                )));
+            }
+            if t.seq == expected {
+                next.insert(key, expected + 1);
+            }
+        }
         let (mut accepted, mut duplicates) = (0, 0);
         for t in transitions {
             let key = (t.worker_id.clone(), t.env_id);

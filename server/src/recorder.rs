@@ -188,6 +188,9 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T> + Send + 'sta
         .map_err(|e| ServiceError::Transport(format!("evaluation thread: {e}")))?
 }
 
+/// Metrics samples queued while the recorder evaluates.
+const METRICS_QUEUE: usize = 16_384;
+
 /// How long the recorder waits, once the learner has finished, for workers' final counters.
 const WORKERS_DONE_WAIT: Duration = Duration::from_secs(10);
 
@@ -214,8 +217,10 @@ pub async fn run_recorder(
     let resolved =
         toml::to_string_pretty(cfg).map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
     std::fs::write(dir.join("config.toml"), resolved).map_err(|e| io_err(&dir, e))?;
+    // Deep enough that publishers never wait while an evaluation runs.
     let metrics = session
         .declare_subscriber(keys.metrics())
+        .with(zenoh::handlers::FifoChannel::new(METRICS_QUEUE))
         .await
         .map_err(|e| ServiceError::Transport(format!("declaring the metrics subscriber: {e}")))?;
     let status = session
@@ -254,7 +259,7 @@ pub async fn run_recorder(
     loop {
         let waiting_for_workers = finished_at.is_some_and(|t| {
             t.elapsed() < WORKERS_DONE_WAIT
-                && (workers.is_empty() || workers.values().any(|w| !w.done))
+                && workers.values().filter(|w| w.done).count() < cfg.workers
         });
         if finished_at.is_some() && !waiting_for_workers {
             break;
@@ -293,9 +298,9 @@ pub async fn run_recorder(
             sample = status.recv_async() => {
                 let Ok(sample) = sample else { break };
                 let Ok(stats) = pb::LearnerStats::decode(&*sample.payload().to_bytes()) else { continue };
-                progress(Progress::Steps(stats.env_steps.min(cfg.total_steps), cfg.total_steps));
+                progress(Progress::Steps(stats.env_steps.min(cfg.expected_steps()), cfg.expected_steps()));
                 // Rows every eval_every steps while training, and one with the final policy.
-                let due = (stats.env_steps >= next_eval && stats.env_steps < cfg.total_steps)
+                let due = (stats.env_steps >= next_eval && stats.env_steps < cfg.expected_steps())
                     || (stats.finished && finished_at.is_none());
                 if due && stats.env_steps > rows.last().map_or(0, |r| r.step) {
                     while next_eval <= stats.env_steps {
@@ -343,7 +348,7 @@ pub async fn run_recorder(
         let (t1, s1) = after_warmup_last;
         let secs = t1.duration_since(t0).as_secs_f64();
         if secs > 0.0 {
-            (s1 - s0) as f64 / secs
+            s1.saturating_sub(s0) as f64 / secs
         } else {
             0.0
         }

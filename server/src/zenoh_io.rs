@@ -59,6 +59,7 @@ fn error_code(e: &ServiceError) -> &'static str {
         ServiceError::NotFound(_) => "NOT_FOUND",
         ServiceError::Unavailable(_) => "UNAVAILABLE",
         ServiceError::DeadlineExceeded(_) => "DEADLINE_EXCEEDED",
+        ServiceError::OutOfOrder(_) => "ABORTED",
         ServiceError::Core(_) | ServiceError::Transport(_) => "INTERNAL",
     }
 }
@@ -72,6 +73,7 @@ fn error_from_reply(text: &str) -> ServiceError {
         "NOT_FOUND" => ServiceError::NotFound(msg),
         "UNAVAILABLE" => ServiceError::Unavailable(msg),
         "DEADLINE_EXCEEDED" => ServiceError::DeadlineExceeded(msg),
+        "ABORTED" => ServiceError::OutOfOrder(msg),
         _ => ServiceError::Transport(text.to_string()),
     }
 }

@@ -78,6 +78,21 @@ async fn pushes_train_the_student_and_duplicates_are_dropped() {
         (50, 50),
         "seq 150..200 were seen"
     );
+    // A gap (seq 250..260 lost in transit) refuses the whole batch: the sender must
+    // send the missing ones first, and nothing of it is stored meanwhile.
+    let gap = client
+        .push_transitions(push(255..270))
+        .await
+        .expect_err("a gap is refused");
+    assert_eq!(gap.code(), Code::Aborted, "{gap:?}");
+    assert!(
+        gap.message().contains("seq 255 arrived before seq 250"),
+        "{gap:?}"
+    );
+    let mut wrong_id = push(250..251);
+    wrong_id.transitions[0].worker_id = "w/*".into();
+    let refused = client.push_transitions(wrong_id).await.expect_err("bad id");
+    assert_eq!(refused.code(), Code::InvalidArgument, "{refused:?}");
     // Training catches up to one update per transition after learning_starts.
     let mut stats = client.stats(stats_req()).await.unwrap().into_inner();
     for _ in 0..100 {
