@@ -142,28 +142,45 @@ fn a_perfect_drive_earns_the_route_length_in_progress_and_the_cautious_teacher_a
 #[test]
 fn driving_into_a_stopped_car_is_a_crash_with_cost_that_does_not_end_the_episode() {
     // A broken-down car is an obstacle (crash_object); a stopped traffic car is a vehicle.
-    for (kind, seed) in [(AgentKind::BrokenCar, 1), (AgentKind::Car, 5)] {
-        let mut scene = straight_scene(200.0, seed);
-        let f = scene.ego.frenet;
-        scene.add_box(kind, f.s + 25.0, f.d, 2.25, 0.95);
-        let (mut env, _) = env_with(scene);
-        let mut out = StepBatch::default();
-        let mut crashes = 0;
-        for _ in 0..80 {
-            env.step(&[0.0, 1.0], &mut out).unwrap();
-            let info = *env.last_info(0);
-            assert!(
-                !out.terminated[0] && !out.truncated[0],
-                "episode ended: {info:?}"
-            );
-            if info.crash_object || info.crash_vehicle {
-                crashes += 1;
-                assert_eq!(info.crash_vehicle, kind == AgentKind::Car, "{info:?}");
-                assert_eq!(out.cost[0], 1.0);
-                assert_eq!(out.reward[0], -5.0);
+    // By default a crash is charged once, when the contact begins; with
+    // `crash_every_step` on every step in contact (MetaDrive's accounting).
+    for every_step in [false, true] {
+        for (kind, seed) in [(AgentKind::BrokenCar, 1), (AgentKind::Car, 5)] {
+            let mut scene = straight_scene(200.0, seed);
+            let f = scene.ego.frenet;
+            scene.add_box(kind, f.s + 25.0, f.d, 2.25, 0.95);
+            let mut cfg = DrivingConfig::default();
+            cfg.reward.crash_every_step = every_step;
+            let mut env = DrivingEnv::new(1, cfg).unwrap();
+            let mut obs = vec![0.0; OBS_DIM];
+            env.reset(0, &mut obs);
+            env.set_scene(0, scene, &mut obs).unwrap();
+            let mut out = StepBatch::default();
+            let (mut contact_steps, mut charged, mut was_in_contact, mut onsets) = (0, 0, false, 0);
+            for _ in 0..80 {
+                env.step(&[0.0, 1.0], &mut out).unwrap();
+                let info = *env.last_info(0);
+                assert!(
+                    !out.terminated[0] && !out.truncated[0],
+                    "episode ended: {info:?}"
+                );
+                let contact = info.crash_object || info.crash_vehicle;
+                if contact {
+                    contact_steps += 1;
+                    assert_eq!(info.crash_vehicle, kind == AgentKind::Car, "{info:?}");
+                    onsets += usize::from(!was_in_contact);
+                }
+                if out.cost[0] > 0.0 {
+                    assert!(contact, "cost without contact: {info:?}");
+                    assert_eq!((out.cost[0], out.reward[0]), (1.0, -5.0));
+                    charged += 1;
+                }
+                was_in_contact = contact;
             }
+            assert!(contact_steps > 1, "never pressed into {kind:?}");
+            let want = if every_step { contact_steps } else { onsets };
+            assert_eq!(charged, want, "{kind:?}, every_step {every_step}");
         }
-        assert!(crashes > 0, "never crashed into {kind:?}");
     }
 }
 

@@ -22,14 +22,19 @@ pub struct RewardConfig {
     pub speed: f32,
     /// Reward of the arrival step (replaces the shaped terms, as in MetaDrive). Default 20.
     pub success: f32,
-    /// Penalty of a step with a crash (vehicle or object; replaces the shaped terms). Default 5.
+    /// Penalty of a crash (vehicle or object; replaces the shaped terms). Default 5.
     pub crash_penalty: f32,
     /// Penalty of leaving the road (replaces the shaped terms). Default 5.
     pub out_of_road_penalty: f32,
-    /// Cost of a step in contact with a car or an obstacle. Default 1.
+    /// Cost of a crash. Default 1.
     pub crash_cost: f32,
     /// Cost of leaving the road. Default 1.
     pub out_of_road_cost: f32,
+    /// Charge the crash penalty and cost on every step in contact (MetaDrive's
+    /// accounting) instead of once when a contact begins (DESIGN: "1 on each crash
+    /// event"). Default false: a car that cannot back out of a contact would
+    /// otherwise pay for it until the horizon.
+    pub crash_every_step: bool,
 }
 
 impl Default for RewardConfig {
@@ -42,6 +47,7 @@ impl Default for RewardConfig {
             out_of_road_penalty: 5.0,
             crash_cost: 1.0,
             out_of_road_cost: 1.0,
+            crash_every_step: false,
         }
     }
 }
@@ -144,6 +150,8 @@ pub struct DrivingEnv {
     scenes: Vec<Scene>,
     infos: Vec<DrivingInfo>,
     steps: Vec<u32>,
+    /// Whether each env's ego was in contact after its last step (crashes are charged when one begins).
+    in_contact: Vec<bool>,
     rngs: Vec<ChaCha8Rng>,
     lidar: Lidar,
     obs_space: BoxSpace,
@@ -177,6 +185,7 @@ impl DrivingEnv {
             scenes: Vec::new(),
             infos: vec![DrivingInfo::default(); n],
             steps: vec![0; n],
+            in_contact: vec![false; n],
             rngs: Vec::new(),
             lidar: Lidar::new(obs::LIDAR.len(), 50.0),
             obs_space: BoxSpace { low, high },
@@ -254,6 +263,7 @@ impl DrivingEnv {
             ..DrivingInfo::default()
         };
         self.steps[i] = 0;
+        self.in_contact[i] = false;
         obs::write(&self.scenes[i], &self.lidar, &mut obs[..OBS_DIM]);
         Ok(())
     }
@@ -321,7 +331,9 @@ impl DrivingEnv {
         let arrive = !out_of_road && f.s >= map.dest_s;
         let progress = f.s.min(map.dest_s) - s_before;
         let speed = scene.ego_speed();
-        let crash = contacts.vehicle || contacts.object;
+        let contact = contacts.vehicle || contacts.object;
+        let crash = contact && (rc.crash_every_step || !self.in_contact[i]);
+        self.in_contact[i] = contact;
         let reward = if arrive {
             rc.success
         } else if out_of_road {
@@ -388,6 +400,7 @@ impl BatchedEnv for DrivingEnv {
                 ..DrivingInfo::default()
             };
             self.steps[i] = 0;
+            self.in_contact[i] = false;
             obs::write(
                 &self.scenes[i],
                 &self.lidar,
@@ -418,6 +431,7 @@ impl BatchedEnv for DrivingEnv {
                 // The finished episode's info stays readable until the next step.
                 self.scenes[i] = self.fresh_scene(i);
                 self.steps[i] = 0;
+                self.in_contact[i] = false;
                 obs::write(&self.scenes[i], &self.lidar, &mut out.obs[o]);
             } else {
                 out.obs[o.clone()].copy_from_slice(&out.next_obs[o]);
