@@ -85,6 +85,8 @@ impl RemoteEnv {
     }
 
     /// Pushes transitions (tagged with this client's worker id) to the learner.
+    /// Each env's `seq` starts at 0 and goes up by one; a push with a gap is
+    /// refused with `ABORTED` (send the missing transitions first).
     ///
     /// # Errors
     /// [`ClientError::Status`] with the learner's refusal, or

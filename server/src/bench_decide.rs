@@ -146,9 +146,31 @@ async fn measure(budget: Duration) -> anyhow::Result<Vec<Figure>> {
     let handle = ArbiterHandle::spawn(Arbiter::new(config, None)?, Duration::from_secs(5));
     let threads = rayon::current_num_threads();
     let mut out = Vec::new();
+    let req16 = request(16);
+
+    // The ensemble alone, as the TS2C rule asks it for 16 states: the teacher's and the
+    // student's action per state, 32 pairs sharing 16 first-layer observation products.
+    {
+        let mut ens: ts2c_core::QEnsemble<f32> =
+            ts2c_core::QEnsemble::new(OBS, ACT, EnsembleConfig::default(), 0)?;
+        let obs: Vec<f32> = req16.items.iter().flat_map(|i| i.obs.clone()).collect();
+        let act: Vec<f32> = (0..32).flat_map(|r| [0.1 * (r % 7) as f32, -0.3]).collect();
+        let state_of_row: Vec<usize> = (0..32).map(|r| r % 16).collect();
+        let mut values = ts2c_core::EnsembleValues::default();
+        let lat = latencies(budget, || {
+            let r = ens.evaluate_shared_obs(&obs, 16, &act, &state_of_row, &mut values);
+            async move { r.map_err(anyhow::Error::from) }
+        })
+        .await?;
+        out.push(Figure {
+            bench: "decide_ensemble_b16_p50_us",
+            value: percentile(&lat, 0.5),
+            unit: "us",
+            threads,
+        });
+    }
 
     // In process: the arbiter thread and the ensemble, no transport.
-    let req16 = request(16);
     let lat = latencies(budget, || async {
         handle.decide(&req16).await?;
         Ok(())
