@@ -52,7 +52,7 @@ pub struct TrainConfig {
     pub teacher: String,
     /// Intervention rule. Default TS2C (eps1 1.2, eps2 2.5).
     pub rule: RuleConfig,
-    /// Environment steps in total, over all workers. Default 40,000.
+    /// Environment steps in total, over all workers. Default 80,000.
     pub total_steps: u64,
     /// Sim workers sharing `total_steps` (each runs its share). Default 1.
     pub workers: usize,
@@ -62,7 +62,9 @@ pub struct TrainConfig {
     pub warmup_steps: u64,
     /// Noise std on warmup actions. Default 0.5.
     pub warmup_noise_std: f64,
-    /// The student.
+    /// The student. Default: `SacConfig::default()` (the paper's settings) with lr 3e-4 for
+    /// actor, critics and alpha: at the paper's 1e-4 the student got nowhere within the
+    /// 15-minute budget (measured: test reward -276 after 40k steps).
     pub sac: SacConfig,
     /// The teacher Q-ensemble.
     pub ensemble: EnsembleConfig,
@@ -103,12 +105,17 @@ impl Default for TrainConfig {
             task: Task::Driving,
             teacher: "rule-medium".into(),
             rule: RuleConfig::ts2c(),
-            total_steps: 40_000,
+            total_steps: 80_000,
             workers: 1,
             num_envs: 4,
             warmup_steps: 8_000,
             warmup_noise_std: 0.5,
-            sac: SacConfig::default(),
+            sac: SacConfig {
+                actor_lr: 3e-4,
+                critic_lr: 3e-4,
+                alpha_lr: 3e-4,
+                ..SacConfig::default()
+            },
             ensemble: EnsembleConfig::default(),
             learning_starts: 1_000,
             max_ahead: 256,
