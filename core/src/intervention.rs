@@ -309,6 +309,17 @@ impl<T: Real> Pairs<T> {
         self.act.clear();
     }
 
+    /// The ensemble's values of every pair, over the query's `states` observations.
+    fn evaluate(
+        &self,
+        ens: &mut QEnsemble<T>,
+        obs: &[T],
+        states: usize,
+        out: &mut EnsembleValues,
+    ) -> Result<()> {
+        ens.evaluate_shared_obs(obs, states, &self.act, &self.state, out)
+    }
+
     /// Appends `k` pairs (s_b, actions[b, j]) for every state b.
     fn push_group(&mut self, actions: &[T], act_dim: usize, batch: usize, k: usize) {
         for b in 0..batch {
@@ -404,13 +415,7 @@ impl<T: Real> InterventionRule<T> for Ts2cRule<T> {
         self.pairs.clear();
         self.pairs.push_group(teacher, ad, q.batch, kt);
         self.pairs.push_group(student, ad, q.batch, ks);
-        ens.evaluate_shared_obs(
-            q.obs,
-            q.batch,
-            &self.pairs.act,
-            &self.pairs.state,
-            &mut self.values,
-        )?;
+        self.pairs.evaluate(ens, q.obs, q.batch, &mut self.values)?;
         let n = self.values.members;
         let student_offset = q.batch * kt;
         out.clear();
@@ -503,13 +508,7 @@ impl<T: Real> InterventionRule<T> for ImportanceRule<T> {
         let k = samples_per_state(samples, q.batch, ad, "teacher_samples")?;
         self.pairs.clear();
         self.pairs.push_group(samples, ad, q.batch, k);
-        ens.evaluate_shared_obs(
-            q.obs,
-            q.batch,
-            &self.pairs.act,
-            &self.pairs.state,
-            &mut self.values,
-        )?;
+        self.pairs.evaluate(ens, q.obs, q.batch, &mut self.values)?;
         out.clear();
         for b in 0..q.batch {
             let qs = &self.values.mean[b * k..(b + 1) * k];

@@ -90,6 +90,41 @@ pub async fn publish(session: &zenoh::Session, key: &str, msg: &impl Message) ->
         .map_err(transport(key))
 }
 
+/// A subscriber that keeps only the newest sample on `key` (status, policy versions).
+///
+/// # Errors
+/// [`ServiceError::Transport`] when the subscriber cannot be declared.
+pub async fn subscribe_latest(
+    session: &zenoh::Session,
+    key: &str,
+) -> Result<zenoh::pubsub::Subscriber<zenoh::handlers::RingChannelHandler<zenoh::sample::Sample>>> {
+    session
+        .declare_subscriber(key)
+        .with(zenoh::handlers::RingChannel::new(1))
+        .await
+        .map_err(|e| ServiceError::Transport(format!("subscribing to {key}: {e}")))
+}
+
+/// A subscriber that queues every sample on `key`, in order, up to `depth`
+/// (a full queue makes publishers wait: nothing is dropped).
+///
+/// # Errors
+/// [`ServiceError::Transport`] when the subscriber cannot be declared.
+pub async fn subscribe_all(
+    session: &zenoh::Session,
+    key: &str,
+    depth: usize,
+) -> Result<zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>> {
+    session
+        .declare_subscriber(key)
+        .with(zenoh::handlers::FifoChannel::new(depth))
+        .await
+        .map_err(|e| ServiceError::Transport(format!("subscribing to {key}: {e}")))
+}
+
+/// Queue depth of subscribers that must see every sample.
+pub const QUEUE_DEPTH: usize = 256;
+
 fn decode<M: Message + Default>(sample: &zenoh::sample::Sample, what: &str) -> Result<M> {
     M::decode(&*sample.payload().to_bytes())
         .map_err(|e| ServiceError::InvalidArgument(format!("not a {what}: {e}")))
@@ -110,15 +145,8 @@ pub async fn serve_arbiter(
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<()> {
     let keys = Keys::new(handle.run_id());
-    let transitions = session
-        .declare_subscriber(keys.transitions())
-        .await
-        .map_err(transport("declaring the transitions subscriber"))?;
-    let status = session
-        .declare_subscriber(keys.learner_status())
-        .with(zenoh::handlers::RingChannel::new(1))
-        .await
-        .map_err(transport("declaring the status subscriber"))?;
+    let transitions = subscribe_all(session, &keys.transitions(), QUEUE_DEPTH).await?;
+    let status = subscribe_latest(session, &keys.learner_status()).await?;
     let mut observed_batches: std::collections::HashMap<String, u64> = Default::default();
     let (stop_decide, decide_stopped) = tokio::sync::oneshot::channel::<()>();
     let decide = zenoh_io::serve_decide(session, handle.clone(), async {
@@ -177,10 +205,7 @@ pub async fn serve_learner(
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<()> {
     let keys = Keys::new(&cfg.name);
-    let transitions = session
-        .declare_subscriber(keys.transitions())
-        .await
-        .map_err(transport("declaring the transitions subscriber"))?;
+    let transitions = subscribe_all(session, &keys.transitions(), QUEUE_DEPTH).await?;
     let policy_queries = session
         .declare_queryable(keys.policy())
         .await
@@ -507,23 +532,12 @@ pub async fn run_worker(
     index: usize,
 ) -> Result<WorkerCounters> {
     let keys = Keys::new(&cfg.name);
-    let policies = session
-        .declare_subscriber(keys.policy())
-        .with(zenoh::handlers::RingChannel::new(1))
-        .await
-        .map_err(transport("declaring the policy subscriber"))?;
-    let status = session
-        .declare_subscriber(keys.learner_status())
-        .with(zenoh::handlers::RingChannel::new(1))
-        .await
-        .map_err(transport("declaring the status subscriber"))?;
+    let policies = subscribe_latest(session, &keys.policy()).await?;
+    let status = subscribe_latest(session, &keys.learner_status()).await?;
     let initial = fetch_policy(session, &keys).await?;
     let mut worker = cfg.worker(index, &initial)?;
     let source = worker.worker_id().to_string();
-    let acks = session
-        .declare_subscriber(keys.acks(&source))
-        .await
-        .map_err(transport("declaring the ack subscriber"))?;
+    let acks = subscribe_all(session, &keys.acks(&source), QUEUE_DEPTH).await?;
     let decide = DecideClient::new(session.clone(), &cfg.name, crate::config::ARBITER_TIMEOUT);
     let resend_after = Duration::from_secs_f64(cfg.resend_after_s.max(0.001));
     let mut outbox = Outbox {

@@ -218,16 +218,8 @@ pub async fn run_recorder(
         toml::to_string_pretty(cfg).map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
     std::fs::write(dir.join("config.toml"), resolved).map_err(|e| io_err(&dir, e))?;
     // Deep enough that publishers never wait while an evaluation runs.
-    let metrics = session
-        .declare_subscriber(keys.metrics())
-        .with(zenoh::handlers::FifoChannel::new(METRICS_QUEUE))
-        .await
-        .map_err(|e| ServiceError::Transport(format!("declaring the metrics subscriber: {e}")))?;
-    let status = session
-        .declare_subscriber(keys.learner_status())
-        .with(zenoh::handlers::RingChannel::new(1))
-        .await
-        .map_err(|e| ServiceError::Transport(format!("declaring the status subscriber: {e}")))?;
+    let metrics = bus::subscribe_all(session, &keys.metrics(), METRICS_QUEUE).await?;
+    let status = bus::subscribe_latest(session, &keys.learner_status()).await?;
 
     let csv_path = dir.join("metrics.csv");
     let mut rows: Vec<Row> = if resume {
