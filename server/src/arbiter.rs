@@ -332,6 +332,49 @@ impl Arbiter {
         self.counters.takeovers += takeovers as u64;
     }
 
+    /// Writes the arbiter's state into `dir`: the ensemble (members, targets,
+    /// optimisers), counters (so warmup is not run again), the noise RNG and the
+    /// ensemble's transition store.
+    ///
+    /// # Errors
+    /// [`ServiceError::Core`] when a file cannot be written.
+    pub fn save(&self, dir: &std::path::Path) -> Result<()> {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| ServiceError::Transport(format!("{}: {e}", dir.display())))?;
+        let mut ck = ts2c_core::Checkpoint::default();
+        self.ensemble.save_into(&mut ck, "ensemble");
+        ck.put_rng("arbiter.rng", &self.rng);
+        let c = self.counters;
+        ck.set_meta("arbiter.decided", c.decided);
+        ck.set_meta("arbiter.takeovers", c.takeovers);
+        ck.set_meta("arbiter.transitions", c.transitions);
+        ck.set_meta("arbiter.ensemble_updates", c.ensemble_updates);
+        ck.save(&dir.join("arbiter.safetensors"))?;
+        self.store.save(&dir.join("ensemble_replay.safetensors"))?;
+        Ok(())
+    }
+
+    /// Restores what [`Arbiter::save`] wrote into an arbiter of the same config.
+    ///
+    /// # Errors
+    /// [`ServiceError::Core`] when the files are missing or from another shape.
+    pub fn restore(&mut self, dir: &std::path::Path) -> Result<()> {
+        let ck = ts2c_core::Checkpoint::load(&dir.join("arbiter.safetensors"))?;
+        self.ensemble.restore_from(&ck, "ensemble")?;
+        self.rng = ck.get_rng("arbiter.rng")?;
+        self.counters = ArbiterCounters {
+            decided: ck.meta("arbiter.decided")?,
+            takeovers: ck.meta("arbiter.takeovers")?,
+            transitions: ck.meta("arbiter.transitions")?,
+            ensemble_updates: ck.meta("arbiter.ensemble_updates")?,
+        };
+        self.store = ReplayStore::load(
+            &dir.join("ensemble_replay.safetensors"),
+            self.config.replay_capacity,
+        )?;
+        Ok(())
+    }
+
     /// Feeds one transition to the ensemble's store and, while the ensemble
     /// trains, runs one update (once a batch is available). The target's next
     /// action is the hosted teacher's at `s'` plus noise, or the recorded

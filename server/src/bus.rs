@@ -38,6 +38,8 @@ pub const MAX_UNACKED_BATCHES: usize = 4;
 pub const MAX_RESEND_AFTER: Duration = Duration::from_secs(300);
 /// How long a role waits for its peers to appear (the arbiter's decide, the learner's policy).
 pub const PEER_WAIT: Duration = Duration::from_secs(120);
+/// How often the arbiter checkpoints its ensemble and counters.
+pub const ARBITER_CHECKPOINT_PERIOD: Duration = Duration::from_secs(60);
 /// Workers whose batch numbers the arbiter remembers (to skip re-published batches).
 const MAX_TRACKED_WORKERS: usize = 4096;
 
@@ -131,17 +133,19 @@ fn decode<M: Message + Default>(sample: &zenoh::sample::Sample, what: &str) -> R
 }
 
 /// Serves the arbiter's side of a run: the decide queryable and, during
-/// warmup, the ensemble's training transitions; returns when `shutdown`
-/// resolves or the learner reports the run finished.
+/// warmup, the ensemble's training transitions; checkpoints the arbiter into
+/// `checkpoint_dir` every [`ARBITER_CHECKPOINT_PERIOD`] and on the way out;
+/// returns when `shutdown` resolves or the learner reports the run finished.
 ///
 /// # Errors
-/// [`ServiceError::Transport`] when a key cannot be declared.
+/// [`ServiceError::Transport`] when a key cannot be declared; checkpoint errors.
 ///
 /// # Cancel safety
-/// Not cancel safe: resolve `shutdown` to undeclare cleanly.
+/// Not cancel safe: resolve `shutdown` to undeclare cleanly and checkpoint.
 pub async fn serve_arbiter(
     session: &zenoh::Session,
     handle: ArbiterHandle,
+    checkpoint_dir: &std::path::Path,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<()> {
     let keys = Keys::new(handle.run_id());
@@ -153,10 +157,18 @@ pub async fn serve_arbiter(
         let _ = decide_stopped.await;
     });
     tokio::pin!(decide, shutdown);
+    let mut checkpoints = tokio::time::interval(ARBITER_CHECKPOINT_PERIOD);
+    checkpoints.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    checkpoints.reset();
     let result = loop {
         tokio::select! {
             r = &mut decide => break r,
             () = &mut shutdown => break Ok(()),
+            _ = checkpoints.tick() => {
+                if let Err(e) = handle.checkpoint(checkpoint_dir).await {
+                    break Err(e);
+                }
+            }
             sample = transitions.recv_async() => {
                 let Ok(sample) = sample else { break Ok(()) };
                 let observed = match decode::<pb::PushTransitionsRequest>(&sample, "PushTransitionsRequest") {
@@ -185,7 +197,11 @@ pub async fn serve_arbiter(
     };
     let _ = stop_decide.send(());
     decide.await?;
-    result
+    let saved = handle.checkpoint(checkpoint_dir).await;
+    if saved.is_ok() {
+        tracing::info!(dir = %checkpoint_dir.display(), "arbiter checkpoint");
+    }
+    result.and(saved)
 }
 
 /// Serves the learner's side of a run until `shutdown` resolves: stores the

@@ -149,6 +149,11 @@ impl TrainConfig {
         self.run_dir().join("checkpoints").join("learner")
     }
 
+    /// Where the arbiter checkpoints itself (and resumes from).
+    pub fn arbiter_checkpoint_dir(&self) -> PathBuf {
+        self.run_dir().join("checkpoints").join("arbiter")
+    }
+
     /// Steps each worker runs: its share of `total_steps`, in whole batches.
     pub fn worker_steps(&self) -> u64 {
         let per_worker = self.total_steps.div_ceil(self.workers.max(1) as u64);

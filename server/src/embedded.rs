@@ -50,7 +50,17 @@ pub async fn train(
 ) -> Result<RunReport> {
     cfg.validate()?;
     let session = zenoh_io::open_session(&[], &[]).await?;
-    let arbiter = ArbiterHandle::spawn(cfg.arbiter()?, ARBITER_TIMEOUT);
+    let mut arbiter = cfg.arbiter()?;
+    let arbiter_ckpt = cfg.arbiter_checkpoint_dir();
+    if resume && arbiter_ckpt.join("arbiter.safetensors").exists() {
+        arbiter.restore(&arbiter_ckpt)?;
+        progress(Progress::Line(&format!(
+            "resumed the arbiter from {} ({} states decided)",
+            arbiter_ckpt.display(),
+            arbiter.counters().decided
+        )));
+    }
+    let arbiter = ArbiterHandle::spawn(arbiter, ARBITER_TIMEOUT);
     let mut learner = cfg.learner()?;
     let ckpt = cfg.learner_checkpoint_dir();
     let resumed = resume && ckpt.join("learner.safetensors").exists();
@@ -89,7 +99,9 @@ pub async fn train(
     };
     let arbiter_task = {
         let (s, stop) = (session.clone(), stop.clone());
-        tokio::spawn(async move { bus::serve_arbiter(&s, arbiter, stop.wait()).await })
+        tokio::spawn(
+            async move { bus::serve_arbiter(&s, arbiter, &arbiter_ckpt, stop.wait()).await },
+        )
     };
     let learner_task = {
         let (s, stop, c) = (session.clone(), stop.clone(), cfg.clone());

@@ -30,6 +30,10 @@ pub(crate) struct RoleArgs {
 pub(crate) struct ArbiterArgs {
     #[command(flatten)]
     role: RoleArgs,
+    /// Start afresh even when the run has an arbiter checkpoint (by default the arbiter resumes
+    /// from it: its ensemble, counters and warmup progress).
+    #[arg(long)]
+    fresh: bool,
     /// Also serve gRPC (`Arbiter`, `Teacher.Connect`, health, reflection) here, e.g. `127.0.0.1:50051`.
     #[arg(long, value_name = "ADDR")]
     grpc: Option<std::net::SocketAddr>,
@@ -73,7 +77,20 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
     let cfg = args.role.config.load()?;
     cli::runtime()?.block_on(async {
         let session = session(&args.role).await?;
-        let mut handle = ArbiterHandle::spawn(cfg.arbiter()?, ARBITER_TIMEOUT);
+        let mut arbiter = cfg.arbiter()?;
+        let ckpt = cfg.arbiter_checkpoint_dir();
+        if !args.fresh && ckpt.join("arbiter.safetensors").exists() {
+            arbiter
+                .restore(&ckpt)
+                .with_context(|| format!("resuming from {}", ckpt.display()))?;
+            eprintln!(
+                "[ts2c arbiter] resumed from {} ({} states decided, {} ensemble updates)",
+                ckpt.display(),
+                arbiter.counters().decided,
+                arbiter.counters().ensemble_updates
+            );
+        }
+        let mut handle = ArbiterHandle::spawn(arbiter, ARBITER_TIMEOUT);
         let (stop, stopped) = tokio::sync::watch::channel(false);
         let grpc_task = match args.grpc {
             None => None,
@@ -101,7 +118,7 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
             "[ts2c arbiter] run {} on zenoh (listen {:?}, connect {:?})",
             cfg.name, args.role.listen, args.role.connect
         );
-        bus::serve_arbiter(&session, handle, cli::shutdown_signal())
+        bus::serve_arbiter(&session, handle, &ckpt, cli::shutdown_signal())
             .await
             .context("arbiter")?;
         let _ = stop.send(true);

@@ -21,6 +21,7 @@ enum Job {
     Decide(DecideQuery, oneshot::Sender<Result<pb::DecideResponse>>),
     DecideThen(DecideQuery, ReplyFn),
     Observe(Vec<crate::learner::OwnedTransition>),
+    Checkpoint(std::path::PathBuf, oneshot::Sender<Result<()>>),
 }
 
 /// Counts of refused requests, by gRPC code.
@@ -116,6 +117,9 @@ impl ArbiterHandle {
                             let _enter = span.enter();
                             reply(decide(&mut arbiter, &q));
                         }
+                        Job::Checkpoint(dir, reply) => {
+                            let _ = reply.send(arbiter.save(&dir));
+                        }
                         Job::Observe(batch) => {
                             for t in &batch {
                                 if let Err(e) = arbiter.observe(&t.as_transition()) {
@@ -201,6 +205,31 @@ impl ArbiterHandle {
         let batch = convert::transitions(req, &self.run_id, limits, usize::MAX)
             .inspect_err(|e| self.rejects.count(e))?;
         self.observe(batch).await
+    }
+
+    /// Writes the arbiter's checkpoint into `dir` (see [`Arbiter::save`]), between two jobs.
+    ///
+    /// # Errors
+    /// I/O errors; [`ServiceError::DeadlineExceeded`] or [`ServiceError::Unavailable`].
+    ///
+    /// # Cancel safety
+    /// Cancelling drops the answer; the checkpoint may still be written.
+    pub async fn checkpoint(&self, dir: &std::path::Path) -> Result<()> {
+        let (tx, rx) = oneshot::channel();
+        match tokio::time::timeout(self.timeout, self.tx.send(Job::Checkpoint(dir.into(), tx)))
+            .await
+        {
+            Err(_) => return Err(ServiceError::DeadlineExceeded("arbiter queue full".into())),
+            Ok(Err(_)) => return Err(ServiceError::Unavailable("arbiter stopped".into())),
+            Ok(Ok(())) => {}
+        }
+        match tokio::time::timeout(self.timeout, rx).await {
+            Err(_) => Err(ServiceError::DeadlineExceeded(
+                "arbiter checkpoint took too long".into(),
+            )),
+            Ok(Err(_)) => Err(ServiceError::Unavailable("arbiter stopped".into())),
+            Ok(Ok(r)) => r,
+        }
     }
 
     /// Run id served.

@@ -230,3 +230,59 @@ fn a_learner_stopped_by_sigterm_resumes_and_loses_nothing() {
     );
     assert_run_dir_complete(&tmp.path().join("runs").join("resume"), 3);
 }
+
+#[test]
+fn an_arbiter_stopped_by_sigterm_resumes_without_a_second_warmup() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = write_config(tmp.path(), "arbiter-restart", 1600);
+    let ep = endpoints();
+    let mut l = learner(&config, &ep, tmp.path(), "learner");
+    let mut a = arbiter(&config, &ep, tmp.path());
+    let mut w = worker(&config, &ep, tmp.path());
+    let csv = tmp.path().join("runs/arbiter-restart/metrics.csv");
+    let start = Instant::now();
+    // Past warmup (300 steps) once the first evaluation row (400 steps) is written.
+    while std::fs::read_to_string(&csv).map_or(0, |c| c.lines().count()) < 2 {
+        assert!(
+            start.elapsed() < Duration::from_secs(180),
+            "no evaluation row"
+        );
+        assert!(
+            w.child.try_wait().unwrap().is_none(),
+            "the worker ended early"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    a.terminate();
+    a.expect_success(Duration::from_secs(60));
+    let ckpt = tmp
+        .path()
+        .join("runs/arbiter-restart/checkpoints/arbiter/arbiter.safetensors");
+    assert!(ckpt.exists(), "the arbiter checkpoints on SIGTERM");
+    std::thread::sleep(Duration::from_millis(300));
+    let mut a2 = RoleProcess::start(
+        "arbiter-2",
+        &args(
+            "arbiter",
+            &config,
+            &["--listen", &ep.arbiter, "--connect", &ep.learner],
+        ),
+        tmp.path(),
+    );
+    let worker_out = w.expect_success(Duration::from_secs(240));
+    let report = l.expect_success(Duration::from_secs(60));
+    a2.expect_success(Duration::from_secs(30));
+    let (_, err) = a2.output();
+    assert!(err.contains("resumed from"), "{err}");
+    assert_eq!(
+        field(&worker_out, "steps"),
+        1600.0,
+        "the worker waited for the arbiter"
+    );
+    assert_eq!(field(&report, "env_steps"), 1600.0);
+    let updates = field(&report, "ensemble_updates");
+    assert!(
+        updates > 0.0 && updates <= 300.0,
+        "the ensemble trained in the first warmup only: {updates} updates"
+    );
+}
