@@ -393,7 +393,7 @@ pub async fn fetch_policy(session: &zenoh::Session, keys: &Keys) -> Result<pb::P
 }
 
 /// What a worker did, as it reports it on `ts2c/<run>/metrics` (kind "worker").
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct WorkerCounters {
     /// Env steps.
     pub steps: u64,

@@ -214,17 +214,17 @@ pub(crate) fn worker(args: &WorkerArgs) -> anyhow::Result<()> {
     );
     cli::runtime()?.block_on(async {
         let session = session(&args.role).await?;
-        eprintln!("[ts2c worker] run {} worker {} on zenoh (connect {:?})", cfg.name, args.index, args.role.connect);
+        eprintln!(
+            "[ts2c worker] run {} worker {} on zenoh (connect {:?})",
+            cfg.name, args.index, args.role.connect
+        );
         let done = tokio::select! {
             r = bus::run_worker(&session, &cfg, args.index) => Some(r.context("worker")?),
             () = cli::shutdown_signal() => None,
         };
         let _ = session.close().await;
         match done {
-            Some(c) => println!(
-                "{{\"steps\":{},\"steps_after_warmup\":{},\"takeovers_after_warmup\":{},\"policy_version\":{},\"resent\":{}}}",
-                c.steps, c.steps_after_warmup, c.takeovers_after_warmup, c.policy_version, c.resent
-            ),
+            Some(c) => println!("{}", serde_json::to_string(&c)?),
             None => eprintln!("[ts2c worker] stopped"),
         }
         anyhow::Ok(())
