@@ -354,6 +354,17 @@ impl Arbiter {
         Ok(())
     }
 
+    /// Restores from `dir` when [`Arbiter::save`] wrote there; returns whether it did.
+    ///
+    /// # Errors
+    /// As [`Arbiter::restore`], when a checkpoint is there but cannot be read.
+    pub fn restore_if_present(&mut self, dir: &std::path::Path) -> Result<bool> {
+        if !dir.join("arbiter.safetensors").exists() {
+            return Ok(false);
+        }
+        self.restore(dir).map(|()| true)
+    }
+
     /// Restores what [`Arbiter::save`] wrote into an arbiter of the same config.
     ///
     /// # Errors

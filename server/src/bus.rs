@@ -85,8 +85,13 @@ fn transport(what: &str) -> impl FnOnce(zenoh::Error) -> ServiceError + '_ {
 /// # Errors
 /// [`ServiceError::Transport`] when the session refuses the put.
 pub async fn publish(session: &zenoh::Session, key: &str, msg: &impl Message) -> Result<()> {
+    put_bytes(session, key, msg.encode_to_vec().into()).await
+}
+
+/// Puts `bytes` on `key`, blocking (not dropping) when the network is congested.
+async fn put_bytes(session: &zenoh::Session, key: &str, bytes: zenoh::bytes::ZBytes) -> Result<()> {
     session
-        .put(key, msg.encode_to_vec())
+        .put(key, bytes)
         .congestion_control(CongestionControl::Block)
         .await
         .map_err(transport(key))
@@ -104,7 +109,7 @@ pub async fn subscribe_latest(
         .declare_subscriber(key)
         .with(zenoh::handlers::RingChannel::new(1))
         .await
-        .map_err(|e| ServiceError::Transport(format!("subscribing to {key}: {e}")))
+        .map_err(transport(key))
 }
 
 /// A subscriber that queues every sample on `key`, in order, up to `depth`
@@ -121,13 +126,16 @@ pub async fn subscribe_all(
         .declare_subscriber(key)
         .with(zenoh::handlers::FifoChannel::new(depth))
         .await
-        .map_err(|e| ServiceError::Transport(format!("subscribing to {key}: {e}")))
+        .map_err(transport(key))
 }
 
 /// Queue depth of subscribers that must see every sample.
 pub const QUEUE_DEPTH: usize = 256;
 
-fn decode<M: Message + Default>(sample: &zenoh::sample::Sample, what: &str) -> Result<M> {
+pub(crate) fn decode<M: Message + Default>(
+    sample: &zenoh::sample::Sample,
+    what: &str,
+) -> Result<M> {
     M::decode(&*sample.payload().to_bytes())
         .map_err(|e| ServiceError::InvalidArgument(format!("not a {what}: {e}")))
 }
@@ -171,6 +179,10 @@ pub async fn serve_arbiter(
             }
             sample = transitions.recv_async() => {
                 let Ok(sample) = sample else { break Ok(()) };
+                // After warmup the ensemble no longer learns: nothing to decode or queue.
+                if !handle.ensemble_learning() {
+                    continue;
+                }
                 let observed = match decode::<pb::PushTransitionsRequest>(&sample, "PushTransitionsRequest") {
                     // A batch published again (its ack went missing) was already observed.
                     Ok(req) if observed_batches.get(&req.worker_id).is_some_and(|&b| req.batch <= b) => Ok(()),
@@ -450,7 +462,7 @@ impl WorkerCounters {
 struct Outbox {
     key: String,
     next_batch: u64,
-    unacked: VecDeque<(u64, Vec<u8>)>,
+    unacked: VecDeque<(u64, zenoh::bytes::ZBytes)>,
     first_resend_after: Duration,
     resend_after: Duration,
     resent: u64,
@@ -464,12 +476,8 @@ impl Outbox {
     ) -> Result<()> {
         req.batch = self.next_batch;
         self.next_batch += 1;
-        let bytes = req.encode_to_vec();
-        session
-            .put(&self.key, bytes.clone())
-            .congestion_control(CongestionControl::Block)
-            .await
-            .map_err(transport("publishing transitions"))?;
+        let bytes: zenoh::bytes::ZBytes = req.encode_to_vec().into();
+        put_bytes(session, &self.key, bytes.clone()).await?;
         self.unacked.push_back((req.batch, bytes));
         Ok(())
     }
@@ -513,11 +521,7 @@ impl Outbox {
                         "no ack from the learner; publishing the unacked batches again"
                     );
                     for (_, bytes) in &self.unacked {
-                        session
-                            .put(&self.key, bytes.clone())
-                            .congestion_control(CongestionControl::Block)
-                            .await
-                            .map_err(transport("re-publishing transitions"))?;
+                        put_bytes(session, &self.key, bytes.clone()).await?;
                         self.resent += 1;
                     }
                     self.resend_after =
@@ -569,7 +573,6 @@ pub async fn run_worker(
         ..WorkerCounters::default()
     };
     let n = worker.num_envs() as u64;
-    let tries = (PEER_WAIT.as_millis() / 50) as usize;
     let budget = cfg.worker_steps();
     let mut learner_finished = false;
     while counters.steps < budget {
@@ -584,11 +587,7 @@ pub async fn run_worker(
             break;
         }
         let req = worker.propose();
-        let resp = if counters.steps == 0 {
-            decide.decide_when_ready(&req, tries).await?
-        } else {
-            decide_with_backoff(&decide, &req).await?
-        };
+        let resp = decide_with_backoff(&decide, &req).await?;
         let out = worker.apply(&req, &resp)?;
         counters.steps += n;
         counters.ensemble_updates = resp.ensemble_updates;

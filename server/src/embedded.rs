@@ -52,8 +52,7 @@ pub async fn train(
     let session = zenoh_io::open_session(&[], &[]).await?;
     let mut arbiter = cfg.arbiter()?;
     let arbiter_ckpt = cfg.arbiter_checkpoint_dir();
-    if resume && arbiter_ckpt.join("arbiter.safetensors").exists() {
-        arbiter.restore(&arbiter_ckpt)?;
+    if resume && arbiter.restore_if_present(&arbiter_ckpt)? {
         progress(Progress::Line(&format!(
             "resumed the arbiter from {} ({} states decided)",
             arbiter_ckpt.display(),
@@ -63,9 +62,8 @@ pub async fn train(
     let arbiter = ArbiterHandle::spawn(arbiter, ARBITER_TIMEOUT);
     let mut learner = cfg.learner()?;
     let ckpt = cfg.learner_checkpoint_dir();
-    let resumed = resume && ckpt.join("learner.safetensors").exists();
+    let resumed = resume && learner.restore_if_present(&ckpt)?;
     if resumed {
-        learner.restore(&ckpt)?;
         progress(Progress::Line(&format!(
             "resumed the learner from {} ({} env steps)",
             ckpt.display(),

@@ -317,6 +317,17 @@ impl Learner {
         Ok(())
     }
 
+    /// Restores from `dir` when [`Learner::save`] wrote there; returns whether it did.
+    ///
+    /// # Errors
+    /// As [`Learner::restore`], when a checkpoint is there but cannot be read.
+    pub fn restore_if_present(&mut self, dir: &std::path::Path) -> Result<bool> {
+        if !dir.join("learner.safetensors").exists() {
+            return Ok(false);
+        }
+        self.restore(dir).map(|()| true)
+    }
+
     /// Restores what [`Learner::save`] wrote into a learner of the same config.
     ///
     /// # Errors

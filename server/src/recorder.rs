@@ -8,8 +8,7 @@ use std::io::Write;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use prost::Message;
-use ts2c_core::{Checkpoint, PolicyCache, SquashedGaussian};
+use ts2c_core::PolicyCache;
 use ts2c_proto::v1 as pb;
 use ts2c_sim::driving::{self, DrivingConfig};
 use ts2c_sim::{BatchedEnv, Pendulum, StepBatch};
@@ -132,8 +131,7 @@ fn evaluate(
 /// # Errors
 /// [`ServiceError::InvalidArgument`] when the policy bytes or the config are bad.
 pub fn evaluate_student(cfg: &TrainConfig, policy: &pb::Policy, episodes: u64) -> Result<Score> {
-    let ck = Checkpoint::from_bytes(&policy.safetensors)?;
-    let actor = SquashedGaussian::<f32>::from_checkpoint(&ck)?;
+    let actor = crate::worker::decode_policy(policy)?;
     let mut cache = PolicyCache::default();
     evaluate(cfg, episodes, |obs, a| {
         actor.deterministic(obs, 1, &mut cache, a)
@@ -260,9 +258,12 @@ pub async fn run_recorder(
             () = tokio::time::sleep(Duration::from_millis(200)), if finished_at.is_some() => {}
             sample = metrics.recv_async() => {
                 let Ok(sample) = sample else { break };
-                let Ok(m) = pb::Metrics::decode(&*sample.payload().to_bytes()) else {
-                    tracing::warn!("a metrics sample that is not a Metrics message");
-                    continue;
+                let m: pb::Metrics = match bus::decode(&sample, "Metrics") {
+                    Ok(m) => m,
+                    Err(e) => {
+                        tracing::warn!(error = %e, "ignoring a metrics sample");
+                        continue;
+                    }
                 };
                 match m.kind.as_str() {
                     "episode" => {
@@ -289,7 +290,7 @@ pub async fn run_recorder(
             }
             sample = status.recv_async() => {
                 let Ok(sample) = sample else { break };
-                let Ok(stats) = pb::LearnerStats::decode(&*sample.payload().to_bytes()) else { continue };
+                let Ok(stats) = bus::decode::<pb::LearnerStats>(&sample, "LearnerStats") else { continue };
                 progress(Progress::Steps(stats.env_steps.min(cfg.expected_steps()), cfg.expected_steps()));
                 // Rows every eval_every steps while training, and one with the final policy.
                 let due = (stats.env_steps >= next_eval && stats.env_steps < cfg.expected_steps())

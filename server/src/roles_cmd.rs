@@ -79,10 +79,11 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
         let session = session(&args.role).await?;
         let mut arbiter = cfg.arbiter()?;
         let ckpt = cfg.arbiter_checkpoint_dir();
-        if !args.fresh && ckpt.join("arbiter.safetensors").exists() {
-            arbiter
-                .restore(&ckpt)
+        let resumed = !args.fresh
+            && arbiter
+                .restore_if_present(&ckpt)
                 .with_context(|| format!("resuming from {}", ckpt.display()))?;
+        if resumed {
             eprintln!(
                 "[ts2c arbiter] resumed from {} ({} states decided, {} ensemble updates)",
                 ckpt.display(),
@@ -137,11 +138,11 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
         let session = session(&args.role).await?;
         let mut learner = cfg.learner()?;
         let ckpt = cfg.learner_checkpoint_dir();
-        let resumed = !args.fresh && ckpt.join("learner.safetensors").exists();
-        if resumed {
-            learner
-                .restore(&ckpt)
+        let resumed = !args.fresh
+            && learner
+                .restore_if_present(&ckpt)
                 .with_context(|| format!("resuming from {}", ckpt.display()))?;
+        if resumed {
             eprintln!(
                 "[ts2c learner] resumed from {} ({} env steps, {} updates)",
                 ckpt.display(),

@@ -2,7 +2,7 @@
 //! bounded queue, shared by the gRPC and zenoh front ends.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
 use tokio::sync::{mpsc, oneshot};
@@ -18,7 +18,6 @@ pub type ReplyFn = Box<dyn FnOnce(Result<pb::DecideResponse>) + Send>;
 
 /// Requests the arbiter thread serves.
 enum Job {
-    Decide(DecideQuery, oneshot::Sender<Result<pb::DecideResponse>>),
     DecideThen(DecideQuery, ReplyFn),
     Observe(Vec<crate::learner::OwnedTransition>),
     Checkpoint(std::path::PathBuf, oneshot::Sender<Result<()>>),
@@ -71,6 +70,8 @@ pub struct ArbiterHandle {
     external: Option<ExternalTeacher>,
     /// The runtime the handle was made on (asks to an external teacher run there).
     runtime: Option<tokio::runtime::Handle>,
+    /// The ensemble still learns from transitions (warmup, or `train_after_warmup`).
+    learning: Arc<AtomicBool>,
 }
 
 /// An external teacher and what drives when it cannot.
@@ -99,18 +100,16 @@ impl ArbiterHandle {
         };
         let (tx, mut rx) = mpsc::channel::<Job>(QUEUE_DEPTH);
         let thread_run = run_id.clone();
+        let learning = Arc::new(AtomicBool::new(
+            arbiter.in_warmup() || cfg.train_after_warmup,
+        ));
+        let thread_learning = learning.clone();
         std::thread::Builder::new()
             .name("ts2c-arbiter".into())
             .spawn(move || {
                 let mut arbiter = arbiter;
                 while let Some(job) = rx.blocking_recv() {
                     match job {
-                        Job::Decide(q, reply) => {
-                            let span =
-                                tracing::debug_span!("decide", run = %thread_run, items = q.batch);
-                            let _enter = span.enter();
-                            let _ = reply.send(decide(&mut arbiter, &q));
-                        }
                         Job::DecideThen(q, reply) => {
                             let span =
                                 tracing::debug_span!("decide", run = %thread_run, items = q.batch);
@@ -128,6 +127,8 @@ impl ArbiterHandle {
                             }
                         }
                     }
+                    let learning = arbiter.in_warmup() || arbiter.config().train_after_warmup;
+                    thread_learning.store(learning, Ordering::Relaxed);
                 }
             })
             .expect("spawning the arbiter thread");
@@ -139,6 +140,7 @@ impl ArbiterHandle {
             rejects: Arc::default(),
             external: None,
             runtime: tokio::runtime::Handle::try_current().ok(),
+            learning,
         }
     }
 
@@ -216,20 +218,37 @@ impl ArbiterHandle {
     /// Cancelling drops the answer; the checkpoint may still be written.
     pub async fn checkpoint(&self, dir: &std::path::Path) -> Result<()> {
         let (tx, rx) = oneshot::channel();
-        match tokio::time::timeout(self.timeout, self.tx.send(Job::Checkpoint(dir.into(), tx)))
-            .await
-        {
+        self.call(Job::Checkpoint(dir.into(), tx), rx).await
+    }
+
+    /// Whether the ensemble still learns from observed transitions; after warmup
+    /// (unless `train_after_warmup`) front ends need not send them.
+    pub fn ensemble_learning(&self) -> bool {
+        self.learning.load(Ordering::Relaxed)
+    }
+
+    /// Queues `job` and waits for its answer on `rx`, each within the timeout.
+    async fn call<T>(&self, job: Job, rx: oneshot::Receiver<Result<T>>) -> Result<T> {
+        match tokio::time::timeout(self.timeout, self.tx.send(job)).await {
             Err(_) => return Err(ServiceError::DeadlineExceeded("arbiter queue full".into())),
             Ok(Err(_)) => return Err(ServiceError::Unavailable("arbiter stopped".into())),
             Ok(Ok(())) => {}
         }
         match tokio::time::timeout(self.timeout, rx).await {
             Err(_) => Err(ServiceError::DeadlineExceeded(
-                "arbiter checkpoint took too long".into(),
+                "arbiter did not answer in time".into(),
             )),
             Ok(Err(_)) => Err(ServiceError::Unavailable("arbiter stopped".into())),
-            Ok(Ok(r)) => r,
+            Ok(Ok(result)) => result,
         }
+    }
+
+    /// Checks a request from outside (refusals are counted) before it takes a queue slot.
+    fn query(&self, req: &pb::DecideRequest) -> Result<DecideQuery> {
+        convert::decide_query(req, &self.run_id, self.limits).inspect_err(|e| {
+            self.rejects.count(e);
+            tracing::warn!(error = %e, worker = %req.worker_id, "decide refused");
+        })
     }
 
     /// Run id served.
@@ -243,23 +262,19 @@ impl ArbiterHandle {
     /// and a stopped arbiter call `reply` at once with the error. A batch that
     /// needs the external teacher goes through [`ArbiterHandle::decide`] on a task.
     pub fn decide_then(&self, req: &pb::DecideRequest, reply: ReplyFn) {
-        let q = match convert::decide_query(req, &self.run_id, self.limits) {
+        let q = match self.query(req) {
             Ok(q) => q,
-            Err(e) => {
-                self.rejects.count(&e);
-                tracing::warn!(error = %e, worker = %req.worker_id, "decide refused");
-                return reply(Err(e));
-            }
+            Err(e) => return reply(Err(e)),
         };
         if q.teacher_action.is_none() && self.external.is_some() {
-            let (handle, req) = (self.clone(), req.clone());
+            let handle = self.clone();
             match self
                 .runtime
                 .clone()
                 .or_else(|| tokio::runtime::Handle::try_current().ok())
             {
                 Some(rt) => {
-                    rt.spawn(async move { reply(handle.decide(&req).await) });
+                    rt.spawn(async move { reply(handle.decide_checked(q).await) });
                 }
                 None => reply(Err(ServiceError::Unavailable(
                     "no runtime to ask the external teacher from".into(),
@@ -291,16 +306,11 @@ impl ArbiterHandle {
     /// # Cancel safety
     /// Cancelling drops the reply; the arbiter still decides the batch.
     pub async fn decide(&self, req: &pb::DecideRequest) -> Result<pb::DecideResponse> {
-        // Refuse bad input before it takes a queue slot.
-        let q = match convert::decide_query(req, &self.run_id, self.limits) {
-            Ok(q) => q,
-            Err(e) => {
-                self.rejects.count(&e);
-                tracing::warn!(error = %e, worker = %req.worker_id, "decide refused");
-                return Err(e);
-            }
-        };
-        let mut q = q;
+        self.decide_checked(self.query(req)?).await
+    }
+
+    /// Decides a checked query, asking the external teacher first where it must.
+    async fn decide_checked(&self, mut q: DecideQuery) -> Result<pb::DecideResponse> {
         if let (None, Some(ext)) = (&q.teacher_action, &self.external) {
             let ad = self.limits.act_dim;
             q.teacher_action = match ext.link.ask(&q.obs, q.batch, ad, ext.deadline).await {
@@ -308,20 +318,11 @@ impl ArbiterHandle {
                 None => ext.fallback.as_ref().map(|f| f.repeat(q.batch)),
             };
         }
-        let (reply_tx, reply_rx) = oneshot::channel();
-        let send = tokio::time::timeout(self.timeout, self.tx.send(Job::Decide(q, reply_tx)));
-        match send.await {
-            Err(_) => return Err(ServiceError::DeadlineExceeded("arbiter queue full".into())),
-            Ok(Err(_)) => return Err(ServiceError::Unavailable("arbiter stopped".into())),
-            Ok(Ok(())) => {}
-        }
-        match tokio::time::timeout(self.timeout, reply_rx).await {
-            Err(_) => Err(ServiceError::DeadlineExceeded(
-                "arbiter did not answer in time".into(),
-            )),
-            Ok(Err(_)) => Err(ServiceError::Unavailable("arbiter stopped".into())),
-            Ok(Ok(result)) => result,
-        }
+        let (tx, rx) = oneshot::channel();
+        let reply: ReplyFn = Box::new(move |r| {
+            let _ = tx.send(r);
+        });
+        self.call(Job::DecideThen(q, reply), rx).await
     }
 }
 

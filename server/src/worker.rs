@@ -168,11 +168,6 @@ impl Worker {
         self.pending.len()
     }
 
-    /// The local policy (the student as of [`Worker::policy_version`]).
-    pub fn policy(&self) -> &SquashedGaussian<f32> {
-        &self.policy
-    }
-
     /// Version of the local policy.
     pub fn policy_version(&self) -> u64 {
         self.policy_version
@@ -233,6 +228,18 @@ impl Worker {
     /// # Errors
     /// [`ServiceError::InvalidArgument`] when the response does not match the batch.
     pub fn finish(&mut self, resp: &pb::DecideResponse) -> Result<Vec<OwnedTransition>> {
+        let mut done = Vec::new();
+        self.complete_pending(resp, &mut done)?;
+        Ok(done)
+    }
+
+    /// Completes last step's transitions with the decisions on their `s'`
+    /// (`takeover(s')` and the teacher's action there), appending them to `out`.
+    fn complete_pending(
+        &mut self,
+        resp: &pb::DecideResponse,
+        out: &mut Vec<OwnedTransition>,
+    ) -> Result<()> {
         if resp.decisions.len() != self.num_envs() {
             return Err(ServiceError::InvalidArgument(format!(
                 "{} decisions for {} envs",
@@ -240,17 +247,14 @@ impl Worker {
                 self.num_envs()
             )));
         }
-        Ok(resp
-            .decisions
-            .iter()
-            .zip(&mut self.pending)
-            .filter_map(|(d, pending)| {
-                let mut t = pending.take()?;
+        for (d, pending) in resp.decisions.iter().zip(&mut self.pending) {
+            if let Some(mut t) = pending.take() {
                 t.takeover_next = d.takeover;
                 t.next_teacher_action = d.teacher_action.clone();
-                Some(t)
-            })
-            .collect())
+                out.push(t);
+            }
+        }
+        Ok(())
     }
 
     /// Applies the arbiter's decisions to the request from [`Worker::propose`]:
@@ -265,31 +269,26 @@ impl Worker {
         resp: &pb::DecideResponse,
     ) -> Result<StepOutput> {
         let n = self.num_envs();
-        if resp.decisions.len() != n {
+        let space = self.env.env_ref().action_space().clone();
+        let ad = space.dim();
+        if let Some((i, d)) = resp
+            .decisions
+            .iter()
+            .enumerate()
+            .find(|(_, d)| d.action.len() != ad)
+        {
             return Err(ServiceError::InvalidArgument(format!(
-                "{} decisions for {n} envs",
-                resp.decisions.len()
+                "decision {i} has {} action values",
+                d.action.len()
             )));
         }
         let mut output = StepOutput {
             warmup: resp.warmup,
             ..StepOutput::default()
         };
-        let space = self.env.env_ref().action_space().clone();
-        let ad = space.dim();
+        self.complete_pending(resp, &mut output.transitions)?;
         let mut unit = Vec::with_capacity(n * ad);
-        for (i, d) in resp.decisions.iter().enumerate() {
-            if d.action.len() != ad {
-                return Err(ServiceError::InvalidArgument(format!(
-                    "decision {i} has {} action values",
-                    d.action.len()
-                )));
-            }
-            if let Some(mut t) = self.pending[i].take() {
-                t.takeover_next = d.takeover;
-                t.next_teacher_action = d.teacher_action.clone();
-                output.transitions.push(t);
-            }
+        for d in &resp.decisions {
             unit.extend_from_slice(&d.action);
             output.takeovers += usize::from(d.takeover);
         }
@@ -344,7 +343,11 @@ impl Worker {
     }
 }
 
-fn decode_policy(policy: &pb::Policy) -> Result<SquashedGaussian<f32>> {
+/// The policy in a learner's `Policy` message.
+///
+/// # Errors
+/// [`ServiceError::Core`] when the bytes hold no policy.
+pub(crate) fn decode_policy(policy: &pb::Policy) -> Result<SquashedGaussian<f32>> {
     let ck = Checkpoint::from_bytes(&policy.safetensors)?;
     Ok(SquashedGaussian::from_checkpoint(&ck)?)
 }
