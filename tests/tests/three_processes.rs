@@ -118,6 +118,23 @@ fn field(json: &str, key: &str) -> f64 {
         .unwrap_or_else(|_| panic!("{key} in {json}"))
 }
 
+/// Waits until the recorder has written its first evaluation row (400 steps, past the
+/// 300 warmup steps) while the worker still runs.
+fn wait_for_first_evaluation(csv: &Path, worker: &mut RoleProcess) {
+    let start = Instant::now();
+    while std::fs::read_to_string(csv).map_or(0, |c| c.lines().count()) < 2 {
+        assert!(
+            start.elapsed() < Duration::from_secs(180),
+            "no evaluation row"
+        );
+        assert!(
+            worker.child.try_wait().unwrap().is_none(),
+            "the worker ended early"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 fn assert_run_dir_complete(dir: &Path, min_rows: usize) {
     let csv = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics.csv");
     assert!(csv.starts_with("step,train_reward,train_cost,takeover_rate,test_reward"));
@@ -186,19 +203,7 @@ fn a_learner_stopped_by_sigterm_resumes_and_loses_nothing() {
     let mut a = arbiter(&config, &ep, tmp.path());
     let mut w = worker(&config, &ep, tmp.path());
     let csv = tmp.path().join("runs").join("resume").join("metrics.csv");
-    let start = Instant::now();
-    // Stop the learner once it has recorded its first evaluation (400 steps).
-    while std::fs::read_to_string(&csv).map_or(0, |c| c.lines().count()) < 2 {
-        assert!(
-            start.elapsed() < Duration::from_secs(180),
-            "no evaluation row"
-        );
-        assert!(
-            w.child.try_wait().unwrap().is_none(),
-            "the worker ended early"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_first_evaluation(&csv, &mut w);
     l.terminate();
     let stopped = l.expect_success(Duration::from_secs(60));
     assert!(
@@ -240,19 +245,7 @@ fn an_arbiter_stopped_by_sigterm_resumes_without_a_second_warmup() {
     let mut a = arbiter(&config, &ep, tmp.path());
     let mut w = worker(&config, &ep, tmp.path());
     let csv = tmp.path().join("runs/arbiter-restart/metrics.csv");
-    let start = Instant::now();
-    // Past warmup (300 steps) once the first evaluation row (400 steps) is written.
-    while std::fs::read_to_string(&csv).map_or(0, |c| c.lines().count()) < 2 {
-        assert!(
-            start.elapsed() < Duration::from_secs(180),
-            "no evaluation row"
-        );
-        assert!(
-            w.child.try_wait().unwrap().is_none(),
-            "the worker ended early"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_first_evaluation(&csv, &mut w);
     a.terminate();
     a.expect_success(Duration::from_secs(60));
     let ckpt = tmp
