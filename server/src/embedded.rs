@@ -13,16 +13,6 @@ use crate::{bus, recorder, zenoh_io};
 pub use crate::config::{Task, TrainConfig};
 pub use crate::recorder::{Progress, RunReport, Score};
 
-/// A shutdown signal many tasks can wait on.
-#[derive(Clone)]
-struct Stop(tokio::sync::watch::Receiver<bool>);
-
-impl Stop {
-    async fn wait(mut self) {
-        let _ = self.0.wait_for(|stop| *stop).await;
-    }
-}
-
 /// The result of a role's task; a cancelled task (an aborted worker) is no error.
 fn joined<T>(r: std::result::Result<Result<T>, tokio::task::JoinError>) -> Result<()> {
     match r {
@@ -71,8 +61,7 @@ pub async fn train(
         )));
     }
     let learner = LearnerHandle::spawn(learner, LEARNER_TIMEOUT);
-    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let stop = Stop(stop_rx);
+    let (stop_tx, stop) = crate::stop::stop_signal();
 
     let grpc = if cfg.grpc.is_empty() {
         None
@@ -119,7 +108,7 @@ pub async fn train(
         ))),
     };
 
-    let _ = stop_tx.send(true);
+    stop_tx.stop();
     let mut first_error = recorded.as_ref().err().map(ToString::to_string);
     for w in worker_tasks {
         if recorded.is_err() {

@@ -18,6 +18,7 @@ pub mod learner;
 pub mod learner_service;
 pub mod recorder;
 pub mod service;
+pub mod stop;
 pub mod teacher_link;
 pub mod worker;
 pub mod zenoh_io;

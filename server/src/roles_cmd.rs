@@ -7,6 +7,7 @@ use clap::Args;
 use ts2c_server::config::{ARBITER_TIMEOUT, LEARNER_TIMEOUT};
 use ts2c_server::learner_service::LearnerHandle;
 use ts2c_server::service::ArbiterHandle;
+use ts2c_server::stop::stop_signal;
 use ts2c_server::{bus, grpc, recorder, zenoh_io};
 
 use crate::cli::{self, ConfigArgs};
@@ -92,7 +93,7 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
             );
         }
         let mut handle = ArbiterHandle::spawn(arbiter, ARBITER_TIMEOUT);
-        let (stop, stopped) = tokio::sync::watch::channel(false);
+        let (stop, stopped) = stop_signal();
         let grpc_task = match args.grpc {
             None => None,
             Some(addr) => {
@@ -109,10 +110,11 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
                     learner: None,
                     teacher: handle.teacher_link().cloned(),
                 };
-                let mut stopped = stopped.clone();
-                Some(tokio::spawn(grpc::serve(services, listener, async move {
-                    let _ = stopped.wait_for(|s| *s).await;
-                })))
+                Some(tokio::spawn(grpc::serve(
+                    services,
+                    listener,
+                    stopped.wait(),
+                )))
             }
         };
         eprintln!(
@@ -122,7 +124,7 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
         bus::serve_arbiter(&session, handle, &ckpt, cli::shutdown_signal())
             .await
             .context("arbiter")?;
-        let _ = stop.send(true);
+        stop.stop();
         if let Some(t) = grpc_task {
             let _ = t.await;
         }
@@ -151,13 +153,7 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
             );
         }
         let handle = LearnerHandle::spawn(learner, LEARNER_TIMEOUT);
-        let (stop, stopped) = tokio::sync::watch::channel(false);
-        let wait = move || {
-            let mut stopped = stopped.clone();
-            async move {
-                let _ = stopped.wait_for(|s| *s).await;
-            }
-        };
+        let (stop, stopped) = stop_signal();
         let grpc_task = match args.grpc {
             None => None,
             Some(addr) => {
@@ -167,11 +163,15 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
                     learner: Some(handle.clone()),
                     ..Default::default()
                 };
-                Some(tokio::spawn(grpc::serve(services, listener, wait())))
+                Some(tokio::spawn(grpc::serve(
+                    services,
+                    listener,
+                    stopped.clone().wait(),
+                )))
             }
         };
         let serving = {
-            let (s, c, w) = (session.clone(), cfg.clone(), wait());
+            let (s, c, w) = (session.clone(), cfg.clone(), stopped.wait());
             tokio::spawn(async move { bus::serve_learner(&s, handle, &c, w).await })
         };
         eprintln!(
@@ -184,7 +184,7 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
             () = cli::shutdown_signal() => None,
         };
         bar.finish_and_clear();
-        let _ = stop.send(true);
+        stop.stop();
         serving.await.context("learner task")?.context("learner")?;
         if let Some(t) = grpc_task {
             let _ = t.await;
