@@ -14,7 +14,7 @@ use tokio::sync::{mpsc, oneshot};
 use ts2c_proto::v1 as pb;
 
 use crate::convert::{self, Limits};
-use crate::error::{Result, ServiceError};
+use crate::error::Result;
 use crate::learner::{Learner, OwnedTransition};
 
 enum Job {
@@ -77,18 +77,7 @@ impl LearnerHandle {
     }
 
     async fn call<T>(&self, job: Job, reply: oneshot::Receiver<T>) -> Result<T> {
-        match tokio::time::timeout(self.timeout, self.tx.send(job)).await {
-            Err(_) => return Err(ServiceError::DeadlineExceeded("learner queue full".into())),
-            Ok(Err(_)) => return Err(ServiceError::Unavailable("learner stopped".into())),
-            Ok(Ok(())) => {}
-        }
-        match tokio::time::timeout(self.timeout, reply).await {
-            Err(_) => Err(ServiceError::DeadlineExceeded(
-                "learner did not acknowledge in time".into(),
-            )),
-            Ok(Err(_)) => Err(ServiceError::Unavailable("learner stopped".into())),
-            Ok(Ok(v)) => Ok(v),
-        }
+        crate::service_thread::call(&self.tx, job, reply, self.timeout, "learner").await
     }
 
     /// Stores transitions (all or none), acknowledged under back-pressure.

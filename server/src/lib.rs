@@ -18,6 +18,7 @@ pub mod learner;
 pub mod learner_service;
 pub mod recorder;
 pub mod service;
+mod service_thread;
 pub mod stop;
 pub mod teacher_link;
 pub mod worker;

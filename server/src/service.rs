@@ -229,18 +229,7 @@ impl ArbiterHandle {
 
     /// Queues `job` and waits for its answer on `rx`, each within the timeout.
     async fn call<T>(&self, job: Job, rx: oneshot::Receiver<Result<T>>) -> Result<T> {
-        match tokio::time::timeout(self.timeout, self.tx.send(job)).await {
-            Err(_) => return Err(ServiceError::DeadlineExceeded("arbiter queue full".into())),
-            Ok(Err(_)) => return Err(ServiceError::Unavailable("arbiter stopped".into())),
-            Ok(Ok(())) => {}
-        }
-        match tokio::time::timeout(self.timeout, rx).await {
-            Err(_) => Err(ServiceError::DeadlineExceeded(
-                "arbiter did not answer in time".into(),
-            )),
-            Ok(Err(_)) => Err(ServiceError::Unavailable("arbiter stopped".into())),
-            Ok(Ok(result)) => result,
-        }
+        crate::service_thread::call(&self.tx, job, rx, self.timeout, "arbiter").await?
     }
 
     /// Checks a request from outside (refusals are counted) before it takes a queue slot.
