@@ -1,27 +1,35 @@
-//! ts2c services: the arbiter (teacher, Q-ensemble, intervention rule) behind
-//! gRPC and zenoh, and the pieces the `ts2c` binary is glued from.
+//! ts2c services: a run's roles (arbiter, learner, simulator workers) as a
+//! library, joined over zenoh and served over gRPC. The `ts2c` binary
+//! (`server/cmd/`) is glue over it.
 //!
-//! Central types: [`arbiter::Arbiter`] (domain logic, no I/O),
-//! [`service::ArbiterHandle`] (the arbiter on its own thread behind a bounded
-//! queue), [`grpc`] (tonic adapters, health, reflection) and [`convert`]
-//! (every check of outside input, in one place). Bad input is answered with a
-//! gRPC status and counted; it never reaches the arbiter or a replay store.
+//! # Layout
+//!
+//! Each layer is a folder and depends only on those above it in this list:
+//! - [`roles`]: domain logic, no I/O: [`roles::arbiter::Arbiter`] (teacher,
+//!   Q-ensemble, rule), [`roles::learner::Learner`] (replay, SAC student),
+//!   [`roles::worker::Worker`] (envs, local policy), tasks and teachers, checkpoints;
+//! - [`service`]: each role on its own thread behind a bounded queue
+//!   ([`service::ArbiterHandle`], [`service::LearnerHandle`]) and the external
+//!   teacher's [`service::TeacherLink`];
+//! - [`wire`]: every protobuf <-> domain conversion and every check of outside input;
+//! - [`grpc`] and [`zenoh`]: transport adapters (all zenoh keys in [`zenoh::keys`]);
+//! - [`run`]: the role loops, the one assembly of a run, recorder, evaluation, report.
+//!
+//! A transition's path: `run::worker` (a `roles::worker::Worker` step) ->
+//! `wire::transitions` -> `zenoh::outbox` -> `run::learner` -> `wire::transitions`
+//! -> `service::LearnerHandle` -> `roles::learner::Learner::push`; what was stored
+//! goes on to `ts2c/<run>/stored` -> `run::arbiter` -> the ensemble.
+//!
+//! Bad input is answered with a gRPC status (or its zenoh twin) and counted; it
+//! never reaches a role. The library does not depend on clap, anyhow or indicatif.
 
-pub mod arbiter;
-pub mod bus;
-pub mod config;
-pub mod convert;
-pub mod embedded;
 pub mod error;
 pub mod grpc;
-pub mod learner;
-pub mod learner_service;
-pub mod recorder;
+pub mod roles;
+pub mod run;
 pub mod service;
-mod service_thread;
 pub mod stop;
-pub mod teacher_link;
-pub mod worker;
-pub mod zenoh_io;
+pub mod wire;
+pub mod zenoh;
 
 pub use error::{Result, ServiceError};

@@ -20,6 +20,9 @@ pub const MAX_SPEED: f64 = 8.0;
 pub const MAX_TORQUE: f64 = 2.0;
 /// Steps before truncation (gymnasium's TimeLimit).
 pub const HORIZON: u32 = 200;
+/// Held-out evaluation seeds: episode `i` of an evaluation starts from seed `TEST_SEEDS.start + i`
+/// (training episodes draw from seeds below it).
+pub const TEST_SEEDS: std::ops::Range<u64> = 10_000..10_050;
 
 /// `((x + pi) mod 2 pi) - pi` with Python's floored modulo.
 pub fn angle_normalize(x: f64) -> f64 {

@@ -29,7 +29,22 @@ impl Default for PendulumTeacher {
     }
 }
 
+/// The names of the built-in Pendulum teachers, best first.
+pub const NAMES: [&str; 2] = ["pendulum-rule", "pendulum-mediocre"];
+
 impl PendulumTeacher {
+    /// The built-in teacher called `name` (one of [`NAMES`]).
+    ///
+    /// # Errors
+    /// [`crate::Error::UnknownTeacher`] for any other name.
+    pub fn named(name: &str) -> crate::Result<Self> {
+        match name {
+            "pendulum-rule" => Ok(Self::default()),
+            "pendulum-mediocre" => Ok(Self::mediocre()),
+            other => Err(crate::Error::UnknownTeacher(other.to_string())),
+        }
+    }
+
     /// A deliberately mediocre setting (slow swing-up, soft balance), like the paper's low teacher.
     pub fn mediocre() -> Self {
         Self {

@@ -7,8 +7,8 @@ use std::net::SocketAddr;
 use std::time::Duration;
 
 use tokio::sync::oneshot;
-use ts2c_server::arbiter::{Arbiter, ArbiterConfig};
-use ts2c_server::service::ArbiterHandle;
+use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig};
+use ts2c_server::service::{ArbiterHandle, LearnerHandle};
 
 /// An arbiter served over gRPC in this process; dropping it shuts the server down.
 pub struct ArbiterServerGuard {
@@ -30,14 +30,15 @@ impl Drop for ArbiterServerGuard {
 /// Starts an arbiter for `config` on 127.0.0.1 (any free port).
 pub async fn start_arbiter(config: ArbiterConfig) -> ArbiterServerGuard {
     let arbiter = Arbiter::new(config, None).expect("arbiter config");
-    let handle = ArbiterHandle::spawn(arbiter, Duration::from_secs(5));
+    let handle = ArbiterHandle::spawn(arbiter, Duration::from_secs(5)).expect("arbiter thread");
     let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
         .await
         .expect("bind loopback");
     let (stop, stopped) = oneshot::channel::<()>();
     let served = handle.clone();
     tokio::spawn(async move {
-        let _ = ts2c_server::grpc::serve_arbiter(served, listener, async {
+        let services = ts2c_server::grpc::Services::arbiter(served);
+        let _ = ts2c_server::grpc::serve(services, listener, async {
             let _ = stopped.await;
         })
         .await;
@@ -51,15 +52,11 @@ pub async fn start_arbiter(config: ArbiterConfig) -> ArbiterServerGuard {
 
 /// A learner served over gRPC in this process.
 pub async fn start_learner(
-    config: ts2c_server::learner::LearnerConfig,
-) -> (
-    SocketAddr,
-    ts2c_server::learner_service::LearnerHandle,
-    oneshot::Sender<()>,
-) {
-    let learner = ts2c_server::learner::Learner::new(config).expect("learner config");
+    config: ts2c_server::roles::learner::LearnerConfig,
+) -> (SocketAddr, LearnerHandle, oneshot::Sender<()>) {
+    let learner = ts2c_server::roles::learner::Learner::new(config).expect("learner config");
     let handle =
-        ts2c_server::learner_service::LearnerHandle::spawn(learner, Duration::from_secs(30));
+        LearnerHandle::spawn(learner, Duration::from_secs(30), None).expect("learner thread");
     let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
         .await
         .expect("bind loopback");
@@ -87,26 +84,6 @@ pub async fn channel(addr: SocketAddr) -> tonic::transport::Channel {
         .expect("connect to in-process server")
 }
 
-/// The `ts2c` binary of this build: `cargo test --workspace` builds it next to
-/// the test executables (`target/<profile>/ts2c`).
-///
-/// # Panics
-/// When it is not there (run `cargo build -p ts2c` or the whole workspace's tests).
-pub fn ts2c_binary() -> std::path::PathBuf {
-    let exe = std::env::current_exe().expect("test executable path");
-    let profile_dir = exe
-        .parent()
-        .and_then(std::path::Path::parent)
-        .expect("target/<profile>/deps");
-    let bin = profile_dir.join(format!("ts2c{}", std::env::consts::EXE_SUFFIX));
-    assert!(
-        bin.exists(),
-        "{} is missing: run `cargo test --workspace` (it builds the binary) or `cargo build -p ts2c`",
-        bin.display()
-    );
-    bin
-}
-
 /// A `ts2c` role running as a child process, killed when dropped; its stdout
 /// and stderr go to files in `logs` so a failing test can show them.
 pub struct RoleProcess {
@@ -119,11 +96,12 @@ pub struct RoleProcess {
 }
 
 impl RoleProcess {
-    /// Starts `ts2c <args>`, logging into `logs/<name>.{out,err}`.
-    pub fn start(name: &str, args: &[String], logs: &std::path::Path) -> Self {
+    /// Starts `<binary> <args>` (the `ts2c` binary: `env!("CARGO_BIN_EXE_ts2c")` in
+    /// the tests of its package), logging into `logs/<name>.{out,err}`.
+    pub fn start(binary: &str, name: &str, args: &[String], logs: &std::path::Path) -> Self {
         let stdout = logs.join(format!("{name}.out"));
         let stderr = logs.join(format!("{name}.err"));
-        let child = std::process::Command::new(ts2c_binary())
+        let child = std::process::Command::new(binary)
             .args(args)
             .env("RUST_LOG", "warn,zenoh=error")
             .stdout(std::fs::File::create(&stdout).expect("stdout log"))

@@ -4,7 +4,7 @@ use tonic::Code;
 use ts2c_core::{EnsembleConfig, RuleConfig};
 use ts2c_proto::v1 as pb;
 use ts2c_proto::v1::arbiter_client::ArbiterClient;
-use ts2c_server::arbiter::ArbiterConfig;
+use ts2c_server::roles::arbiter::ArbiterConfig;
 use ts2c_tests::{channel, start_arbiter};
 
 const OBS: usize = 3;
@@ -206,7 +206,11 @@ async fn bad_input_gets_a_clear_status_and_the_service_goes_on() {
             status.message()
         );
     }
-    assert_eq!(server.handle.rejects.total(), 9, "every refusal is counted");
+    assert_eq!(
+        server.handle.refusals().total(),
+        9,
+        "every refusal is counted"
+    );
     let ok = client
         .decide(request(4))
         .await

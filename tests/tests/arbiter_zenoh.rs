@@ -6,9 +6,9 @@ use std::time::Duration;
 use ts2c_core::{EnsembleConfig, RuleConfig};
 use ts2c_proto::v1 as pb;
 use ts2c_server::ServiceError;
-use ts2c_server::arbiter::{Arbiter, ArbiterConfig};
+use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig};
 use ts2c_server::service::ArbiterHandle;
-use ts2c_server::zenoh_io::{DecideClient, open_loopback_pair, serve_decide};
+use ts2c_server::zenoh::{DecideClient, open_loopback_pair, serve_decide};
 
 fn item(i: usize) -> pb::DecideItem {
     let x = i as f32 * 0.1;
@@ -37,7 +37,8 @@ async fn worker_batch_decided_over_zenoh_and_bad_input_refused() {
         replay_capacity: 100,
         ..ArbiterConfig::default()
     };
-    let handle = ArbiterHandle::spawn(Arbiter::new(config, None).unwrap(), Duration::from_secs(5));
+    let handle =
+        ArbiterHandle::spawn(Arbiter::new(config, None).unwrap(), Duration::from_secs(5)).unwrap();
     let (arbiter_session, worker_session) = open_loopback_pair().await.unwrap();
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let served = handle.clone();
@@ -73,7 +74,7 @@ async fn worker_batch_decided_over_zenoh_and_bad_input_refused() {
         client.decide(&unknown).await,
         Err(ServiceError::NotFound(_))
     ));
-    assert_eq!(handle.rejects.total(), 2);
+    assert_eq!(handle.refusals().total(), 2);
     assert_eq!(
         client.decide(&req).await.unwrap().decisions.len(),
         16,

@@ -2,7 +2,7 @@
 //! task and rule match its file name, so the documented commands keep working.
 
 use ts2c_core::RuleConfig;
-use ts2c_server::config::{Task, TrainConfig};
+use ts2c_server::run::{Task, TrainConfig};
 
 #[test]
 fn deploy_configs_parse_validate_and_match_their_names() {

@@ -3,7 +3,7 @@
 //! and the run directory is complete.
 
 use ts2c_core::{Checkpoint, EnsembleConfig, RuleConfig, SacConfig, SquashedGaussian};
-use ts2c_server::embedded::{Progress, Task, TrainConfig, train};
+use ts2c_server::run::{Progress, Task, TrainConfig, train};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn embedded_pendulum_run_flows_end_to_end() {
@@ -84,7 +84,7 @@ async fn embedded_pendulum_run_flows_end_to_end() {
     let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().collect();
     assert!(rows[0].starts_with(
-        "step,train_reward,train_cost,takeover_rate,test_reward,test_success,test_cost,alpha"
+        "step,train_reward,train_cost,episode_takeover_rate,test_reward,test_success,test_cost,alpha"
     ));
     assert_eq!(rows.len(), 4, "{csv}");
     let report_md = std::fs::read_to_string(dir.join("report.md")).unwrap();

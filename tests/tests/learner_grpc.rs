@@ -4,7 +4,7 @@ use tonic::Code;
 use ts2c_core::{Checkpoint, SacConfig, SquashedGaussian};
 use ts2c_proto::v1 as pb;
 use ts2c_proto::v1::learner_client::LearnerClient;
-use ts2c_server::learner::LearnerConfig;
+use ts2c_server::roles::learner::LearnerConfig;
 use ts2c_tests::{channel, start_learner};
 
 fn config(learning_starts: u64, max_ahead: u64) -> LearnerConfig {
@@ -216,10 +216,7 @@ async fn bad_pushes_are_refused_and_never_stored() {
     let stats = client.stats(stats_req()).await.unwrap().into_inner();
     assert_eq!(stats.replay_len, 5, "the replay store stays clean");
     assert_eq!(stats.rejected, 9);
-    assert_eq!(
-        handle.rejected.load(std::sync::atomic::Ordering::Relaxed),
-        9
-    );
+    assert_eq!(handle.refusals().total(), 9);
     assert_eq!(
         client
             .push_transitions(push(5..8))

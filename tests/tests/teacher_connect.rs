@@ -6,9 +6,9 @@ use std::time::{Duration, Instant};
 use ts2c_client::{ExternalTeacher, RemoteEnv, connect};
 use ts2c_core::{EnsembleConfig, RuleConfig};
 use ts2c_proto::v1 as pb;
-use ts2c_server::arbiter::{Arbiter, ArbiterConfig};
-use ts2c_server::service::ArbiterHandle;
-use ts2c_server::teacher_link::TeacherLink;
+use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig};
+use ts2c_server::service::TeacherLink;
+use ts2c_server::service::{ArbiterHandle, ExternalTeacherConfig};
 
 const DEADLINE: Duration = Duration::from_millis(50);
 const BRAKE: [f32; 1] = [-0.5];
@@ -55,13 +55,20 @@ async fn start_arbiter(run_id: &str) -> (TeacherLink, String) {
     };
     let link = TeacherLink::default();
     let handle = ArbiterHandle::spawn(Arbiter::new(config, None).unwrap(), Duration::from_secs(5))
-        .with_external_teacher(link.clone(), DEADLINE, Some(BRAKE.to_vec()))
+        .unwrap()
+        .with_external_teacher(
+            link.clone(),
+            ExternalTeacherConfig {
+                deadline: DEADLINE,
+                fallback: Some(BRAKE.to_vec()),
+            },
+        )
         .unwrap();
     let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
         .await
         .unwrap();
-    tokio::spawn(ts2c_server::grpc::serve_arbiter(
-        handle,
+    tokio::spawn(ts2c_server::grpc::serve(
+        ts2c_server::grpc::Services::arbiter(handle),
         listener,
         std::future::pending(),
     ));
@@ -120,12 +127,9 @@ async fn external_teacher_answers_then_the_fallback_takes_over() {
         reply.decisions
     );
     assert!(took < Duration::from_secs(1), "fallback took {took:?}");
-    let c = &link.counters;
-    assert_eq!(c.answered.load(std::sync::atomic::Ordering::Relaxed), 1);
-    assert!(
-        c.absent.load(std::sync::atomic::Ordering::Relaxed) >= 2,
-        "fallbacks are counted"
-    );
+    let c = link.counters();
+    assert_eq!(c.answered, 1);
+    assert!(c.absent >= 2, "fallbacks are counted");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -162,10 +166,5 @@ async fn a_late_teacher_is_replaced_by_the_fallback_at_the_deadline() {
         start.elapsed() < Duration::from_millis(1500),
         "did not wait for the late answer (2 s); the bound is loose for loaded machines"
     );
-    assert_eq!(
-        link.counters
-            .late
-            .load(std::sync::atomic::Ordering::Relaxed),
-        1
-    );
+    assert_eq!(link.counters().late, 1);
 }

@@ -1,0 +1,213 @@
+//! `ts2c arbiter|learner|worker`: one role of a run per process, joined over
+//! zenoh (explicit TCP endpoints, no multicast scouting), started by the same
+//! assembly as the embedded run (`ts2c_server::run::assembly`).
+//!
+//! The roles resume from their checkpoints by default (`--fresh` ignores
+//! them): a supervisor (docker compose, systemd) restarts a role without
+//! flags, and it must continue rather than start over.
+
+use anyhow::Context;
+use clap::Args;
+use ts2c_server::grpc::Services;
+use ts2c_server::run::assembly::{self, joined};
+use ts2c_server::run::{Progress, recorder};
+use ts2c_server::stop::stop_signal;
+
+use crate::cli::{self, ConfigArgs};
+
+/// What every role process takes: the run config and its zenoh endpoints.
+#[derive(Args)]
+pub(crate) struct RoleArgs {
+    #[command(flatten)]
+    config: ConfigArgs,
+    /// zenoh endpoint to listen on, e.g. `tcp/127.0.0.1:7447` (repeatable).
+    #[arg(long, value_name = "ENDPOINT")]
+    listen: Vec<String>,
+    /// zenoh endpoint of another role to connect to, e.g. `tcp/127.0.0.1:7447` (repeatable;
+    /// peers do not relay, so connect to every role you exchange data with).
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+}
+
+/// Arguments of `ts2c arbiter`.
+#[derive(Args)]
+pub(crate) struct ArbiterArgs {
+    #[command(flatten)]
+    role: RoleArgs,
+    /// Start afresh even when the run has an arbiter checkpoint (by default the arbiter resumes
+    /// from it: its ensemble, counters and warmup progress).
+    #[arg(long)]
+    fresh: bool,
+    /// Also serve gRPC (`Arbiter`, `Teacher.Connect`, health, reflection) here, e.g. `127.0.0.1:50051`.
+    #[arg(long, value_name = "ADDR")]
+    grpc: Option<std::net::SocketAddr>,
+}
+
+/// Arguments of `ts2c learner`.
+#[derive(Args)]
+pub(crate) struct LearnerArgs {
+    #[command(flatten)]
+    role: RoleArgs,
+    /// Also serve gRPC (`Learner`, health, reflection) here, e.g. `127.0.0.1:50052`.
+    #[arg(long, value_name = "ADDR")]
+    grpc: Option<std::net::SocketAddr>,
+    /// Start afresh even when the run has a learner checkpoint (by default the learner resumes
+    /// from it; a fresh learner refuses a run directory that already holds a run).
+    #[arg(long)]
+    fresh: bool,
+}
+
+/// Arguments of `ts2c worker`.
+#[derive(Args)]
+pub(crate) struct WorkerArgs {
+    #[command(flatten)]
+    role: RoleArgs,
+    /// This worker's number among the run's `workers` (sets its id `worker-N-...` and its seeds).
+    #[arg(long, default_value_t = 0)]
+    index: usize,
+}
+
+async fn session(role: &RoleArgs) -> anyhow::Result<zenoh::Session> {
+    ts2c_server::zenoh::open_session(&role.listen, &role.connect)
+        .await
+        .with_context(|| {
+            format!(
+                "opening the zenoh session (listen {:?}, connect {:?})",
+                role.listen, role.connect
+            )
+        })
+}
+
+/// Prints a role's progress lines on stderr, tagged with the role.
+fn say(role: &'static str) -> impl FnMut(Progress<'_>) {
+    move |p| {
+        if let Progress::Line(line) = p {
+            eprintln!("[ts2c {role}] {line}");
+        }
+    }
+}
+
+pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
+    let cfg = args.role.config.load()?;
+    cli::runtime()?.block_on(async {
+        let session = session(&args.role).await?;
+        let (stop_all, stop) = stop_signal();
+        let arbiter =
+            assembly::start_arbiter(&session, &cfg, !args.fresh, &stop, &mut say("arbiter"))
+                .context("starting the arbiter")?;
+        let grpc = match args.grpc {
+            None => None,
+            Some(addr) => {
+                let services = Services::arbiter(arbiter.handle.clone());
+                let (local, task) = assembly::start_grpc(addr, services, &stop).await?;
+                eprintln!("[ts2c arbiter] gRPC on {local}");
+                Some(task)
+            }
+        };
+        eprintln!(
+            "[ts2c arbiter] run {} on zenoh (listen {:?}, connect {:?})",
+            cfg.name, args.role.listen, args.role.connect
+        );
+        // The loop ends by itself when the learner reports the run finished.
+        let mut task = arbiter.task;
+        let served = tokio::select! {
+            r = &mut task => r,
+            () = cli::shutdown_signal() => {
+                stop_all.stop();
+                task.await
+            }
+        };
+        stop_all.stop();
+        served
+            .map_err(|e| anyhow::anyhow!("arbiter task: {e}"))?
+            .context("arbiter")?;
+        if let Some(task) = grpc {
+            let _ = joined(task).await;
+        }
+        let _ = session.close().await;
+        eprintln!("[ts2c arbiter] stopped");
+        anyhow::Ok(())
+    })
+}
+
+pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
+    let cfg = args.role.config.load()?;
+    cli::runtime()?.block_on(async {
+        let session = session(&args.role).await?;
+        let (stop_all, stop) = stop_signal();
+        let learner = assembly::start_learner(&session, &cfg, !args.fresh, &stop, &mut say("learner"))
+            .context("starting the learner")?;
+        let grpc = match args.grpc {
+            None => None,
+            Some(addr) => {
+                let services = Services {
+                    learner: Some(learner.handle.clone()),
+                    ..Services::default()
+                };
+                let (local, task) = assembly::start_grpc(addr, services, &stop).await?;
+                eprintln!("[ts2c learner] gRPC on {local}");
+                Some(task)
+            }
+        };
+        eprintln!(
+            "[ts2c learner] run {} on zenoh (listen {:?}, connect {:?})",
+            cfg.name, args.role.listen, args.role.connect
+        );
+        let bar = crate::train::progress_bar();
+        let recorded = tokio::select! {
+            r = recorder::run_recorder(&session, &cfg, learner.resumed, |p| crate::train::show(&bar, p)) => Some(r),
+            () = cli::shutdown_signal() => None,
+        };
+        bar.finish_and_clear();
+        stop_all.stop();
+        joined(learner.task).await.context("learner")?;
+        if let Some(task) = grpc {
+            let _ = joined(task).await;
+        }
+        let _ = session.close().await;
+        match recorded {
+            Some(report) => {
+                let report = report.context("recorder")?;
+                println!("{}", serde_json::to_string(&report)?);
+                eprintln!("[ts2c learner] report: {}", report.dir.join("report.md").display());
+            }
+            None => eprintln!(
+                "[ts2c learner] stopped; checkpoint in {}",
+                cfg.learner_checkpoint_dir().display()
+            ),
+        }
+        anyhow::Ok(())
+    })
+}
+
+pub(crate) fn worker(args: &WorkerArgs) -> anyhow::Result<()> {
+    let cfg = args.role.config.load()?;
+    anyhow::ensure!(
+        args.index < cfg.workers,
+        "--index {} but the run has workers = {}",
+        args.index,
+        cfg.workers
+    );
+    cli::runtime()?.block_on(async {
+        let session = session(&args.role).await?;
+        eprintln!(
+            "[ts2c worker] run {} worker {} on zenoh (connect {:?})",
+            cfg.name, args.index, args.role.connect
+        );
+        let task = assembly::start_worker(&session, &cfg, args.index);
+        let abort = task.abort_handle();
+        let done = tokio::select! {
+            r = joined(task) => r.context("worker")?,
+            () = cli::shutdown_signal() => {
+                abort.abort();
+                None
+            }
+        };
+        let _ = session.close().await;
+        match done {
+            Some(c) => println!("{}", serde_json::to_string(&c)?),
+            None => eprintln!("[ts2c worker] stopped"),
+        }
+        anyhow::Ok(())
+    })
+}

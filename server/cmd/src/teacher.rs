@@ -1,0 +1,89 @@
+//! `ts2c teacher serve`: an external teacher process that dials into an arbiter.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use ts2c_client::ExternalTeacher;
+use ts2c_core::{PolicyCache, SquashedGaussian};
+
+/// Arguments of `ts2c teacher`.
+#[derive(Args)]
+pub(crate) struct TeacherArgs {
+    #[command(subcommand)]
+    command: TeacherCommand,
+}
+
+#[derive(Subcommand)]
+enum TeacherCommand {
+    /// Answer the arbiter's states until interrupted, reconnecting with backoff.
+    Serve(ServeArgs),
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// Policy checkpoint (safetensors) that answers, deterministically.
+    #[arg(long, required_unless_present = "teacher")]
+    policy: Option<PathBuf>,
+    /// Built-in teacher that works from observations (`pendulum-rule`, `pendulum-mediocre`).
+    /// Driving rule teachers read the scene and run with the environment instead.
+    #[arg(long, conflicts_with = "policy")]
+    teacher: Option<String>,
+    /// The arbiter's gRPC address.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    arbiter: String,
+    /// Name the teacher introduces itself with.
+    #[arg(long, default_value = "ts2c-teacher")]
+    name: String,
+}
+
+/// Answers `[batch, obs_dim]` observations with `[batch, act_dim]` actions.
+type ActFn = Box<dyn FnMut(&[f32], usize, usize) -> Vec<f32> + Send>;
+
+pub(crate) fn run(args: &TeacherArgs) -> anyhow::Result<()> {
+    let TeacherCommand::Serve(args) = &args.command;
+    let mut act: ActFn = match (&args.policy, &args.teacher) {
+        (Some(path), _) => {
+            let policy: SquashedGaussian<f32> = SquashedGaussian::load(path)
+                .with_context(|| format!("loading policy {}", path.display()))?;
+            let mut cache = PolicyCache::default();
+            Box::new(move |obs, batch, obs_dim| {
+                let mut out = vec![0.0; batch * policy.act_dim()];
+                if obs_dim == policy.obs_dim() {
+                    policy.deterministic(obs, batch, &mut cache, &mut out);
+                } else {
+                    // Wrong-sized states: answer nothing usable; the arbiter counts it and falls back.
+                    out.clear();
+                }
+                out
+            })
+        }
+        (None, Some(name)) => {
+            let Some(ts2c_server::roles::task::HostedTeacher::Pendulum(teacher)) =
+                ts2c_server::run::Task::Pendulum.hosted_teacher(name)?
+            else {
+                anyhow::bail!("{name:?} cannot answer from observations");
+            };
+            Box::new(move |obs, batch, obs_dim| {
+                let mut out = vec![0.0; batch];
+                if obs_dim == 3 {
+                    teacher.act(obs, batch, &mut out);
+                } else {
+                    out.clear();
+                }
+                out
+            })
+        }
+        (None, None) => anyhow::bail!("give --policy FILE or --teacher NAME"),
+    };
+    crate::cli::runtime()?.block_on(async {
+        let mut teacher = ExternalTeacher::new(&args.name, move |o: &[f32], b: usize, d: usize| {
+            act(o, b, d)
+        });
+        eprintln!("[ts2c teacher] serving {} as {:?}", args.arbiter, args.name);
+        teacher
+            .run(&args.arbiter, crate::cli::shutdown_signal())
+            .await;
+    });
+    Ok(())
+}

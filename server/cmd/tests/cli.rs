@@ -1,0 +1,197 @@
+//! The command-line contracts: `ts2c eval ... --json`, `ts2c render`, `ts2c bench ... --json`.
+
+use std::process::Command;
+
+use serde_json::Value;
+
+fn ts2c(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_ts2c"))
+        .args(args)
+        .output()
+        .expect("run ts2c")
+}
+
+fn json_lines(out: &std::process::Output) -> Vec<Value> {
+    assert!(
+        out.status.success(),
+        "ts2c failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON: {l}: {e}")))
+        .collect()
+}
+
+const EVAL_FIELDS: [&str; 8] = [
+    "episodes",
+    "mean_reward",
+    "std_reward",
+    "success_rate",
+    "mean_cost",
+    "crash_rate",
+    "out_of_road_rate",
+    "mean_length",
+];
+
+#[test]
+fn eval_teacher_prints_one_summary() {
+    let out = ts2c(&[
+        "eval",
+        "--env",
+        "driving",
+        "--teacher",
+        "rule-low",
+        "--seeds",
+        "100..103",
+        "--json",
+    ]);
+    let lines = json_lines(&out);
+    assert_eq!(lines.len(), 1, "one JSON object");
+    for f in EVAL_FIELDS {
+        assert!(lines[0][f].is_number(), "field {f} in {}", lines[0]);
+    }
+    assert_eq!(lines[0]["episodes"], 3);
+}
+
+#[test]
+fn eval_policy_checkpoint_and_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let driving = dir.path().join("driving.safetensors");
+    let sac: ts2c_core::Sac<f32> = ts2c_core::Sac::new(
+        259,
+        2,
+        ts2c_core::SacConfig {
+            hidden: vec![32],
+            ..Default::default()
+        },
+        0,
+    )
+    .unwrap();
+    sac.save_policy(&driving).unwrap();
+    let lines = json_lines(&ts2c(&[
+        "eval",
+        "--policy",
+        driving.to_str().unwrap(),
+        "--seeds",
+        "100..102",
+        "--json",
+    ]));
+    assert_eq!(lines[0]["episodes"], 2);
+
+    let pendulum = dir.path().join("pendulum.safetensors");
+    let small: ts2c_core::Sac<f32> = ts2c_core::Sac::new(
+        3,
+        1,
+        ts2c_core::SacConfig {
+            hidden: vec![8],
+            ..Default::default()
+        },
+        0,
+    )
+    .unwrap();
+    small.save_policy(&pendulum).unwrap();
+    let lines = json_lines(&ts2c(&[
+        "eval",
+        "--env",
+        "pendulum",
+        "--policy",
+        pendulum.to_str().unwrap(),
+        "--seeds",
+        "0..3",
+        "--json",
+    ]));
+    // One summary shape for every task, from the evaluator a run's report uses too.
+    assert_eq!(lines[0]["episodes"], 3);
+    assert!(lines[0]["mean_reward"].as_f64().is_some_and(|r| r < 0.0));
+
+    let wrong = ts2c(&[
+        "eval",
+        "--env",
+        "driving",
+        "--policy",
+        pendulum.to_str().unwrap(),
+    ]);
+    assert!(!wrong.status.success());
+    assert!(
+        String::from_utf8_lossy(&wrong.stderr).contains("obs 3"),
+        "says what is wrong"
+    );
+    let missing = ts2c(&["eval", "--policy", "/nonexistent/policy.safetensors"]);
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent/policy.safetensors"));
+    let bad_teacher = ts2c(&["eval", "--teacher", "rule-nope"]);
+    assert!(String::from_utf8_lossy(&bad_teacher.stderr).contains("unknown teacher"));
+    let bad_seeds = ts2c(&["eval", "--teacher", "rule-low", "--seeds", "5..2"]);
+    assert!(!bad_seeds.status.success());
+}
+
+#[test]
+fn render_writes_png_and_gif() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("scene.png");
+    let out = ts2c(&[
+        "render",
+        "--env",
+        "driving",
+        "--seed",
+        "100",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+    let gif = dir.path().join("episode.gif");
+    let out = ts2c(&[
+        "render",
+        "--seed",
+        "101",
+        "--teacher",
+        "rule-high",
+        "--every",
+        "10",
+        "--out",
+        gif.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(&std::fs::read(&gif).unwrap()[..3], b"GIF");
+    assert!(!ts2c(&["render", "--out", "x.bmp"]).status.success());
+}
+
+#[test]
+fn bench_prints_the_contract_fields() {
+    let learn = json_lines(&ts2c(&[
+        "bench",
+        "learn",
+        "--json",
+        "--threads",
+        "1",
+        "--seconds",
+        "0.01",
+    ]));
+    let names: Vec<&str> = learn.iter().map(|l| l["bench"].as_str().unwrap()).collect();
+    for want in [
+        "sac_update_obs259",
+        "sac_update_pendulum",
+        "ensemble10_update_obs259",
+        "ensemble10_eval16_p50_us",
+    ] {
+        assert!(names.contains(&want), "{want} missing from {names:?}");
+    }
+    for l in &learn {
+        assert!(
+            l["value"].as_f64().unwrap() > 0.0 && l["unit"].is_string() && l["threads"] == 1,
+            "{l}"
+        );
+    }
+    let sim = json_lines(&ts2c(&["bench", "sim", "--json", "--seconds", "0.01"]));
+    assert_eq!(sim[0]["bench"], "driving_steps_per_s");
+    assert_eq!(sim[1]["bench"], "driving_reset_ms");
+}

@@ -1,0 +1,285 @@
+//! The embedded Pendulum run as three processes (`ts2c learner`, `ts2c arbiter`,
+//! `ts2c worker`) joined over zenoh on loopback; and a learner stopped by
+//! SIGTERM that checkpoints, is restarted, resumes, and loses nothing.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use ts2c_tests::RoleProcess;
+
+/// A small Pendulum run: warmup 300 steps, then TS2C.
+fn write_config(dir: &Path, name: &str, total_steps: u64) -> std::path::PathBuf {
+    let path = dir.join(format!("{name}.toml"));
+    let text = format!(
+        r#"
+name = "{name}"
+runs_dir = "{runs}"
+task = "pendulum"
+teacher = "pendulum-mediocre"
+total_steps = {total_steps}
+num_envs = 2
+warmup_steps = 300
+learning_starts = 200
+max_ahead = 64
+sync_every = 50
+checkpoint_every = 500
+resend_after_s = 0.5
+eval_every = 400
+eval_episodes = 1
+final_eval_episodes = 2
+grpc = ""
+
+[rule]
+kind = "ts2c"
+
+[sac]
+hidden = [32, 32]
+batch_size = 64
+actor_lr = 1e-3
+critic_lr = 1e-3
+alpha_lr = 1e-3
+
+[ensemble]
+members = 3
+hidden = [32]
+batch_size = 64
+"#,
+        runs = dir.join("runs").display()
+    );
+    std::fs::write(&path, text).expect("config");
+    path
+}
+
+struct Endpoints {
+    learner: String,
+    arbiter: String,
+}
+
+fn endpoints() -> Endpoints {
+    let port = || ts2c_server::zenoh::free_loopback_port().expect("free port");
+    Endpoints {
+        learner: format!("tcp/127.0.0.1:{}", port()),
+        arbiter: format!("tcp/127.0.0.1:{}", port()),
+    }
+}
+
+fn args(role: &str, config: &Path, extra: &[&str]) -> Vec<String> {
+    let mut v = vec![
+        role.to_string(),
+        "--config".into(),
+        config.display().to_string(),
+    ];
+    v.extend(extra.iter().map(ToString::to_string));
+    v
+}
+
+fn learner(config: &Path, ep: &Endpoints, logs: &Path, name: &str) -> RoleProcess {
+    RoleProcess::start(
+        env!("CARGO_BIN_EXE_ts2c"),
+        name,
+        &args("learner", config, &["--listen", &ep.learner]),
+        logs,
+    )
+}
+
+fn arbiter(config: &Path, ep: &Endpoints, logs: &Path) -> RoleProcess {
+    RoleProcess::start(
+        env!("CARGO_BIN_EXE_ts2c"),
+        "arbiter",
+        &args(
+            "arbiter",
+            config,
+            &["--listen", &ep.arbiter, "--connect", &ep.learner],
+        ),
+        logs,
+    )
+}
+
+fn worker(config: &Path, ep: &Endpoints, logs: &Path) -> RoleProcess {
+    RoleProcess::start(
+        env!("CARGO_BIN_EXE_ts2c"),
+        "worker",
+        &args(
+            "worker",
+            config,
+            &["--connect", &ep.learner, "--connect", &ep.arbiter],
+        ),
+        logs,
+    )
+}
+
+/// A field of the learner's one-line JSON report.
+fn field(json: &str, key: &str) -> f64 {
+    let at = json
+        .find(&format!("\"{key}\":"))
+        .unwrap_or_else(|| panic!("{key} in {json}"));
+    let rest = &json[at + key.len() + 3..];
+    let end = rest.find([',', '}']).expect("value end");
+    rest[..end]
+        .trim()
+        .parse()
+        .unwrap_or_else(|_| panic!("{key} in {json}"))
+}
+
+/// Waits until the recorder has written its first evaluation row (400 steps, past the
+/// 300 warmup steps) while the worker still runs.
+fn wait_for_first_evaluation(csv: &Path, worker: &mut RoleProcess) {
+    let start = Instant::now();
+    while std::fs::read_to_string(csv).map_or(0, |c| c.lines().count()) < 2 {
+        assert!(
+            start.elapsed() < Duration::from_secs(180),
+            "no evaluation row"
+        );
+        assert!(
+            worker.child.try_wait().unwrap().is_none(),
+            "the worker ended early"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn assert_run_dir_complete(dir: &Path, min_rows: usize) {
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).expect("metrics.csv");
+    assert!(csv.starts_with("step,train_reward,train_cost,episode_takeover_rate,test_reward"));
+    assert!(csv.lines().count() > min_rows, "{csv}");
+    let report = std::fs::read_to_string(dir.join("report.md")).expect("report.md");
+    assert!(report.contains("| student |") && report.contains("| teacher |"));
+    for f in [
+        "config.toml",
+        "test_reward.png",
+        "train_cost.png",
+        "takeover_rate.png",
+        "checkpoints/policy.safetensors",
+        "checkpoints/learner/learner.safetensors",
+        "checkpoints/learner/replay.safetensors",
+    ] {
+        assert!(dir.join(f).exists(), "{f} missing in {}", dir.display());
+    }
+}
+
+#[test]
+fn three_processes_train_pendulum_over_zenoh_on_loopback() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = write_config(tmp.path(), "three", 1200);
+    let ep = endpoints();
+    let mut l = learner(&config, &ep, tmp.path(), "learner");
+    let mut a = arbiter(&config, &ep, tmp.path());
+    let mut w = worker(&config, &ep, tmp.path());
+
+    let worker_out = w.expect_success(Duration::from_secs(240));
+    let report = l.expect_success(Duration::from_secs(60));
+    a.expect_success(Duration::from_secs(30));
+
+    assert_eq!(field(&worker_out, "steps"), 1200.0);
+    assert!(field(&worker_out, "takeovers_after_warmup") >= 0.0);
+    assert!(
+        field(&worker_out, "policy_version") > 0.0,
+        "policies reach the worker"
+    );
+    assert_eq!(
+        field(&report, "env_steps"),
+        1200.0,
+        "every transition stored once"
+    );
+    assert!(
+        field(&report, "updates") >= 1000.0,
+        "one update per step after learning_starts"
+    );
+    assert!(
+        field(&report, "penalised_transitions") > 0.0,
+        "takeover(s') flows"
+    );
+    assert!(
+        field(&report, "ensemble_updates") > 0.0,
+        "warmup trains the ensemble"
+    );
+    assert_eq!(field(&report, "resent_batches"), 0.0);
+    assert_run_dir_complete(&tmp.path().join("runs").join("three"), 2);
+}
+
+#[test]
+fn a_learner_stopped_by_sigterm_resumes_and_loses_nothing() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = write_config(tmp.path(), "resume", 2000);
+    let ep = endpoints();
+    let mut l = learner(&config, &ep, tmp.path(), "learner-1");
+    let mut a = arbiter(&config, &ep, tmp.path());
+    let mut w = worker(&config, &ep, tmp.path());
+    let csv = tmp.path().join("runs").join("resume").join("metrics.csv");
+    wait_for_first_evaluation(&csv, &mut w);
+    l.terminate();
+    let stopped = l.expect_success(Duration::from_secs(60));
+    assert!(
+        stopped.is_empty(),
+        "no report from a stopped learner: {stopped}"
+    );
+    let (_, err) = l.output();
+    assert!(err.contains("stopped; checkpoint in"), "{err}");
+    let ckpt = tmp
+        .path()
+        .join("runs/resume/checkpoints/learner/learner.safetensors");
+    assert!(ckpt.exists());
+
+    let mut l2 = learner(&config, &ep, tmp.path(), "learner-2");
+    let worker_out = w.expect_success(Duration::from_secs(240));
+    let report = l2.expect_success(Duration::from_secs(60));
+    a.expect_success(Duration::from_secs(30));
+    let (_, err2) = l2.output();
+    assert!(err2.contains("resumed the learner from"), "{err2}");
+    assert_eq!(field(&worker_out, "steps"), 2000.0);
+    assert!(
+        field(&worker_out, "resent") > 0.0,
+        "the worker re-published what the stopped learner never acked"
+    );
+    assert_eq!(
+        field(&report, "env_steps"),
+        2000.0,
+        "every transition stored exactly once across the restart"
+    );
+    assert_run_dir_complete(&tmp.path().join("runs").join("resume"), 3);
+}
+
+#[test]
+fn an_arbiter_stopped_by_sigterm_resumes_without_a_second_warmup() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = write_config(tmp.path(), "arbiter-restart", 1600);
+    let ep = endpoints();
+    let mut l = learner(&config, &ep, tmp.path(), "learner");
+    let mut a = arbiter(&config, &ep, tmp.path());
+    let mut w = worker(&config, &ep, tmp.path());
+    let csv = tmp.path().join("runs/arbiter-restart/metrics.csv");
+    wait_for_first_evaluation(&csv, &mut w);
+    a.terminate();
+    a.expect_success(Duration::from_secs(60));
+    let ckpt = tmp
+        .path()
+        .join("runs/arbiter-restart/checkpoints/arbiter/arbiter.safetensors");
+    assert!(ckpt.exists(), "the arbiter checkpoints on SIGTERM");
+    std::thread::sleep(Duration::from_millis(300));
+    let mut a2 = RoleProcess::start(
+        env!("CARGO_BIN_EXE_ts2c"),
+        "arbiter-2",
+        &args(
+            "arbiter",
+            &config,
+            &["--listen", &ep.arbiter, "--connect", &ep.learner],
+        ),
+        tmp.path(),
+    );
+    let worker_out = w.expect_success(Duration::from_secs(240));
+    let report = l.expect_success(Duration::from_secs(60));
+    a2.expect_success(Duration::from_secs(30));
+    let (_, err) = a2.output();
+    assert!(err.contains("resumed the arbiter from"), "{err}");
+    assert_eq!(
+        field(&worker_out, "steps"),
+        1600.0,
+        "the worker waited for the arbiter"
+    );
+    assert_eq!(field(&report, "env_steps"), 1600.0);
+    let updates = field(&report, "ensemble_updates");
+    assert!(
+        updates > 0.0 && updates <= 300.0,
+        "the ensemble trained in the first warmup only: {updates} updates"
+    );
+}

@@ -1,0 +1,156 @@
+//! gRPC front ends (tonic): thin adapters that decode, call a service handle,
+//! encode and map errors to a status ([`arbiter`], [`learner`], [`teacher`]);
+//! one server per process with health and reflection (v1 and v1alpha) listing
+//! exactly the services it hosts.
+//!
+//! Adapters only: checks of outside input live in `wire`, state in `service`.
+
+mod arbiter;
+mod learner;
+mod teacher;
+
+use std::net::SocketAddr;
+
+use tonic::server::NamedService;
+use ts2c_proto::v1::arbiter_server::ArbiterServer;
+use ts2c_proto::v1::learner_server::LearnerServer;
+use ts2c_proto::v1::teacher_server::TeacherServer;
+
+pub use arbiter::ArbiterGrpc;
+pub use learner::LearnerGrpc;
+pub use teacher::TeacherGrpc;
+
+use crate::error::{Result, ServiceError};
+use crate::service::{ArbiterHandle, LearnerHandle, TeacherLink};
+
+/// tonic's own decode limit, above ours (`wire::MAX_MESSAGE_BYTES`) so that
+/// our check answers with a clear message.
+const TRANSPORT_LIMIT_BYTES: usize = 64 << 20;
+
+/// The services one gRPC server hosts.
+#[derive(Clone, Default)]
+pub struct Services {
+    /// `ts2c.v1.Arbiter`, when this process runs the arbiter.
+    pub arbiter: Option<ArbiterHandle>,
+    /// `ts2c.v1.Learner`, when this process runs the learner.
+    pub learner: Option<LearnerHandle>,
+    /// `ts2c.v1.Teacher`, where external teachers dial in.
+    pub teacher: Option<TeacherLink>,
+}
+
+impl Services {
+    /// The arbiter alone, with its external teacher's `Teacher.Connect` when it has one.
+    pub fn arbiter(handle: ArbiterHandle) -> Self {
+        Self {
+            teacher: handle.teacher_link().cloned(),
+            arbiter: Some(handle),
+            learner: None,
+        }
+    }
+
+    /// Fully qualified names of the services hosted, health and reflection included.
+    fn names(&self) -> Vec<&'static str> {
+        let mut names = vec![
+            tonic_health::pb::health_server::HealthServer::<tonic_health::server::HealthService>::NAME,
+            "grpc.reflection.v1.ServerReflection",
+            "grpc.reflection.v1alpha.ServerReflection",
+        ];
+        if self.arbiter.is_some() {
+            names.push(ArbiterServer::<ArbiterGrpc>::NAME);
+        }
+        if self.learner.is_some() {
+            names.push(LearnerServer::<LearnerGrpc>::NAME);
+        }
+        if self.teacher.is_some() {
+            names.push(TeacherServer::<TeacherGrpc>::NAME);
+        }
+        names
+    }
+}
+
+/// A reflection builder over our schema that advertises only `names`.
+fn reflection(names: &[&'static str]) -> tonic_reflection::server::Builder<'static> {
+    names.iter().fold(
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(ts2c_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET),
+        |b, name| b.with_service_name(*name),
+    )
+}
+
+/// Serves `services` (plus grpc.health.v1 and server reflection) on `listener`
+/// until `shutdown` resolves. Every accepted connection has TCP_NODELAY set:
+/// without it a reply over about 256 bytes waits ~40 ms for the peer's delayed ACK.
+///
+/// # Errors
+/// [`ServiceError::Transport`] when the server fails.
+///
+/// # Cancel safety
+/// Not cancel safe: resolve `shutdown` to stop the server gracefully.
+pub async fn serve(
+    services: Services,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<()> {
+    let names = services.names();
+    let reflection_err = |e| ServiceError::Internal(format!("reflection: {e}"));
+    let reflection_v1 = reflection(&names).build_v1().map_err(reflection_err)?;
+    let reflection_v1alpha = reflection(&names).build_v1alpha().map_err(reflection_err)?;
+    let (reporter, health) = tonic_health::server::health_reporter();
+    let arbiter = match services.arbiter {
+        Some(handle) => {
+            reporter.set_serving::<ArbiterServer<ArbiterGrpc>>().await;
+            Some(
+                ArbiterServer::new(ArbiterGrpc::new(handle))
+                    .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
+                    .max_encoding_message_size(TRANSPORT_LIMIT_BYTES),
+            )
+        }
+        None => None,
+    };
+    let learner = match services.learner {
+        Some(handle) => {
+            reporter.set_serving::<LearnerServer<LearnerGrpc>>().await;
+            Some(
+                LearnerServer::new(LearnerGrpc::new(handle))
+                    .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
+                    .max_encoding_message_size(TRANSPORT_LIMIT_BYTES),
+            )
+        }
+        None => None,
+    };
+    let teacher = match services.teacher {
+        Some(link) => {
+            reporter.set_serving::<TeacherServer<TeacherGrpc>>().await;
+            Some(TeacherServer::new(TeacherGrpc::new(link)))
+        }
+        None => None,
+    };
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    // No per-request timeout: Teacher.Connect and DecideStream are long-lived
+    // streams; unary calls are bounded by the services' own deadlines.
+    tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_optional_service(arbiter)
+        .add_optional_service(learner)
+        .add_optional_service(teacher)
+        .serve_with_incoming_shutdown(incoming, shutdown)
+        .await
+        .map_err(|e| ServiceError::Transport(e.to_string()))
+}
+
+/// Binds `addr` (use port 0 for any free port) and returns the listener and its address.
+///
+/// # Errors
+/// [`ServiceError::Transport`] when the address cannot be bound.
+pub async fn bind(addr: SocketAddr) -> Result<(tokio::net::TcpListener, SocketAddr)> {
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| ServiceError::Transport(format!("binding {addr}: {e}")))?;
+    let local = listener
+        .local_addr()
+        .map_err(|e| ServiceError::Transport(e.to_string()))?;
+    Ok((listener, local))
+}

@@ -1,0 +1,468 @@
+//! The arbiter's domain logic: the teacher, its Q-ensemble and the intervention
+//! rule, deciding a whole batch of states per call.
+//!
+//! During warmup (the first `warmup_steps` decided states) the teacher drives
+//! alone with clipped Gaussian noise and the ensemble trains on the
+//! transitions it is fed; afterwards the rule decides. Where the teacher runs
+//! with the environment (a rule-based driver reading the scene), its action
+//! arrives in the query; otherwise the arbiter's hosted policy answers.
+
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use ts2c_core::intervention::gaussian_samples;
+use ts2c_core::{
+    Batch, Checkpoint, Decision, DecisionQuery, EnsembleConfig, InterventionRule, NextAction,
+    PolicyCache, QEnsemble, ReplayStore, RuleConfig, Transition,
+};
+
+use crate::error::{Result, ServiceError};
+use crate::roles::checkpoint::{self, RoleCheckpoint};
+use crate::roles::task::HostedTeacher;
+
+/// Settings of an arbiter.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct ArbiterConfig {
+    /// Run id this arbiter answers for.
+    pub run_id: String,
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+    /// The intervention rule. Default TS2C with the paper's thresholds.
+    pub rule: RuleConfig,
+    /// The teacher Q-ensemble.
+    pub ensemble: EnsembleConfig,
+    /// States decided by the teacher alone before the rule takes over. Default 50,000 (paper).
+    pub warmup_steps: u64,
+    /// Std of the Gaussian noise on the teacher's warmup actions. Default 0.5 (paper).
+    pub warmup_noise_std: f64,
+    /// Keep training the ensemble after warmup. Default false (the paper trains it in warmup only).
+    pub train_after_warmup: bool,
+    /// Transitions the ensemble's replay store holds. Default 200,000.
+    pub replay_capacity: usize,
+    /// Largest batch one query may carry. Default 1024.
+    pub max_batch: usize,
+    /// Std around a deterministic teacher's or student's action for K-sample rules. Default 0.2.
+    pub sample_std: f64,
+    /// Seed of the ensemble init and all noise. Default 0.
+    pub seed: u64,
+}
+
+impl Default for ArbiterConfig {
+    fn default() -> Self {
+        Self {
+            run_id: "default".into(),
+            obs_dim: 0,
+            act_dim: 0,
+            rule: RuleConfig::ts2c(),
+            ensemble: EnsembleConfig::default(),
+            warmup_steps: 50_000,
+            warmup_noise_std: 0.5,
+            train_after_warmup: false,
+            replay_capacity: 200_000,
+            max_batch: 1024,
+            sample_std: 0.2,
+            seed: 0,
+        }
+    }
+}
+
+/// One batch of states to decide, already checked for shape and finiteness.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct DecideQuery {
+    /// States in the batch.
+    pub batch: usize,
+    /// `[batch, obs_dim]`.
+    pub obs: Vec<f32>,
+    /// `[batch, act_dim]`.
+    pub student_action: Vec<f32>,
+    /// Per state, its episode's step (the wire carries it; no rule uses it).
+    pub episode_step: Vec<u64>,
+    /// `[batch, act_dim]` when the teacher runs with the environment.
+    pub teacher_action: Option<Vec<f32>>,
+    /// `[batch, K, act_dim]` student samples, when given.
+    pub student_samples: Option<Vec<f32>>,
+    /// `[batch, K, act_dim]` teacher samples, when given.
+    pub teacher_samples: Option<Vec<f32>>,
+    /// The teacher's actions come from the fallback (the external teacher was
+    /// late or gone): where the teacher drives, the fallback does.
+    pub fallback: bool,
+}
+
+/// The answer for one state.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ArbiterDecision {
+    /// Behaviour action.
+    pub action: Vec<f32>,
+    /// The teacher's action.
+    pub teacher_action: Vec<f32>,
+    /// The rule's decision (warmup: takeover with branch `Always`).
+    pub decision: Decision,
+    /// Decided during warmup.
+    pub warmup: bool,
+    /// The teacher's action came from the fallback.
+    pub fallback: bool,
+}
+
+impl ArbiterDecision {
+    /// The fallback drove: the teacher's action was used, and it came from the fallback.
+    pub fn fallback_drove(&self) -> bool {
+        self.fallback && self.decision.takeover
+    }
+}
+
+/// Counters a service reports.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ArbiterCounters {
+    /// States decided.
+    pub decided: u64,
+    /// States the teacher took over (warmup included).
+    pub takeovers: u64,
+    /// Transitions the ensemble trained on.
+    pub transitions: u64,
+    /// Ensemble updates.
+    pub ensemble_updates: u64,
+    /// States where the fallback drove for a late or absent external teacher.
+    pub fallbacks: u64,
+}
+
+/// Teacher, ensemble and rule.
+pub struct Arbiter {
+    config: ArbiterConfig,
+    ensemble: QEnsemble<f32>,
+    rule: Box<dyn InterventionRule<f32>>,
+    teacher: Option<HostedTeacher>,
+    teacher_cache: PolicyCache<f32>,
+    store: ReplayStore<f32>,
+    batch: Batch<f32>,
+    rng: ChaCha8Rng,
+    counters: ArbiterCounters,
+    decisions: Vec<Decision>,
+}
+
+impl Arbiter {
+    /// An arbiter with an optional hosted teacher policy (deterministic `tanh(mean)`).
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] on zero dimensions or a teacher of other dimensions.
+    pub fn new(config: ArbiterConfig, teacher: Option<HostedTeacher>) -> Result<Self> {
+        if config.obs_dim == 0 || config.act_dim == 0 || config.max_batch == 0 {
+            return Err(ServiceError::InvalidArgument(
+                "arbiter needs positive obs_dim, act_dim and max_batch".into(),
+            ));
+        }
+        if let Some((od, ad)) = teacher.as_ref().map(HostedTeacher::dims)
+            && (od, ad) != (config.obs_dim, config.act_dim)
+        {
+            return Err(ServiceError::InvalidArgument(format!(
+                "teacher is obs {od} / act {ad}, the run is obs {} / act {}",
+                config.obs_dim, config.act_dim
+            )));
+        }
+        let ensemble = QEnsemble::new(
+            config.obs_dim,
+            config.act_dim,
+            config.ensemble.clone(),
+            config.seed,
+        )?;
+        let rule = config.rule.build()?;
+        let store = ReplayStore::new(
+            config.obs_dim,
+            config.act_dim,
+            config.replay_capacity.max(1),
+        )?;
+        Ok(Self {
+            batch: Batch::zeros(config.ensemble.batch_size, config.obs_dim, config.act_dim),
+            rng: ChaCha8Rng::seed_from_u64(config.seed ^ 0xa7b1_7e75),
+            config,
+            ensemble,
+            rule,
+            teacher,
+            teacher_cache: PolicyCache::default(),
+            store,
+            counters: ArbiterCounters::default(),
+            decisions: Vec::new(),
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &ArbiterConfig {
+        &self.config
+    }
+
+    /// Counters so far.
+    pub fn counters(&self) -> ArbiterCounters {
+        self.counters
+    }
+
+    /// Whether a teacher of its own answers queries that carry no teacher action.
+    pub fn hosts_teacher(&self) -> bool {
+        self.teacher.is_some()
+    }
+
+    /// Still in warmup.
+    pub fn in_warmup(&self) -> bool {
+        self.counters.decided < self.config.warmup_steps
+    }
+
+    /// The ensemble (for checkpoints and inspection).
+    pub fn ensemble(&self) -> &QEnsemble<f32> {
+        &self.ensemble
+    }
+
+    /// Decides every state of `q` in one pass (Algorithm 1 of the paper: the
+    /// teacher alone with noise during warmup, then the intervention rule).
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when no teacher action is given and no
+    /// teacher is hosted, or the query does not fit the run's dimensions.
+    pub fn decide(&mut self, q: &DecideQuery) -> Result<Vec<ArbiterDecision>> {
+        let teacher = self.teacher_actions(q)?;
+        let out = if self.in_warmup() {
+            self.warmup_decisions(q, &teacher)
+        } else {
+            self.rule_decisions(q, &teacher)?
+        };
+        self.counters.decided += q.batch as u64;
+        for d in &out {
+            self.counters.takeovers += u64::from(d.decision.takeover);
+            self.counters.fallbacks += u64::from(d.fallback_drove());
+        }
+        Ok(out)
+    }
+
+    /// `a_t` for every state: given in the query, or from the hosted teacher.
+    fn teacher_actions(&mut self, q: &DecideQuery) -> Result<Vec<f32>> {
+        if let Some(t) = &q.teacher_action {
+            return Ok(t.clone());
+        }
+        let Some(policy) = &self.teacher else {
+            return Err(ServiceError::InvalidArgument(
+                "no teacher_action given and this arbiter hosts no teacher".into(),
+            ));
+        };
+        let mut out = vec![0.0; q.batch * self.config.act_dim];
+        policy.act(&q.obs, q.batch, &mut self.teacher_cache, &mut out);
+        Ok(out)
+    }
+
+    /// Warmup: the teacher drives alone, `clip(a_t + N(0, sigma^2))`.
+    fn warmup_decisions(&mut self, q: &DecideQuery, teacher: &[f32]) -> Vec<ArbiterDecision> {
+        let std = self.config.warmup_noise_std;
+        teacher
+            .chunks(self.config.act_dim)
+            .map(|t| {
+                let action = t
+                    .iter()
+                    .map(|a| {
+                        (a + (std * self.rng.sample::<f64, _>(StandardNormal)) as f32)
+                            .clamp(-1.0, 1.0)
+                    })
+                    .collect();
+                ArbiterDecision {
+                    action,
+                    teacher_action: t.to_vec(),
+                    decision: Decision::plain(true, ts2c_core::Branch::Always),
+                    warmup: true,
+                    fallback: q.fallback,
+                }
+            })
+            .collect()
+    }
+
+    /// After warmup: the rule decides each state from the ensemble; the
+    /// behaviour action is `a_t` on takeover, else `a_s`.
+    fn rule_decisions(&mut self, q: &DecideQuery, teacher: &[f32]) -> Result<Vec<ArbiterDecision>> {
+        let (student_samples, teacher_samples) = self.samples(q, teacher);
+        let query = DecisionQuery {
+            batch: q.batch,
+            obs: &q.obs,
+            student_action: &q.student_action,
+            teacher_action: teacher,
+            student_samples: student_samples.as_deref(),
+            teacher_samples: teacher_samples.as_deref(),
+            teacher_std: None,
+        };
+        self.rule
+            .decide(&mut self.ensemble, &query, &mut self.decisions)?;
+        let ad = self.config.act_dim;
+        Ok(self
+            .decisions
+            .iter()
+            .zip(teacher.chunks(ad).zip(q.student_action.chunks(ad)))
+            .map(|(d, (t, s))| ArbiterDecision {
+                action: if d.takeover { t.to_vec() } else { s.to_vec() },
+                teacher_action: t.to_vec(),
+                decision: *d,
+                warmup: false,
+                fallback: q.fallback,
+            })
+            .collect())
+    }
+
+    /// The K samples of a K-sample rule: given in the query, or drawn around the proposals.
+    fn samples(
+        &mut self,
+        q: &DecideQuery,
+        teacher: &[f32],
+    ) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
+        let k = self.config.rule.samples();
+        if k == 0 {
+            return (None, None);
+        }
+        let (ad, std) = (self.config.act_dim, self.config.sample_std);
+        let draw = |given: &Option<Vec<f32>>, around: &[f32], rng: &mut ChaCha8Rng| {
+            given.clone().unwrap_or_else(|| {
+                let mut out = Vec::new();
+                gaussian_samples(around, ad, std, k, rng, &mut out);
+                out
+            })
+        };
+        let student = draw(&q.student_samples, &q.student_action, &mut self.rng);
+        let teacher = draw(&q.teacher_samples, teacher, &mut self.rng);
+        (Some(student), Some(teacher))
+    }
+
+    /// Feeds one transition to the ensemble's store and, while the ensemble
+    /// trains, runs one update (once a batch is available). The target's next
+    /// action is the hosted teacher's at `s'` plus noise, or the recorded
+    /// teacher action when no teacher is hosted.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] on a malformed transition (nothing is stored).
+    pub fn observe(&mut self, t: &Transition<'_, f32>) -> Result<()> {
+        self.store
+            .push(t)
+            .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
+        self.counters.transitions += 1;
+        let training = self.in_warmup() || self.config.train_after_warmup;
+        if !training || self.store.len() < self.config.ensemble.batch_size {
+            return Ok(());
+        }
+        self.store.sample(&mut self.rng, &mut self.batch)?;
+        match &self.teacher {
+            Some(policy) => {
+                let cache = &mut self.teacher_cache;
+                let mut ask =
+                    |obs: &[f32], n: usize, out: &mut [f32]| policy.act(obs, n, cache, out);
+                self.ensemble
+                    .update(&self.batch, NextAction::Teacher(&mut ask))?;
+            }
+            None => {
+                // No queryable teacher here: a' is the teacher's action recorded at s'.
+                let recorded = self.batch.next_teacher_action.clone();
+                self.ensemble
+                    .update(&self.batch, NextAction::Recorded(&recorded))?;
+            }
+        }
+        self.counters.ensemble_updates += 1;
+        Ok(())
+    }
+}
+
+impl RoleCheckpoint for Arbiter {
+    const STATE_FILE: &'static str = "arbiter.safetensors";
+    const STORE_FILE: &'static str = "ensemble_replay.safetensors";
+
+    /// Writes the ensemble (members, targets, optimisers), counters (so warmup
+    /// is not run again), the noise RNG and the ensemble's transition store.
+    fn save(&self, dir: &Path) -> Result<()> {
+        let mut ck = Checkpoint::default();
+        self.ensemble.save_into(&mut ck, "ensemble");
+        ck.put_rng("arbiter.rng", &self.rng);
+        checkpoint::write(
+            dir,
+            Self::STATE_FILE,
+            Self::STORE_FILE,
+            ck,
+            &self.counters,
+            &self.store,
+        )
+    }
+
+    fn restore(&mut self, dir: &Path) -> Result<()> {
+        let (ck, counters, store) = checkpoint::read(
+            dir,
+            Self::STATE_FILE,
+            Self::STORE_FILE,
+            self.config.replay_capacity,
+        )?;
+        self.ensemble.restore_from(&ck, "ensemble")?;
+        self.rng = ck.get_rng("arbiter.rng")?;
+        self.counters = counters;
+        self.store = store;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ts2c_core::SquashedGaussian;
+
+    fn config() -> ArbiterConfig {
+        ArbiterConfig {
+            obs_dim: 2,
+            act_dim: 1,
+            ensemble: EnsembleConfig {
+                members: 2,
+                hidden: vec![4],
+                batch_size: 4,
+                ..EnsembleConfig::default()
+            },
+            warmup_steps: 100,
+            replay_capacity: 50,
+            ..ArbiterConfig::default()
+        }
+    }
+
+    fn feed(arbiter: &mut Arbiter, n: usize) {
+        for i in 0..n {
+            let x = i as f32 * 0.1;
+            arbiter
+                .observe(&Transition {
+                    obs: &[x, -x],
+                    next_obs: &[x + 0.1, -x],
+                    behavior_action: &[0.1],
+                    student_action: &[0.1],
+                    teacher_action: &[0.2],
+                    next_teacher_action: &[0.3],
+                    reward: 1.0,
+                    cost: 0.0,
+                    terminated: false,
+                    truncated: false,
+                    takeover: true,
+                    takeover_next: true,
+                })
+                .unwrap();
+        }
+    }
+
+    #[test]
+    fn warmup_transitions_train_the_ensemble_with_and_without_a_hosted_teacher() {
+        // Without a hosted teacher the target uses the recorded next teacher action.
+        let mut recorded = Arbiter::new(config(), None).unwrap();
+        feed(&mut recorded, 10);
+        assert_eq!(recorded.counters().transitions, 10);
+        assert_eq!(
+            recorded.counters().ensemble_updates,
+            7,
+            "one update per transition once a batch is stored"
+        );
+        let policy = SquashedGaussian::new(
+            2,
+            1,
+            &[4],
+            ts2c_core::PolicyConfig::default(),
+            &mut ChaCha8Rng::seed_from_u64(0),
+        )
+        .unwrap();
+        let mut hosted = Arbiter::new(config(), Some(HostedTeacher::Policy(policy))).unwrap();
+        feed(&mut hosted, 10);
+        assert_eq!(hosted.counters().ensemble_updates, 7);
+    }
+}

@@ -1,0 +1,310 @@
+//! The learner's domain logic: the shared replay store, the SAC student with
+//! the intervention penalty, duplicate detection and the update-to-data ratio.
+//!
+//! Transitions are tagged `(worker, env, seq)`; one whose seq is not above the
+//! last seen for its `(worker, env)` is a duplicate (a resend after a
+//! reconnect) and is dropped. The learner owes `ratio` updates per stored
+//! transition after `learning_starts`; a service holds a worker's
+//! acknowledgement while it is more than `max_ahead` steps ahead of training.
+
+use std::collections::HashMap;
+
+use std::path::Path;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use ts2c_core::{Batch, Checkpoint, ReplayStore, Sac, SacConfig, SacStats};
+
+use crate::error::{Result, ServiceError};
+use crate::roles::checkpoint::{self, RoleCheckpoint};
+use crate::roles::transition::OwnedTransition;
+
+/// Settings of a learner.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct LearnerConfig {
+    /// Run id served.
+    pub run_id: String,
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+    /// The student's hyper-parameters.
+    pub sac: SacConfig,
+    /// Replay capacity. Default 1,000,000.
+    pub replay_capacity: usize,
+    /// Transitions stored before the first update. Default 1,000.
+    pub learning_starts: u64,
+    /// Updates per stored transition (the update-to-data ratio). Default 1.
+    pub ratio: f64,
+    /// Steps workers may run ahead of training before acknowledgements wait. Default 1,000.
+    pub max_ahead: u64,
+    /// A new policy version every this many updates. Default 100.
+    pub sync_every: u64,
+    /// Largest number of transitions in one push. Default 4096.
+    pub max_push: usize,
+    /// Seed of the student and of sampling. Default 0.
+    pub seed: u64,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            run_id: "default".into(),
+            obs_dim: 0,
+            act_dim: 0,
+            sac: SacConfig::default(),
+            replay_capacity: ts2c_core::replay::DEFAULT_CAPACITY,
+            learning_starts: 1_000,
+            ratio: 1.0,
+            max_ahead: 1_000,
+            sync_every: 100,
+            max_push: 4096,
+            seed: 0,
+        }
+    }
+}
+
+/// Counters a learner reports.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LearnerCounters {
+    /// Transitions stored.
+    pub accepted: u64,
+    /// Transitions dropped as duplicates.
+    pub duplicates: u64,
+    /// Gradient updates done.
+    pub updates: u64,
+    /// Policy version (bumped every `sync_every` updates).
+    pub policy_version: u64,
+    /// Stored transitions with `takeover(s')` set: the ones the penalty applies to.
+    pub takeover_next: u64,
+}
+
+/// What one push stored.
+#[derive(Debug, Default)]
+pub struct Pushed {
+    /// The transitions stored, in order (the arbiter's ensemble learns from these).
+    pub stored: Vec<OwnedTransition>,
+    /// Transitions dropped as already stored.
+    pub duplicates: u64,
+}
+
+/// Replay store and student.
+pub struct Learner {
+    config: LearnerConfig,
+    sac: Sac<f32>,
+    store: ReplayStore<f32>,
+    last_seq: HashMap<(String, u32), u64>,
+    batch: Batch<f32>,
+    rng: ChaCha8Rng,
+    counters: LearnerCounters,
+    last_stats: SacStats,
+}
+
+impl Learner {
+    /// A fresh learner.
+    ///
+    /// # Errors
+    /// [`ServiceError::Core`] on a bad SAC or replay configuration.
+    pub fn new(config: LearnerConfig) -> Result<Self> {
+        if !(config.ratio.is_finite() && config.ratio > 0.0) || config.sync_every == 0 {
+            return Err(ServiceError::InvalidArgument(
+                "learner ratio and sync_every must be positive".into(),
+            ));
+        }
+        let sac = Sac::new(
+            config.obs_dim,
+            config.act_dim,
+            config.sac.clone(),
+            config.seed,
+        )?;
+        let store = ReplayStore::new(config.obs_dim, config.act_dim, config.replay_capacity)?;
+        Ok(Self {
+            batch: Batch::zeros(config.sac.batch_size, config.obs_dim, config.act_dim),
+            rng: ChaCha8Rng::seed_from_u64(config.seed ^ 0x1ea5_0e55),
+            sac,
+            store,
+            config,
+            last_seq: HashMap::new(),
+            counters: LearnerCounters::default(),
+            last_stats: SacStats::default(),
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &LearnerConfig {
+        &self.config
+    }
+
+    /// Counters so far.
+    pub fn counters(&self) -> LearnerCounters {
+        self.counters
+    }
+
+    /// Transitions held.
+    pub fn replay_len(&self) -> usize {
+        self.store.len()
+    }
+
+    /// Statistics of the last update.
+    pub fn last_stats(&self) -> SacStats {
+        self.last_stats
+    }
+
+    /// The student.
+    pub fn student(&self) -> &Sac<f32> {
+        &self.sac
+    }
+
+    /// Stores a checked batch. Seqs of each (worker, env) start at 0 and go up
+    /// by one: a seen seq is a duplicate (dropped), a gap means transitions were
+    /// lost on the way and the batch is refused whole, so the sender publishes
+    /// the missing ones first.
+    ///
+    /// # Errors
+    /// [`ServiceError::OutOfOrder`] on a gap (nothing stored);
+    /// [`ServiceError::InvalidArgument`] when the store refuses a transition
+    /// (transitions before it in the batch stay stored and counted).
+    pub fn push(&mut self, transitions: Vec<OwnedTransition>) -> Result<Pushed> {
+        self.check_seqs(&transitions)?;
+        let mut pushed = Pushed::default();
+        for t in transitions {
+            let key = (t.worker_id.clone(), t.env_id);
+            if self.last_seq.get(&key).is_some_and(|&last| t.seq <= last) {
+                pushed.duplicates += 1;
+                self.counters.duplicates += 1;
+                continue;
+            }
+            self.store
+                .push(&t.as_transition())
+                .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
+            self.last_seq.insert(key, t.seq);
+            self.counters.takeover_next += u64::from(t.takeover_next);
+            self.counters.accepted += 1;
+            pushed.stored.push(t);
+        }
+        Ok(pushed)
+    }
+
+    /// Refuses a batch whose seqs skip one of some (worker, env).
+    fn check_seqs(&self, transitions: &[OwnedTransition]) -> Result<()> {
+        let mut next: HashMap<(&str, u32), u64> = HashMap::new();
+        for t in transitions {
+            let key = (t.worker_id.as_str(), t.env_id);
+            let expected = *next.entry(key).or_insert_with(|| {
+                self.last_seq
+                    .get(&(t.worker_id.clone(), t.env_id))
+                    .map_or(0, |&last| last + 1)
+            });
+            if t.seq > expected {
+                return Err(ServiceError::OutOfOrder(format!(
+                    "worker {} env {}: seq {} arrived before seq {expected}",
+                    t.worker_id, t.env_id, t.seq
+                )));
+            }
+            if t.seq == expected {
+                next.insert(key, expected + 1);
+            }
+        }
+        Ok(())
+    }
+
+    /// Updates owed to keep the update-to-data ratio.
+    pub fn updates_owed(&self) -> u64 {
+        let data = self
+            .counters
+            .accepted
+            .saturating_sub(self.config.learning_starts);
+        if self.counters.accepted < self.config.learning_starts || self.store.is_empty() {
+            return 0;
+        }
+        let target = (data as f64 * self.config.ratio).ceil() as u64;
+        target.saturating_sub(self.counters.updates)
+    }
+
+    /// Whether workers are further ahead of training than `max_ahead` steps.
+    pub fn too_far_ahead(&self) -> bool {
+        (self.updates_owed() as f64 / self.config.ratio) as u64 > self.config.max_ahead
+    }
+
+    /// One gradient update on a uniform batch; returns true when the policy version moved.
+    ///
+    /// # Errors
+    /// [`ServiceError::Core`] when the update fails (a bug, not input).
+    pub fn update(&mut self) -> Result<bool> {
+        self.store.sample(&mut self.rng, &mut self.batch)?;
+        self.last_stats = self.sac.update(&self.batch)?;
+        self.counters.updates += 1;
+        if self.counters.updates.is_multiple_of(self.config.sync_every) {
+            self.counters.policy_version += 1;
+            return Ok(true);
+        }
+        Ok(false)
+    }
+
+    /// The current policy as safetensors bytes with its version.
+    ///
+    /// # Errors
+    /// [`ServiceError::Core`] on a serialisation failure.
+    pub fn policy(&self) -> Result<(u64, Vec<u8>)> {
+        let mut ck = self.sac.policy_checkpoint();
+        ck.set_meta("version", self.counters.policy_version);
+        Ok((self.counters.policy_version, ck.to_bytes()?))
+    }
+}
+
+/// What a learner checkpoint holds besides the nets: its counters and, per
+/// (worker, env), the last stored seq (so re-sent transitions stay duplicates).
+#[derive(serde::Serialize, serde::Deserialize)]
+struct LearnerState {
+    counters: LearnerCounters,
+    last_seq: Vec<(String, u32, u64)>,
+}
+
+impl RoleCheckpoint for Learner {
+    const STATE_FILE: &'static str = "learner.safetensors";
+    const STORE_FILE: &'static str = "replay.safetensors";
+
+    /// Writes the student (nets, optimisers, alpha), counters, seqs and the replay store.
+    fn save(&self, dir: &Path) -> Result<()> {
+        let mut ck = Checkpoint::default();
+        self.sac.save_into(&mut ck, "student");
+        let state = LearnerState {
+            counters: self.counters,
+            last_seq: self
+                .last_seq
+                .iter()
+                .map(|((w, e), s)| (w.clone(), *e, *s))
+                .collect(),
+        };
+        checkpoint::write(
+            dir,
+            Self::STATE_FILE,
+            Self::STORE_FILE,
+            ck,
+            &state,
+            &self.store,
+        )
+    }
+
+    fn restore(&mut self, dir: &Path) -> Result<()> {
+        let (ck, state, store): (_, LearnerState, _) = checkpoint::read(
+            dir,
+            Self::STATE_FILE,
+            Self::STORE_FILE,
+            self.config.replay_capacity,
+        )?;
+        self.sac.restore_from(&ck, "student")?;
+        self.store = store;
+        self.counters = LearnerCounters {
+            updates: self.sac.updates,
+            ..state.counters
+        };
+        self.last_seq = state
+            .last_seq
+            .into_iter()
+            .map(|(w, e, s)| ((w, e), s))
+            .collect();
+        Ok(())
+    }
+}

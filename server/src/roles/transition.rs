@@ -1,0 +1,64 @@
+//! A transition as the roles pass it around: owned, checked, tagged with
+//! `(worker, env, seq)` so the learner can drop duplicates after a reconnect.
+
+use ts2c_core::Transition;
+
+/// One transition in owned form, already checked.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct OwnedTransition {
+    /// Sending worker.
+    pub worker_id: String,
+    /// Env within the worker.
+    pub env_id: u32,
+    /// Sequence number within that env.
+    pub seq: u64,
+    /// `s`.
+    pub obs: Vec<f32>,
+    /// `s'`.
+    pub next_obs: Vec<f32>,
+    /// `a_b`.
+    pub behavior_action: Vec<f32>,
+    /// `a_s`.
+    pub student_action: Vec<f32>,
+    /// `a_t`.
+    pub teacher_action: Vec<f32>,
+    /// `a_t` at `s'` (empty when unknown; stored as `a_t`).
+    pub next_teacher_action: Vec<f32>,
+    /// `r`.
+    pub reward: f32,
+    /// Safety cost.
+    pub cost: f32,
+    /// `s'` is terminal.
+    pub terminated: bool,
+    /// Cut by the horizon.
+    pub truncated: bool,
+    /// Teacher took over at `s`.
+    pub takeover: bool,
+    /// Teacher took over at `s'`.
+    pub takeover_next: bool,
+}
+
+impl OwnedTransition {
+    /// The borrowed form the replay store takes (`next_teacher_action` falls back to `teacher_action`).
+    pub fn as_transition(&self) -> Transition<'_, f32> {
+        let next_teacher = if self.next_teacher_action.is_empty() {
+            &self.teacher_action
+        } else {
+            &self.next_teacher_action
+        };
+        Transition {
+            obs: &self.obs,
+            next_obs: &self.next_obs,
+            behavior_action: &self.behavior_action,
+            student_action: &self.student_action,
+            teacher_action: &self.teacher_action,
+            next_teacher_action: next_teacher,
+            reward: self.reward,
+            cost: self.cost,
+            terminated: self.terminated,
+            truncated: self.truncated,
+            takeover: self.takeover,
+            takeover_next: self.takeover_next,
+        }
+    }
+}

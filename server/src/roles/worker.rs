@@ -1,0 +1,366 @@
+//! The simulator worker: a batch of environments, the student's local policy,
+//! one decide query per step for the whole batch, and transitions published
+//! once `takeover(s')` is known (one step later).
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use ts2c_core::{PolicyCache, SquashedGaussian};
+use ts2c_sim::driving::{DrivingConfig, DrivingEnv, RuleTeacher, Teacher};
+use ts2c_sim::{BatchedEnv, Pendulum, StepBatch};
+
+use crate::error::{Result, ServiceError};
+use crate::roles::arbiter::{ArbiterDecision, DecideQuery};
+use crate::roles::transition::OwnedTransition;
+
+/// The environments a worker can drive.
+pub enum WorkerEnv {
+    /// Pendulum; its teacher runs in the arbiter (from observations).
+    Pendulum(Pendulum),
+    /// Driving scenes, with one rule teacher per env reading its scene (boxed: the env is large).
+    Driving(Box<DrivingEnv>, Vec<RuleTeacher>),
+}
+
+impl WorkerEnv {
+    /// `n` driving envs over `cfg` with the rule teacher `teacher`.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] for a bad config or unknown teacher.
+    pub fn driving(n: usize, cfg: DrivingConfig, teacher: &str) -> Result<Self> {
+        let env =
+            DrivingEnv::new(n, cfg).map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
+        let teachers = (0..n)
+            .map(|_| RuleTeacher::named(teacher))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
+        Ok(Self::Driving(Box::new(env), teachers))
+    }
+
+    fn env(&mut self) -> &mut dyn BatchedEnv {
+        match self {
+            Self::Pendulum(e) => e,
+            Self::Driving(e, _) => e.as_mut(),
+        }
+    }
+
+    fn env_ref(&self) -> &dyn BatchedEnv {
+        match self {
+            Self::Pendulum(e) => e,
+            Self::Driving(e, _) => e.as_ref(),
+        }
+    }
+
+    /// Teacher actions for every env, when the teacher runs with the envs.
+    fn teacher_actions(&mut self, out: &mut Vec<f32>) -> bool {
+        match self {
+            Self::Pendulum(_) => false,
+            Self::Driving(env, teachers) => {
+                out.resize(teachers.len() * 2, 0.0);
+                for (i, t) in teachers.iter_mut().enumerate() {
+                    t.act(env.scene(i), &mut out[2 * i..2 * i + 2]);
+                }
+                true
+            }
+        }
+    }
+
+    fn episode_started(&mut self, i: usize) {
+        if let Self::Driving(_, teachers) = self {
+            teachers[i].reset();
+        }
+    }
+}
+
+/// A finished episode.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct EpisodeStats {
+    /// Undiscounted return.
+    pub reward: f64,
+    /// Summed cost.
+    pub cost: f64,
+    /// Steps.
+    pub length: u64,
+    /// Share of steps the teacher took over.
+    pub takeover_rate: f64,
+}
+
+/// What a worker did, as it reports it in its metrics (kind "worker").
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct WorkerCounters {
+    /// Env steps.
+    pub steps: u64,
+    /// Env steps decided after warmup.
+    pub steps_after_warmup: u64,
+    /// Teacher takeovers after warmup.
+    pub takeovers_after_warmup: u64,
+    /// The arbiter's ensemble updates, as of the last decision.
+    pub ensemble_updates: u64,
+    /// Policy version the worker acts with.
+    pub policy_version: u64,
+    /// Transition batches re-published after a missing ack.
+    pub resent: u64,
+    /// The worker has run its share and every batch is acknowledged.
+    pub done: bool,
+}
+
+/// The running totals of one env's episode.
+#[derive(Clone, Copy, Debug, Default)]
+struct EpisodeTally {
+    reward: f64,
+    cost: f64,
+    length: u64,
+    takeovers: u64,
+}
+
+impl EpisodeTally {
+    fn stats(&self) -> EpisodeStats {
+        EpisodeStats {
+            reward: self.reward,
+            cost: self.cost,
+            length: self.length,
+            takeover_rate: self.takeovers as f64 / self.length.max(1) as f64,
+        }
+    }
+}
+
+/// What one worker step produced.
+#[derive(Debug, Default)]
+pub struct StepOutput {
+    /// Transitions completed this step (takeover(s') known), ready to publish.
+    pub transitions: Vec<OwnedTransition>,
+    /// Episodes that ended this step.
+    pub episodes: Vec<EpisodeStats>,
+    /// Teacher takeovers among this step's decisions.
+    pub takeovers: usize,
+    /// This step was decided in warmup.
+    pub warmup: bool,
+}
+
+/// A batch of envs with the student's local policy.
+pub struct Worker {
+    worker_id: String,
+    env: WorkerEnv,
+    policy: SquashedGaussian<f32>,
+    policy_version: u64,
+    cache: PolicyCache<f32>,
+    rng: ChaCha8Rng,
+    obs: Vec<f32>,
+    out: StepBatch,
+    teacher: Vec<f32>,
+    pending: Vec<Option<OwnedTransition>>,
+    seq: Vec<u64>,
+    episode: Vec<EpisodeTally>,
+}
+
+impl Worker {
+    /// A worker over `env`, starting from the learner's policy `actor` (version
+    /// `version`), its episodes seeded from `seed`.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when `actor` does not fit `env`'s spaces.
+    pub fn new(
+        worker_id: &str,
+        mut env: WorkerEnv,
+        actor: SquashedGaussian<f32>,
+        version: u64,
+        seed: u64,
+    ) -> Result<Self> {
+        let e = env.env();
+        let n = e.num_envs();
+        let (od, ad) = (e.observation_space().dim(), e.action_space().dim());
+        if (actor.obs_dim(), actor.act_dim()) != (od, ad) {
+            return Err(ServiceError::InvalidArgument(format!(
+                "policy for obs {} / act {}, envs have {od} / {ad}",
+                actor.obs_dim(),
+                actor.act_dim()
+            )));
+        }
+        let mut obs = vec![0.0; n * od];
+        e.reset(seed, &mut obs);
+        for i in 0..n {
+            env.episode_started(i);
+        }
+        Ok(Self {
+            worker_id: worker_id.into(),
+            env,
+            policy: actor,
+            policy_version: version,
+            cache: PolicyCache::default(),
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x0bad_cafe),
+            obs,
+            out: StepBatch::default(),
+            teacher: Vec::new(),
+            pending: (0..n).map(|_| None).collect(),
+            seq: vec![0; n],
+            episode: vec![EpisodeTally::default(); n],
+        })
+    }
+
+    /// This worker's id (tags its transitions).
+    pub fn worker_id(&self) -> &str {
+        &self.worker_id
+    }
+
+    /// Envs in the batch.
+    pub fn num_envs(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Version of the local policy.
+    pub fn policy_version(&self) -> u64 {
+        self.policy_version
+    }
+
+    /// Replaces the local policy with `actor`, a newer one (`version`) from the learner.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when `actor` is of another shape.
+    pub fn set_policy(&mut self, actor: SquashedGaussian<f32>, version: u64) -> Result<()> {
+        if version <= self.policy_version {
+            return Ok(());
+        }
+        if actor.net.shape() != self.policy.net.shape() {
+            return Err(ServiceError::InvalidArgument(
+                "policy of another shape".into(),
+            ));
+        }
+        self.policy = actor;
+        self.policy_version = version;
+        Ok(())
+    }
+
+    /// The query for the current states: the student's sampled proposals and,
+    /// where the teacher runs with the envs, its actions.
+    pub fn propose(&mut self) -> DecideQuery {
+        let n = self.num_envs();
+        self.policy
+            .sample(&self.obs, n, &mut self.cache, &mut self.rng);
+        let with_teacher = self.env.teacher_actions(&mut self.teacher);
+        DecideQuery {
+            batch: n,
+            obs: self.obs.clone(),
+            student_action: self.cache.action().to_vec(),
+            episode_step: self.episode.iter().map(|e| e.length).collect(),
+            teacher_action: with_teacher.then(|| self.teacher.clone()),
+            ..DecideQuery::default()
+        }
+    }
+
+    /// Ends the run: completes the transitions still waiting for `takeover(s')`
+    /// with the arbiter's decisions on the current states, without stepping.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when the decisions do not match the batch.
+    pub fn finish(&mut self, decisions: &[ArbiterDecision]) -> Result<Vec<OwnedTransition>> {
+        let mut done = Vec::new();
+        self.complete_pending(decisions, &mut done)?;
+        Ok(done)
+    }
+
+    /// Completes last step's transitions with the decisions on their `s'`
+    /// (`takeover(s')` and the teacher's action there), appending them to `out`.
+    fn complete_pending(
+        &mut self,
+        decisions: &[ArbiterDecision],
+        out: &mut Vec<OwnedTransition>,
+    ) -> Result<()> {
+        let ad = self.policy.act_dim();
+        if decisions.len() != self.num_envs() {
+            return Err(ServiceError::InvalidArgument(format!(
+                "{} decisions for {} envs",
+                decisions.len(),
+                self.num_envs()
+            )));
+        }
+        if let Some((i, d)) = decisions
+            .iter()
+            .enumerate()
+            .find(|(_, d)| d.action.len() != ad || d.teacher_action.len() != ad)
+        {
+            return Err(ServiceError::InvalidArgument(format!(
+                "decision {i} has {} action and {} teacher action values, expected {ad}",
+                d.action.len(),
+                d.teacher_action.len()
+            )));
+        }
+        for (d, pending) in decisions.iter().zip(&mut self.pending) {
+            if let Some(mut t) = pending.take() {
+                t.takeover_next = d.decision.takeover;
+                t.next_teacher_action = d.teacher_action.clone();
+                out.push(t);
+            }
+        }
+        Ok(())
+    }
+
+    /// Applies the arbiter's decisions on `query` (from [`Worker::propose`]):
+    /// completes last step's transitions with `takeover(s')`, steps every env and
+    /// starts this step's transitions.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when the decisions do not match the batch or an env refuses the actions.
+    pub fn apply(
+        &mut self,
+        query: &DecideQuery,
+        decisions: &[ArbiterDecision],
+    ) -> Result<StepOutput> {
+        let mut output = StepOutput {
+            warmup: decisions.first().is_some_and(|d| d.warmup),
+            takeovers: decisions.iter().filter(|d| d.decision.takeover).count(),
+            ..StepOutput::default()
+        };
+        self.complete_pending(decisions, &mut output.transitions)?;
+        self.step_envs(decisions)?;
+        let (od, ad) = (self.obs.len() / self.num_envs(), self.policy.act_dim());
+        for (i, d) in decisions.iter().enumerate() {
+            let t = OwnedTransition {
+                worker_id: self.worker_id.clone(),
+                env_id: i as u32,
+                seq: self.seq[i],
+                obs: query.obs[i * od..(i + 1) * od].to_vec(),
+                next_obs: self.out.next_obs[i * od..(i + 1) * od].to_vec(),
+                behavior_action: d.action.clone(),
+                student_action: query.student_action[i * ad..(i + 1) * ad].to_vec(),
+                teacher_action: d.teacher_action.clone(),
+                next_teacher_action: Vec::new(),
+                reward: self.out.reward[i],
+                cost: self.out.cost[i],
+                terminated: self.out.terminated[i],
+                truncated: self.out.truncated[i],
+                takeover: d.decision.takeover,
+                takeover_next: false,
+            };
+            self.seq[i] += 1;
+            let ep = &mut self.episode[i];
+            ep.reward += f64::from(t.reward);
+            ep.cost += f64::from(t.cost);
+            ep.length += 1;
+            ep.takeovers += u64::from(d.decision.takeover);
+            if t.terminated || t.truncated {
+                // s' ends the episode: no decision follows it, so takeover(s') is false.
+                output.transitions.push(t);
+                output.episodes.push(ep.stats());
+                *ep = EpisodeTally::default();
+                self.env.episode_started(i);
+            } else {
+                self.pending[i] = Some(t);
+            }
+        }
+        self.obs.copy_from_slice(&self.out.obs);
+        Ok(output)
+    }
+
+    /// Steps every env with the decided behaviour actions (scaled from [-1, 1]).
+    fn step_envs(&mut self, decisions: &[ArbiterDecision]) -> Result<()> {
+        let space = self.env.env_ref().action_space().clone();
+        let unit: Vec<f32> = decisions
+            .iter()
+            .flat_map(|d| d.action.iter().copied())
+            .collect();
+        let mut env_actions = vec![0.0; unit.len()];
+        space.from_unit(&unit, &mut env_actions);
+        self.env
+            .env()
+            .step(&env_actions, &mut self.out)
+            .map_err(|e| ServiceError::InvalidArgument(e.to_string()))
+    }
+}

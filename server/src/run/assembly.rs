@@ -1,0 +1,169 @@
+//! The one assembly of a run's roles: build each role from the config,
+//! restore it from its checkpoint, put it on its thread, expose it (zenoh
+//! loop, gRPC) and hand back what to wait for. `ts2c train` starts every role
+//! here in one process; `ts2c arbiter|learner|worker` start one each.
+
+use std::net::SocketAddr;
+
+use tokio::sync::mpsc;
+use tokio::task::JoinHandle;
+
+use super::config::{ARBITER_TIMEOUT, LEARNER_TIMEOUT, TrainConfig};
+use super::learner::STORED_QUEUE;
+use super::recorder::{Progress, check_fresh_run_dir};
+use crate::error::{Result, ServiceError};
+use crate::grpc::{self, Services};
+use crate::roles::checkpoint::RoleCheckpoint;
+use crate::roles::worker::WorkerCounters;
+use crate::service::{ArbiterHandle, LearnerHandle, TeacherLink};
+use crate::stop::Stop;
+
+/// A role's loop, running on the runtime.
+pub type RoleTask<T = ()> = JoinHandle<Result<T>>;
+
+/// The arbiter, started: its handle (for gRPC) and its zenoh loop.
+pub struct ArbiterRole {
+    /// The service handle.
+    pub handle: ArbiterHandle,
+    /// The loop serving `decide` and the stored transitions, until `stop`.
+    pub task: RoleTask,
+}
+
+/// The learner, started.
+pub struct LearnerRole {
+    /// The service handle.
+    pub handle: LearnerHandle,
+    /// The loop storing, acking and publishing, until `stop`.
+    pub task: RoleTask,
+    /// It continued from its checkpoint.
+    pub resumed: bool,
+}
+
+/// Builds the arbiter of `cfg` (restored from its checkpoint when `resume` and
+/// one is there), with a [`TeacherLink`] external teachers can dial into, and
+/// starts its loop on `session`.
+///
+/// # Errors
+/// Config and checkpoint errors; thread start failures.
+pub fn start_arbiter(
+    session: &zenoh::Session,
+    cfg: &TrainConfig,
+    resume: bool,
+    stop: &Stop,
+    progress: &mut impl FnMut(Progress<'_>),
+) -> Result<ArbiterRole> {
+    let mut arbiter = cfg.arbiter()?;
+    let dir = cfg.arbiter_checkpoint_dir();
+    if resume && arbiter.restore_if_present(&dir)? {
+        let c = arbiter.counters();
+        progress(Progress::Line(&format!(
+            "resumed the arbiter from {} ({} states decided, {} ensemble updates)",
+            dir.display(),
+            c.decided,
+            c.ensemble_updates
+        )));
+    }
+    let handle = ArbiterHandle::spawn(arbiter, ARBITER_TIMEOUT)?
+        .with_external_teacher(TeacherLink::default(), cfg.external_teacher())?;
+    let task = {
+        let (session, handle, stop) = (session.clone(), handle.clone(), stop.clone());
+        tokio::spawn(async move {
+            super::arbiter::serve_arbiter(&session, handle, &dir, stop.wait()).await
+        })
+    };
+    Ok(ArbiterRole { handle, task })
+}
+
+/// Builds the learner of `cfg` (restored from its checkpoint when `resume` and
+/// one is there; a fresh learner refuses a run directory that holds a run) and
+/// starts its loop on `session`.
+///
+/// # Errors
+/// Config and checkpoint errors; an occupied run directory; thread start failures.
+pub fn start_learner(
+    session: &zenoh::Session,
+    cfg: &TrainConfig,
+    resume: bool,
+    stop: &Stop,
+    progress: &mut impl FnMut(Progress<'_>),
+) -> Result<LearnerRole> {
+    let mut learner = cfg.learner()?;
+    let dir = cfg.learner_checkpoint_dir();
+    let resumed = resume && learner.restore_if_present(&dir)?;
+    if resumed {
+        let c = learner.counters();
+        progress(Progress::Line(&format!(
+            "resumed the learner from {} ({} env steps, {} updates)",
+            dir.display(),
+            c.accepted,
+            c.updates
+        )));
+    } else {
+        check_fresh_run_dir(&cfg.run_dir())?;
+    }
+    let (stored_tx, stored_rx) = mpsc::channel(STORED_QUEUE);
+    let handle = LearnerHandle::spawn(learner, LEARNER_TIMEOUT, Some(stored_tx))?;
+    let task = {
+        let (session, handle, stop, cfg) =
+            (session.clone(), handle.clone(), stop.clone(), cfg.clone());
+        tokio::spawn(async move {
+            super::learner::serve_learner(&session, handle, stored_rx, &cfg, stop.wait()).await
+        })
+    };
+    Ok(LearnerRole {
+        handle,
+        task,
+        resumed,
+    })
+}
+
+/// Starts worker `index` of `cfg` on `session`; it runs its share of the steps.
+pub fn start_worker(
+    session: &zenoh::Session,
+    cfg: &TrainConfig,
+    index: usize,
+) -> RoleTask<WorkerCounters> {
+    let (session, cfg) = (session.clone(), cfg.clone());
+    tokio::spawn(async move { super::worker::run_worker(&session, &cfg, index).await })
+}
+
+/// Serves `services` over gRPC on `addr` until `stop`; returns the bound address.
+///
+/// # Errors
+/// [`ServiceError::Transport`] when `addr` cannot be bound.
+pub async fn start_grpc(
+    addr: SocketAddr,
+    services: Services,
+    stop: &Stop,
+) -> Result<(SocketAddr, RoleTask)> {
+    let (listener, local) = grpc::bind(addr).await?;
+    let stop = stop.clone();
+    let task = tokio::spawn(async move { grpc::serve(services, listener, stop.wait()).await });
+    Ok((local, task))
+}
+
+/// The gRPC address of the embedded run, when it has one (`grpc = ""`: none).
+///
+/// # Errors
+/// [`ServiceError::InvalidArgument`] for an address that does not parse.
+pub fn grpc_address(cfg: &TrainConfig) -> Result<Option<SocketAddr>> {
+    if cfg.grpc.is_empty() {
+        return Ok(None);
+    }
+    cfg.grpc
+        .parse()
+        .map(Some)
+        .map_err(|e| ServiceError::InvalidArgument(format!("grpc address {:?}: {e}", cfg.grpc)))
+}
+
+/// Waits for a role's task; a cancelled task (an aborted worker) is no error.
+///
+/// # Errors
+/// The role's error; [`ServiceError::Internal`] when its task panicked.
+pub async fn joined<T>(task: RoleTask<T>) -> Result<Option<T>> {
+    match task.await {
+        Ok(r) => r.map(Some),
+        Err(e) if e.is_cancelled() => Ok(None),
+        Err(e) => Err(ServiceError::Internal(format!("role task: {e}"))),
+    }
+}

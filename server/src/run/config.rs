@@ -1,0 +1,275 @@
+//! The run config every role reads (one TOML file for the embedded run and for
+//! separate `ts2c arbiter|learner|worker` processes), and the builders that
+//! turn it into each role's domain object.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use ts2c_core::{EnsembleConfig, RuleConfig, SacConfig, SquashedGaussian};
+use ts2c_sim::Pendulum;
+use ts2c_sim::driving::DrivingConfig;
+
+use crate::error::{Result, ServiceError};
+use crate::roles::arbiter::{Arbiter, ArbiterConfig};
+use crate::roles::learner::{Learner, LearnerConfig};
+pub use crate::roles::task::Task;
+use crate::roles::worker::{Worker, WorkerEnv};
+use crate::service::ExternalTeacherConfig;
+
+/// Everything a run needs; every field has a default (the driving task with the
+/// medium rule teacher and TS2C, sized for about 15 minutes on two cores).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
+pub struct TrainConfig {
+    /// Run name: the run directory is `runs_dir/name` and zenoh keys are `ts2c/<name>/...`.
+    /// Default `ts2c-driving`.
+    pub name: String,
+    /// Parent of run directories. Default `runs`.
+    pub runs_dir: PathBuf,
+    /// Task. Default driving.
+    pub task: Task,
+    /// Teacher: `rule-low|rule-medium|rule-high` (driving), `pendulum-rule|pendulum-mediocre` (pendulum).
+    /// Default `rule-medium`.
+    pub teacher: String,
+    /// Intervention rule. Default TS2C (eps1 1.2, eps2 2.5).
+    pub rule: RuleConfig,
+    /// Environment steps in total, over all workers. Default 80,000.
+    pub total_steps: u64,
+    /// Sim workers sharing `total_steps` (each runs its share). Default 1.
+    pub workers: usize,
+    /// Envs per worker. Default 4.
+    pub num_envs: usize,
+    /// Warmup steps (teacher alone, ensemble training). Default 8,000 (the paper: 50k at 1M steps).
+    pub warmup_steps: u64,
+    /// Noise std on warmup actions. Default 0.5.
+    pub warmup_noise_std: f64,
+    /// The student. Default: `SacConfig::default()` (the paper's settings) with lr 3e-4 for
+    /// actor, critics and alpha: at the paper's 1e-4 the student got nowhere within the
+    /// 15-minute budget (measured: test reward -276 after 40k steps).
+    pub sac: SacConfig,
+    /// The teacher Q-ensemble.
+    pub ensemble: EnsembleConfig,
+    /// Transitions before the first student update. Default 1,000.
+    pub learning_starts: u64,
+    /// The learner holds acks while this many steps are stored but not yet trained on. Default 256.
+    pub max_ahead: u64,
+    /// New policy version every this many updates (published to the workers). Default 100.
+    pub sync_every: u64,
+    /// Learner checkpoint (student, optimisers, replay) every this many updates, and on
+    /// SIGINT/SIGTERM; 0: only at the end and on signals. Default 10,000.
+    pub checkpoint_every: u64,
+    /// A worker publishes its unacknowledged transitions again after this many
+    /// seconds without an ack (a restarted learner drops what it already has). Default 30.
+    pub resend_after_s: f64,
+    /// Evaluate the student every this many env steps. Default 10,000.
+    pub eval_every: u64,
+    /// Evaluation episodes (driving: held-out seeds from 100). Default 10.
+    pub eval_episodes: u64,
+    /// Final evaluation episodes. Default 50 (driving: seeds 100..150).
+    pub final_eval_episodes: u64,
+    /// Driving episode horizon while training. Default 1000.
+    pub horizon: u32,
+    /// Replay capacity. Default 1,000,000.
+    pub replay_capacity: usize,
+    /// Seed of everything. Default 0.
+    pub seed: u64,
+    /// gRPC address of the embedded run (arbiter and learner, for remote clients
+    /// and external teachers); empty: no listening socket. Default `127.0.0.1:50051`.
+    pub grpc: String,
+    /// How long the arbiter waits for an external teacher's answer (ms). Default 50.
+    pub teacher_deadline_ms: u64,
+    /// Action that drives when the external teacher is late or gone, e.g. `[0.0, -1.0]`
+    /// (brake); empty: the run's own teacher answers. Default empty.
+    pub teacher_fallback: Vec<f32>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            name: "ts2c-driving".into(),
+            runs_dir: "runs".into(),
+            task: Task::Driving,
+            teacher: "rule-medium".into(),
+            rule: RuleConfig::ts2c(),
+            total_steps: 80_000,
+            workers: 1,
+            num_envs: 4,
+            warmup_steps: 8_000,
+            warmup_noise_std: 0.5,
+            sac: SacConfig {
+                actor_lr: 3e-4,
+                critic_lr: 3e-4,
+                alpha_lr: 3e-4,
+                ..SacConfig::default()
+            },
+            ensemble: EnsembleConfig::default(),
+            learning_starts: 1_000,
+            max_ahead: 256,
+            sync_every: 100,
+            checkpoint_every: 10_000,
+            resend_after_s: 30.0,
+            eval_every: 10_000,
+            eval_episodes: 10,
+            final_eval_episodes: 50,
+            horizon: 1000,
+            replay_capacity: 1_000_000,
+            seed: 0,
+            grpc: "127.0.0.1:50051".into(),
+            teacher_deadline_ms: 50,
+            teacher_fallback: Vec::new(),
+        }
+    }
+}
+
+/// How long a role waits for one answer from the arbiter thread.
+pub const ARBITER_TIMEOUT: Duration = Duration::from_secs(60);
+/// How long a push may wait at the learner (including back-pressure).
+pub const LEARNER_TIMEOUT: Duration = Duration::from_secs(600);
+
+impl TrainConfig {
+    /// The run directory.
+    pub fn run_dir(&self) -> PathBuf {
+        self.runs_dir.join(&self.name)
+    }
+
+    /// Where the learner checkpoints itself (and resumes from).
+    pub fn learner_checkpoint_dir(&self) -> PathBuf {
+        self.run_dir().join("checkpoints").join("learner")
+    }
+
+    /// Where the arbiter checkpoints itself (and resumes from).
+    pub fn arbiter_checkpoint_dir(&self) -> PathBuf {
+        self.run_dir().join("checkpoints").join("arbiter")
+    }
+
+    /// Steps each worker runs: its share of `total_steps`, in whole batches.
+    pub fn worker_steps(&self) -> u64 {
+        let per_worker = self.total_steps.div_ceil(self.workers.max(1) as u64);
+        per_worker.div_ceil(self.num_envs.max(1) as u64) * self.num_envs.max(1) as u64
+    }
+
+    /// Env steps the learner waits for before the run is finished: every worker's share.
+    pub fn expected_steps(&self) -> u64 {
+        self.worker_steps() * self.workers.max(1) as u64
+    }
+
+    /// Checks what no single role would notice.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] naming the bad field.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(ServiceError::InvalidArgument(m));
+        if self.name.is_empty() || self.name.contains(['/', '*', '$', '?', '#']) {
+            return bad(format!(
+                "name {:?} must be non-empty and free of / * $ ? #",
+                self.name
+            ));
+        }
+        if self.workers == 0 || self.num_envs == 0 {
+            return bad("workers and num_envs must be at least 1".into());
+        }
+        if self.resend_after_s.is_nan() || self.resend_after_s <= 0.0 {
+            return bad(format!(
+                "resend_after_s {} must be positive",
+                self.resend_after_s
+            ));
+        }
+        if self.total_steps == 0 || self.eval_every == 0 {
+            return bad("total_steps and eval_every must be at least 1".into());
+        }
+        if self.teacher_deadline_ms == 0 {
+            return bad("teacher_deadline_ms must be at least 1".into());
+        }
+        self.task.check_teacher(&self.teacher)
+    }
+
+    /// How the arbiter uses an external teacher that dials in over gRPC.
+    pub fn external_teacher(&self) -> ExternalTeacherConfig {
+        ExternalTeacherConfig {
+            deadline: Duration::from_millis(self.teacher_deadline_ms),
+            fallback: (!self.teacher_fallback.is_empty()).then(|| self.teacher_fallback.clone()),
+        }
+    }
+
+    /// The arbiter of this run (the pendulum teacher is hosted; driving teachers run in the workers).
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] for a bad config.
+    pub fn arbiter(&self) -> Result<Arbiter> {
+        self.validate()?;
+        let (obs_dim, act_dim) = self.task.dims();
+        let hosted = self.task.hosted_teacher(&self.teacher)?;
+        let cfg = ArbiterConfig {
+            run_id: self.name.clone(),
+            obs_dim,
+            act_dim,
+            rule: self.rule.clone(),
+            ensemble: self.ensemble.clone(),
+            warmup_steps: self.warmup_steps,
+            warmup_noise_std: self.warmup_noise_std,
+            replay_capacity: self
+                .replay_capacity
+                .min(self.warmup_steps.max(1) as usize * 2),
+            seed: self.seed,
+            ..ArbiterConfig::default()
+        };
+        Arbiter::new(cfg, hosted)
+    }
+
+    /// The learner of this run.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] for a bad config.
+    pub fn learner(&self) -> Result<Learner> {
+        self.validate()?;
+        let (obs_dim, act_dim) = self.task.dims();
+        Learner::new(LearnerConfig {
+            run_id: self.name.clone(),
+            obs_dim,
+            act_dim,
+            sac: self.sac.clone(),
+            replay_capacity: self.replay_capacity.min(self.total_steps.max(1) as usize),
+            learning_starts: self.learning_starts,
+            max_ahead: self.max_ahead,
+            sync_every: self.sync_every,
+            seed: self.seed,
+            ..LearnerConfig::default()
+        })
+    }
+
+    /// Worker number `index` of this run (its envs and seed; its id `worker-<index>-<incarnation>`),
+    /// acting with the learner's policy `actor` (version `version`).
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] for a bad config or a policy of another shape.
+    pub fn worker(
+        &self,
+        index: usize,
+        actor: SquashedGaussian<f32>,
+        version: u64,
+    ) -> Result<Worker> {
+        self.validate()?;
+        let env = match self.task {
+            Task::Pendulum => WorkerEnv::Pendulum(
+                Pendulum::new(self.num_envs)
+                    .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?,
+            ),
+            Task::Driving => WorkerEnv::driving(
+                self.num_envs,
+                DrivingConfig {
+                    horizon: self.horizon,
+                    ..DrivingConfig::training()
+                },
+                &self.teacher,
+            )?,
+        };
+        let seed = self.seed.wrapping_add(1_000_003 * index as u64);
+        // The id names this incarnation: a restarted worker's seqs start again at 0, and
+        // the learner must not take them for duplicates of its predecessor's.
+        let incarnation = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_micros() as u64 & 0xff_ffff_ffff);
+        let id = format!("worker-{index}-{incarnation:010x}");
+        Worker::new(&id, env, actor, version, seed)
+    }
+}

@@ -1,0 +1,95 @@
+//! The embedded run (`ts2c train`): arbiter, learner, workers and recorder in
+//! one process on one zenoh session, so the code path is the distributed one;
+//! gRPC on 127.0.0.1 (arbiter, learner, `Teacher.Connect`) for remote clients
+//! and external teachers.
+
+use std::time::Duration;
+
+use super::assembly::{self, joined};
+use super::config::TrainConfig;
+use super::recorder::{self, Progress};
+use super::report::RunReport;
+use crate::error::{Result, ServiceError};
+use crate::grpc::Services;
+use crate::zenoh::open_session;
+
+/// How long a worker may take to stop once the run is over.
+const WORKER_STOP_WAIT: Duration = Duration::from_secs(30);
+
+/// Runs all roles in this process until the learner has `total_steps` and has
+/// trained on them, writing the run directory, or until `shutdown` resolves
+/// (then the learner and the arbiter write their checkpoints). With `resume`,
+/// both continue from the run's checkpoints when there are some; without it,
+/// a run directory that already holds a run is refused.
+///
+/// # Errors
+/// [`ServiceError::InvalidArgument`] for a bad config or an occupied run
+/// directory; the first error of any role.
+///
+/// # Cancel safety
+/// Cancelling stops the run; what the recorder and the last checkpoint wrote remains.
+pub async fn train(
+    cfg: &TrainConfig,
+    resume: bool,
+    shutdown: impl std::future::Future<Output = ()>,
+    mut progress: impl FnMut(Progress<'_>),
+) -> Result<RunReport> {
+    cfg.validate()?;
+    let session = open_session(&[], &[]).await?;
+    let (stop_all, stop) = crate::stop::stop_signal();
+    let arbiter = assembly::start_arbiter(&session, cfg, resume, &stop, &mut progress)?;
+    let learner = assembly::start_learner(&session, cfg, resume, &stop, &mut progress)?;
+    let grpc = match assembly::grpc_address(cfg)? {
+        None => None,
+        Some(addr) => {
+            let services = Services {
+                learner: Some(learner.handle.clone()),
+                ..Services::arbiter(arbiter.handle.clone())
+            };
+            let (local, task) = assembly::start_grpc(addr, services, &stop).await?;
+            progress(Progress::Line(&format!(
+                "gRPC on {local}: Arbiter, Learner, Teacher.Connect"
+            )));
+            Some(task)
+        }
+    };
+    let workers: Vec<_> = (0..cfg.workers)
+        .map(|i| assembly::start_worker(&session, cfg, i))
+        .collect();
+    let recorded = tokio::select! {
+        r = recorder::run_recorder(&session, cfg, learner.resumed, &mut progress) => r,
+        () = shutdown => Err(ServiceError::Unavailable(format!(
+            "interrupted; the learner checkpoints into {}",
+            cfg.learner_checkpoint_dir().display()
+        ))),
+    };
+    stop_all.stop();
+    let mut first_error = recorded.as_ref().err().map(ToString::to_string);
+    for w in workers {
+        if recorded.is_err() {
+            w.abort();
+        }
+        let stopped = tokio::time::timeout(WORKER_STOP_WAIT, joined(w)).await;
+        let error = match stopped {
+            Ok(r) => r.err().map(|e| format!("worker: {e}")),
+            Err(_) => Some(format!("a worker did not stop within {WORKER_STOP_WAIT:?}")),
+        };
+        if let Some(e) = error {
+            first_error.get_or_insert(e);
+        }
+    }
+    for (name, task) in [("arbiter", arbiter.task), ("learner", learner.task)] {
+        if let Err(e) = joined(task).await {
+            first_error.get_or_insert(format!("{name}: {e}"));
+        }
+    }
+    if let Some(task) = grpc {
+        let _ = joined(task).await;
+    }
+    let _ = session.close().await;
+    match (recorded, first_error) {
+        (Ok(report), None) => Ok(report),
+        (Err(e), _) => Err(e),
+        (Ok(_), Some(e)) => Err(ServiceError::Internal(e)),
+    }
+}

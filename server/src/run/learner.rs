@@ -1,0 +1,211 @@
+//! The learner's loop in a run: stores the workers' transition batches and
+//! acks them under back-pressure, publishes what it stored (any path: zenoh or
+//! gRPC) for the arbiter's ensemble, publishes policy versions and its status,
+//! answers policy queries and checkpoints.
+
+use std::time::Duration;
+
+use prost::Message;
+use tokio::sync::mpsc;
+use ts2c_proto::v1 as pb;
+
+use super::config::TrainConfig;
+use crate::error::Result;
+use crate::roles::transition::OwnedTransition;
+use crate::service::LearnerHandle;
+use crate::wire;
+use crate::zenoh::Keys;
+use crate::zenoh::pubsub::{SAMPLE_QUEUE, decode, publish, subscribe_all, transport};
+
+/// How often the learner publishes its status (and new policies).
+pub const STATUS_PERIOD: Duration = Duration::from_millis(100);
+
+/// Stored batches waiting to be published for the arbiter.
+pub const STORED_QUEUE: usize = 64;
+
+/// Serves the learner's side of a run until `shutdown` resolves: stores the
+/// published transitions and acks them under back-pressure, publishes policy
+/// versions and its status, answers policy queries, and checkpoints every
+/// `checkpoint_every` updates, when the run finishes and on shutdown.
+///
+/// # Errors
+/// [`crate::ServiceError::Transport`] when a key cannot be declared; checkpoint errors.
+///
+/// # Cancel safety
+/// Not cancel safe: resolve `shutdown` so that the final checkpoint is written.
+pub async fn serve_learner(
+    session: &zenoh::Session,
+    handle: LearnerHandle,
+    stored: mpsc::Receiver<Vec<OwnedTransition>>,
+    cfg: &TrainConfig,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<()> {
+    let keys = Keys::new(&cfg.name);
+    let transitions = subscribe_all(session, &keys.transitions(), SAMPLE_QUEUE).await?;
+    let policy_queries = session
+        .declare_queryable(keys.policy())
+        .await
+        .map_err(transport("declaring the policy queryable"))?;
+    // Stores and acks batches in arrival order on a task of its own, so that a
+    // held ack (back-pressure) never delays the status or policy replies.
+    let store = {
+        let (session, handle, keys) = (session.clone(), handle.clone(), keys.clone());
+        tokio::spawn(async move {
+            while let Ok(sample) = transitions.recv_async().await {
+                if let Err(e) = store_and_ack(&session, &handle, &keys, &sample).await {
+                    tracing::warn!(error = %e, "transitions batch not acknowledged");
+                }
+            }
+        })
+    };
+    let forward = tokio::spawn(forward_stored(session.clone(), cfg.name.clone(), stored));
+    let checkpoint_dir = cfg.learner_checkpoint_dir();
+    let mut ticker = tokio::time::interval(STATUS_PERIOD);
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut tick = LearnerTick {
+        published: 0,
+        next_checkpoint: cfg.checkpoint_every,
+        finished: false,
+        checkpoint_dir: checkpoint_dir.clone(),
+    };
+    tokio::pin!(shutdown);
+    let result = loop {
+        tokio::select! {
+            () = &mut shutdown => break Ok(()),
+            query = policy_queries.recv_async() => {
+                let Ok(query) = query else { break Ok(()) };
+                answer_policy(&handle, &query).await;
+            }
+            _ = ticker.tick() => {
+                if let Err(e) = tick.run(session, &handle, &keys, cfg).await {
+                    break Err(e);
+                }
+            }
+        }
+    };
+    store.abort();
+    forward.abort();
+    // Checkpoint on the way out, after an error too (what is stored is still good).
+    let saved = handle.checkpoint(&checkpoint_dir).await;
+    if saved.is_ok() {
+        tracing::info!(dir = %checkpoint_dir.display(), "learner checkpoint at shutdown");
+    }
+    result.and(saved)
+}
+
+/// The learner's periodic work: status, new policies, checkpoints, the end of the run.
+struct LearnerTick {
+    published: u64,
+    next_checkpoint: u64,
+    finished: bool,
+    checkpoint_dir: std::path::PathBuf,
+}
+
+impl LearnerTick {
+    async fn run(
+        &mut self,
+        session: &zenoh::Session,
+        handle: &LearnerHandle,
+        keys: &Keys,
+        cfg: &TrainConfig,
+    ) -> Result<()> {
+        let status = handle.status().await?;
+        let mut stats = wire::status::learner_stats(&status, false);
+        if stats.policy_version > self.published {
+            let (version, bytes) = handle.policy().await?;
+            publish(
+                session,
+                &keys.policy(),
+                &wire::status::policy(version, bytes, 0),
+            )
+            .await?;
+            self.published = version;
+        }
+        if cfg.checkpoint_every > 0 && stats.updates >= self.next_checkpoint {
+            self.next_checkpoint = stats.updates + cfg.checkpoint_every;
+            handle.checkpoint(&self.checkpoint_dir).await?;
+            tracing::info!(updates = stats.updates, dir = %self.checkpoint_dir.display(), "learner checkpoint");
+        }
+        if !self.finished && stats.env_steps >= cfg.expected_steps() && stats.updates_owed == 0 {
+            self.finished = true;
+            handle.checkpoint(&self.checkpoint_dir).await?;
+            tracing::info!(
+                env_steps = stats.env_steps,
+                updates = stats.updates,
+                "run finished"
+            );
+        }
+        stats.finished = self.finished;
+        publish(session, &keys.learner_status(), &stats).await
+    }
+}
+
+async fn store_and_ack(
+    session: &zenoh::Session,
+    handle: &LearnerHandle,
+    keys: &Keys,
+    sample: &zenoh::sample::Sample,
+) -> Result<()> {
+    let req: pb::PushTransitionsRequest = decode(sample, "PushTransitionsRequest")?;
+    // The worker id names the ack key: it must be a valid one (and every item's).
+    wire::check_worker_id(&req.worker_id)?;
+    let pushed = match wire::transitions::checked(&req, handle) {
+        Ok(batch) => handle.push(batch).await,
+        Err(e) => Err(e),
+    };
+    let ack = match pushed {
+        Ok(r) => pb::TransitionsAck {
+            worker_id: req.worker_id.clone(),
+            batch: req.batch,
+            accepted: r.accepted,
+            duplicates: r.duplicates,
+            error: String::new(),
+        },
+        // A refusal is final: say so. A busy or stopping learner acks nothing,
+        // and the worker publishes the batch again.
+        Err(e) if e.is_refusal() => pb::TransitionsAck {
+            worker_id: req.worker_id.clone(),
+            batch: req.batch,
+            error: e.to_string(),
+            ..Default::default()
+        },
+        Err(e) => return Err(e),
+    };
+    publish(session, &keys.acks(&req.worker_id), &ack).await
+}
+
+/// Answers one policy query with the current policy (its bytes only when newer
+/// than the query's `newer_than`).
+async fn answer_policy(handle: &LearnerHandle, query: &zenoh::query::Query) {
+    let newer_than = query
+        .payload()
+        .and_then(|p| pb::GetPolicyRequest::decode(&*p.to_bytes()).ok())
+        .map_or(0, |r| r.newer_than);
+    let sent = match handle.policy().await {
+        Ok((version, bytes)) => {
+            let policy = wire::status::policy(version, bytes, newer_than);
+            query
+                .reply(query.key_expr().clone(), policy.encode_to_vec())
+                .await
+        }
+        Err(e) => query.reply_err(e.to_reply()).await,
+    };
+    if let Err(e) = sent {
+        tracing::debug!(error = %e, "policy reply not delivered");
+    }
+}
+
+/// Publishes every batch the learner stored on `ts2c/<run>/stored`, in order.
+async fn forward_stored(
+    session: zenoh::Session,
+    run: String,
+    mut stored: mpsc::Receiver<Vec<OwnedTransition>>,
+) {
+    let key = Keys::new(&run).stored();
+    while let Some(batch) = stored.recv().await {
+        let req = wire::transitions::push_request(&run, "", &batch);
+        if let Err(e) = publish(&session, &key, &req).await {
+            tracing::warn!(error = %e, "stored transitions not published for the arbiter");
+        }
+    }
+}

@@ -1,0 +1,20 @@
+//! The loops that make a run, over zenoh: the arbiter's ([`arbiter`]), the
+//! learner's ([`learner`]) and the workers' ([`worker`]); the [`assembly`]
+//! that builds, restores, spawns and exposes each role, used by both the
+//! [`embedded`] run and the role processes; the [`recorder`] with its
+//! [`evaluate`]-ion and [`report`]; and the run [`config`] every role reads.
+
+pub mod arbiter;
+pub mod assembly;
+pub mod config;
+pub mod embedded;
+pub mod evaluate;
+pub mod learner;
+pub mod recorder;
+pub mod report;
+pub mod worker;
+
+pub use config::{Task, TrainConfig};
+pub use embedded::train;
+pub use recorder::Progress;
+pub use report::RunReport;

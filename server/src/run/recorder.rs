@@ -1,0 +1,384 @@
+//! The recorder and evaluator of a run: listens to `ts2c/<run>/metrics` and
+//! the learner's status, tests the current student on held-out episodes every
+//! `eval_every` steps (publishing each test as an "eval" metric), and writes
+//! `runs/<name>/` (resolved config, `metrics.csv`, plots, the final policy and
+//! `report.md`).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use ts2c_proto::v1 as pb;
+
+use super::config::TrainConfig;
+use super::evaluate::{self, Actor};
+use super::report::{self, Row, RunReport};
+use crate::error::{Result, ServiceError};
+use crate::roles::task::Score;
+use crate::roles::worker::{EpisodeStats, WorkerCounters};
+use crate::wire;
+use crate::zenoh::Keys;
+use crate::zenoh::pubsub::{
+    AllSubscriber, LatestSubscriber, decode, fetch_policy, publish, subscribe_all, subscribe_latest,
+};
+
+/// What the recorder tells whoever watches the run.
+#[derive(Clone, Copy, Debug)]
+pub enum Progress<'a> {
+    /// Env steps the learner has stored so far, of the total.
+    Steps(u64, u64),
+    /// A line worth printing (an evaluation, the final scores).
+    Line(&'a str),
+}
+
+/// Metrics samples queued while the recorder evaluates.
+const METRICS_QUEUE: usize = 16_384;
+/// How long the recorder waits, once the learner has finished, for workers' final counters.
+const WORKERS_DONE_WAIT: Duration = Duration::from_secs(10);
+/// Training episodes a row summarises.
+const RECENT_EPISODES: usize = 20;
+/// The `source` of the recorder's metrics.
+const SOURCE: &str = "recorder";
+
+/// Scores the student's policy `policy` (deterministic) on `episodes` held-out episodes.
+///
+/// # Errors
+/// [`ServiceError::Core`] when the bytes hold no policy; evaluation errors.
+pub fn evaluate_student(cfg: &TrainConfig, policy: &pb::Policy, episodes: u64) -> Result<Score> {
+    let actor = wire::status::decode_policy(policy)?;
+    let seeds = evaluate::test_seeds(cfg.task, episodes);
+    let s = evaluate::evaluate(cfg.task, &Actor::Policy(&actor), seeds, None)?;
+    Ok(Score::from(&s))
+}
+
+/// Scores the run's teacher on the final evaluation's episodes.
+///
+/// # Errors
+/// [`ServiceError::InvalidArgument`] for an unknown teacher.
+pub fn evaluate_teacher(cfg: &TrainConfig) -> Result<Score> {
+    let seeds = evaluate::test_seeds(cfg.task, cfg.final_eval_episodes);
+    let s = evaluate::evaluate(cfg.task, &Actor::Teacher(&cfg.teacher), seeds, None)?;
+    Ok(Score::from(&s))
+}
+
+/// Runs `f` on a blocking thread (evaluations take seconds of CPU).
+async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T> + Send + 'static) -> Result<T> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ServiceError::Internal(format!("evaluation thread: {e}")))?
+}
+
+/// Records and evaluates run `cfg` until the learner reports it finished, then
+/// scores the student and the teacher and writes the report. With `resume`,
+/// rows already in `metrics.csv` are kept and new ones appended.
+///
+/// # Errors
+/// I/O errors; a `metrics.csv` that is not ours when resuming;
+/// [`ServiceError::Unavailable`] when the learner's policy cannot be fetched.
+///
+/// # Cancel safety
+/// Cancelling stops recording; what was written stays (rows are flushed as they come).
+pub async fn run_recorder(
+    session: &zenoh::Session,
+    cfg: &TrainConfig,
+    resume: bool,
+    mut progress: impl FnMut(Progress<'_>),
+) -> Result<RunReport> {
+    let start = Instant::now();
+    let mut recorder = Recorder::open(session, cfg, resume).await?;
+    recorder.record(start, &mut progress).await?;
+    recorder.finish(start, &mut progress).await
+}
+
+/// Steady-state speed: the workers' summed steps after warmup, first and latest seen.
+#[derive(Default)]
+struct AfterWarmupSpeed {
+    first: Option<(Instant, u64)>,
+    last: Option<(Instant, u64)>,
+}
+
+impl AfterWarmupSpeed {
+    fn see(&mut self, steps: u64) {
+        if steps > 0 {
+            let now = Instant::now();
+            self.first.get_or_insert((now, steps));
+            self.last = Some((now, steps));
+        }
+    }
+
+    fn steps_per_s(&self) -> f64 {
+        let (Some((t0, s0)), Some((t1, s1))) = (self.first, self.last) else {
+            return 0.0;
+        };
+        let secs = t1.duration_since(t0).as_secs_f64();
+        if secs > 0.0 {
+            s1.saturating_sub(s0) as f64 / secs
+        } else {
+            0.0
+        }
+    }
+}
+
+/// A run being recorded.
+struct Recorder<'a> {
+    session: &'a zenoh::Session,
+    cfg: &'a TrainConfig,
+    keys: Keys,
+    dir: PathBuf,
+    csv_path: PathBuf,
+    csv: std::fs::File,
+    rows: Vec<Row>,
+    metrics: AllSubscriber,
+    status: LatestSubscriber,
+    episodes: Vec<EpisodeStats>,
+    workers: BTreeMap<String, WorkerCounters>,
+    speed: AfterWarmupSpeed,
+    next_eval: u64,
+    last: pb::LearnerStats,
+    finished_at: Option<Instant>,
+}
+
+impl<'a> Recorder<'a> {
+    /// Writes the resolved config, opens `metrics.csv` and subscribes.
+    async fn open(session: &'a zenoh::Session, cfg: &'a TrainConfig, resume: bool) -> Result<Self> {
+        let keys = Keys::new(&cfg.name);
+        let dir = cfg.run_dir();
+        let checkpoints = dir.join("checkpoints");
+        std::fs::create_dir_all(&checkpoints).map_err(|e| ServiceError::io(&checkpoints, e))?;
+        let resolved = toml::to_string_pretty(cfg)
+            .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
+        let config_path = dir.join("config.toml");
+        std::fs::write(&config_path, resolved).map_err(|e| ServiceError::io(&config_path, e))?;
+        let csv_path = dir.join("metrics.csv");
+        let rows = if resume {
+            report::read_rows(&csv_path)?
+        } else {
+            Vec::new()
+        };
+        let csv = report::open_csv(&csv_path, &rows)?;
+        let last_step = rows.last().map_or(0, |r| r.step);
+        Ok(Self {
+            // Deep enough that publishers never wait while an evaluation runs.
+            metrics: subscribe_all(session, &keys.metrics(), METRICS_QUEUE).await?,
+            status: subscribe_latest(session, &keys.learner_status()).await?,
+            next_eval: (last_step / cfg.eval_every + 1) * cfg.eval_every,
+            session,
+            cfg,
+            keys,
+            dir,
+            csv_path,
+            csv,
+            rows,
+            episodes: Vec::new(),
+            workers: BTreeMap::new(),
+            speed: AfterWarmupSpeed::default(),
+            last: pb::LearnerStats::default(),
+            finished_at: None,
+        })
+    }
+
+    /// Whether the learner finished and every worker reported done (or the wait ran out).
+    fn done(&self) -> bool {
+        self.finished_at.is_some_and(|t| {
+            t.elapsed() >= WORKERS_DONE_WAIT
+                || self.workers.values().filter(|w| w.done).count() >= self.cfg.workers
+        })
+    }
+
+    /// Records metrics and evaluates until the run is [`Recorder::done`].
+    async fn record(
+        &mut self,
+        start: Instant,
+        progress: &mut impl FnMut(Progress<'_>),
+    ) -> Result<()> {
+        while !self.done() {
+            tokio::select! {
+                () = tokio::time::sleep(Duration::from_millis(200)), if self.finished_at.is_some() => {}
+                sample = self.metrics.recv_async() => {
+                    let Ok(sample) = sample else { break };
+                    match decode::<pb::Metrics>(&sample, "Metrics") {
+                        Ok(m) => self.note(&m),
+                        Err(e) => tracing::warn!(error = %e, "ignoring a metrics sample"),
+                    }
+                }
+                sample = self.status.recv_async() => {
+                    let Ok(sample) = sample else { break };
+                    let Ok(stats) = decode::<pb::LearnerStats>(&sample, "LearnerStats") else { continue };
+                    self.on_status(stats, start, progress).await?;
+                }
+            }
+        }
+        if self.finished_at.is_none() {
+            return Err(ServiceError::Unavailable(
+                "the run's subscriptions closed before the learner finished".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Takes note of one metrics message (episodes and worker counters).
+    fn note(&mut self, m: &pb::Metrics) {
+        match m.kind.as_str() {
+            wire::metrics::KIND_EPISODE => self.episodes.push(wire::metrics::episode_stats(m)),
+            wire::metrics::KIND_WORKER => {
+                self.workers
+                    .insert(m.source.clone(), wire::metrics::worker_counters(m));
+                self.speed
+                    .see(self.workers.values().map(|w| w.steps_after_warmup).sum());
+            }
+            _ => {}
+        }
+    }
+
+    /// Shows progress; evaluates every `eval_every` steps and once with the final policy.
+    async fn on_status(
+        &mut self,
+        stats: pb::LearnerStats,
+        start: Instant,
+        progress: &mut impl FnMut(Progress<'_>),
+    ) -> Result<()> {
+        let expected = self.cfg.expected_steps();
+        progress(Progress::Steps(stats.env_steps.min(expected), expected));
+        let finishing = stats.finished && self.finished_at.is_none();
+        let due = (stats.env_steps >= self.next_eval && stats.env_steps < expected) || finishing;
+        if due && stats.env_steps > self.rows.last().map_or(0, |r| r.step) {
+            while self.next_eval <= stats.env_steps {
+                self.next_eval += self.cfg.eval_every;
+            }
+            let row = self.evaluate_row(&stats).await?;
+            report::append_row(&mut self.csv, &self.csv_path, &row)?;
+            self.rows.push(row);
+            report::write_plots(&self.dir, &self.rows)?;
+            let line = format!(
+                "step {}/{}  test reward {:.1}  success {:.2}  cost {:.2}  episode takeover {:.3}  updates {}  {:.0}s",
+                row.step,
+                self.cfg.total_steps,
+                row.test.reward,
+                row.test.success,
+                row.test.cost,
+                row.episode_takeover_rate,
+                stats.updates,
+                start.elapsed().as_secs_f64()
+            );
+            progress(Progress::Line(&line));
+        }
+        if finishing {
+            self.finished_at = Some(Instant::now());
+        }
+        self.last = stats;
+        Ok(())
+    }
+
+    /// Tests the learner's current policy, publishes the score and summarises
+    /// the last training episodes.
+    async fn evaluate_row(&self, stats: &pb::LearnerStats) -> Result<Row> {
+        let policy = fetch_policy(self.session, &self.keys).await?;
+        let c = self.cfg.clone();
+        let test = blocking(move || evaluate_student(&c, &policy, c.eval_episodes)).await?;
+        let m = wire::metrics::evaluation(&self.cfg.name, SOURCE, stats.env_steps, &test);
+        publish(self.session, &self.keys.metrics(), &m).await?;
+        let recent = &self.episodes[self.episodes.len().saturating_sub(RECENT_EPISODES)..];
+        let mean = |f: fn(&EpisodeStats) -> f64| {
+            recent.iter().map(f).sum::<f64>() / recent.len().max(1) as f64
+        };
+        Ok(Row {
+            step: stats.env_steps,
+            train_reward: mean(|e| e.reward),
+            train_cost: mean(|e| e.cost),
+            episode_takeover_rate: mean(|e| e.takeover_rate),
+            test,
+            alpha: stats.alpha,
+            critic_loss: stats.critic_loss,
+            actor_loss: stats.actor_loss,
+        })
+    }
+
+    /// Saves the final policy, scores student and teacher, writes `report.md`.
+    async fn finish(
+        self,
+        start: Instant,
+        progress: &mut impl FnMut(Progress<'_>),
+    ) -> Result<RunReport> {
+        let policy = fetch_policy(self.session, &self.keys).await?;
+        let policy_path = self.dir.join("checkpoints").join("policy.safetensors");
+        std::fs::write(&policy_path, &policy.safetensors)
+            .map_err(|e| ServiceError::io(&policy_path, e))?;
+        let (student, teacher) = {
+            let (c1, c2, p) = (self.cfg.clone(), self.cfg.clone(), policy.clone());
+            let student = blocking(move || evaluate_student(&c1, &p, c1.final_eval_episodes));
+            let teacher = blocking(move || evaluate_teacher(&c2));
+            let (s, t) = tokio::join!(student, teacher);
+            (s?, t?)
+        };
+        let report = self.report(start, policy.version, student, teacher);
+        report::write_report(&self.dir, self.cfg, &report)?;
+        let line = format!(
+            "final ({} episodes): student reward {:.1} success {:.2} cost {:.2} | teacher reward {:.1} success {:.2} cost {:.2}",
+            self.cfg.final_eval_episodes,
+            student.reward,
+            student.success,
+            student.cost,
+            teacher.reward,
+            teacher.success,
+            teacher.cost
+        );
+        progress(Progress::Line(&line));
+        Ok(report)
+    }
+
+    fn report(
+        &self,
+        start: Instant,
+        policy_version: u64,
+        student: Score,
+        teacher: Score,
+    ) -> RunReport {
+        let sum = |f: fn(&WorkerCounters) -> u64| self.workers.values().map(f).sum::<u64>();
+        let after = sum(|w| w.steps_after_warmup);
+        RunReport {
+            env_steps: self.last.env_steps,
+            updates: self.last.updates,
+            wall_s: start.elapsed().as_secs_f64(),
+            steps_per_s_after_warmup: self.speed.steps_per_s(),
+            takeover_rate_after_warmup: if after > 0 {
+                sum(|w| w.takeovers_after_warmup) as f64 / after as f64
+            } else {
+                0.0
+            },
+            train_cost: self.episodes.iter().map(|e| e.cost).sum(),
+            penalised_transitions: self.last.takeover_next,
+            policy_version,
+            ensemble_updates: self
+                .workers
+                .values()
+                .map(|w| w.ensemble_updates)
+                .max()
+                .unwrap_or(0),
+            worker_policy_version: self
+                .workers
+                .values()
+                .map(|w| w.policy_version)
+                .min()
+                .unwrap_or(0),
+            resent_batches: sum(|w| w.resent),
+            student,
+            teacher,
+            dir: self.dir.clone(),
+        }
+    }
+}
+
+/// Refuses to start a fresh run over a directory that already has one.
+///
+/// # Errors
+/// [`ServiceError::InvalidArgument`] when `dir` holds a `metrics.csv`.
+pub fn check_fresh_run_dir(dir: &Path) -> Result<()> {
+    if dir.join("metrics.csv").exists() {
+        return Err(ServiceError::InvalidArgument(format!(
+            "{} already holds a run: resume it (`ts2c train --resume`, or a role without --fresh), \
+             move it away, or name this run differently (`--set name=...`)",
+            dir.display()
+        )));
+    }
+    Ok(())
+}

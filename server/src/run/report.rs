@@ -1,0 +1,286 @@
+//! What a run writes into its directory: `metrics.csv` (one [`Row`] per
+//! evaluation), the PNG plots, `report.md` and the [`RunReport`] that
+//! `ts2c train` prints as JSON.
+//!
+//! Two takeover rates, not to be confused: `episode_takeover_rate` in
+//! `metrics.csv` is the mean, over the last 20 training episodes, of each
+//! episode's share of teacher steps (warmup episodes included);
+//! `takeover_rate_after_warmup` in the report is post-warmup takeovers over
+//! post-warmup steps, summed over all workers.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use super::config::TrainConfig;
+use crate::error::{Result, ServiceError};
+use crate::roles::task::Score;
+
+/// What a run did.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct RunReport {
+    /// Environment steps the learner stored.
+    pub env_steps: u64,
+    /// Student updates.
+    pub updates: u64,
+    /// Wall time (s) from the recorder's start.
+    pub wall_s: f64,
+    /// Env steps per second after warmup (all workers).
+    pub steps_per_s_after_warmup: f64,
+    /// Teacher takeovers after warmup over steps after warmup (all workers).
+    pub takeover_rate_after_warmup: f64,
+    /// Summed training cost.
+    pub train_cost: f64,
+    /// Transitions the learner stored with `takeover(s')` (penalised).
+    pub penalised_transitions: u64,
+    /// Final policy version.
+    pub policy_version: u64,
+    /// Teacher Q-ensemble updates (all in warmup unless configured otherwise).
+    pub ensemble_updates: u64,
+    /// Lowest policy version a worker acted with at its end.
+    pub worker_policy_version: u64,
+    /// Transition batches workers had to publish again (a missing ack).
+    pub resent_batches: u64,
+    /// The student's final test score.
+    pub student: Score,
+    /// The teacher's test score.
+    pub teacher: Score,
+    /// The run directory.
+    pub dir: PathBuf,
+}
+
+/// One row of `metrics.csv`, written after each evaluation.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Row {
+    /// Env steps the learner had stored.
+    pub step: u64,
+    /// Mean reward of the last 20 training episodes.
+    pub train_reward: f64,
+    /// Mean cost of the last 20 training episodes.
+    pub train_cost: f64,
+    /// Mean per-episode takeover share of the last 20 training episodes.
+    pub episode_takeover_rate: f64,
+    /// The student's test score.
+    pub test: Score,
+    /// Entropy temperature.
+    pub alpha: f64,
+    /// Last critic loss.
+    pub critic_loss: f64,
+    /// Last actor loss.
+    pub actor_loss: f64,
+}
+
+/// The header of `metrics.csv`; a file with another one is not ours to append to.
+pub const CSV_HEADER: &str = "step,train_reward,train_cost,episode_takeover_rate,test_reward,test_success,test_cost,alpha,critic_loss,actor_loss";
+
+impl Row {
+    fn values(&self) -> [f64; 10] {
+        [
+            self.step as f64,
+            self.train_reward,
+            self.train_cost,
+            self.episode_takeover_rate,
+            self.test.reward,
+            self.test.success,
+            self.test.cost,
+            self.alpha,
+            self.critic_loss,
+            self.actor_loss,
+        ]
+    }
+
+    fn from_values(v: &[f64; 10]) -> Self {
+        Self {
+            step: v[0] as u64,
+            train_reward: v[1],
+            train_cost: v[2],
+            episode_takeover_rate: v[3],
+            test: Score {
+                reward: v[4],
+                success: v[5],
+                cost: v[6],
+            },
+            alpha: v[7],
+            critic_loss: v[8],
+            actor_loss: v[9],
+        }
+    }
+}
+
+/// The rows of an existing `metrics.csv` (none when it is missing).
+///
+/// # Errors
+/// [`ServiceError::InvalidArgument`] when the file is not a `metrics.csv` of
+/// this version (another header, a malformed line): resuming must not overwrite it.
+pub fn read_rows(path: &Path) -> Result<Vec<Row>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(ServiceError::io(path, e)),
+    };
+    let bad = |what: String| ServiceError::InvalidArgument(format!("{}: {what}", path.display()));
+    let mut lines = text.lines();
+    if lines.next() != Some(CSV_HEADER) {
+        return Err(bad(format!(
+            "header is not {CSV_HEADER:?}; move the file away to resume"
+        )));
+    }
+    lines
+        .enumerate()
+        .map(|(i, line)| {
+            let values: Vec<f64> = line
+                .split(',')
+                .map(str::parse)
+                .collect::<std::result::Result<_, _>>()
+                .map_err(|e| bad(format!("line {}: {e}", i + 2)))?;
+            let values: [f64; 10] = values
+                .try_into()
+                .map_err(|_| bad(format!("line {}: not 10 values", i + 2)))?;
+            Ok(Row::from_values(&values))
+        })
+        .collect()
+}
+
+/// Opens `metrics.csv` for appending after `rows` (writing the header when there are none).
+///
+/// # Errors
+/// [`ServiceError::Io`].
+pub fn open_csv(path: &Path, rows: &[Row]) -> Result<std::fs::File> {
+    let io = |e| ServiceError::io(path, e);
+    if rows.is_empty() {
+        let mut f = std::fs::File::create(path).map_err(io)?;
+        writeln!(f, "{CSV_HEADER}").map_err(io)?;
+        return Ok(f);
+    }
+    std::fs::OpenOptions::new()
+        .append(true)
+        .open(path)
+        .map_err(io)
+}
+
+/// Appends `row` to `csv` and flushes it.
+///
+/// # Errors
+/// [`ServiceError::Io`].
+pub fn append_row(csv: &mut std::fs::File, path: &Path, row: &Row) -> Result<()> {
+    let line: Vec<String> = row
+        .values()
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            if i == 0 {
+                format!("{v}")
+            } else {
+                format!("{v:.6}")
+            }
+        })
+        .collect();
+    writeln!(csv, "{}", line.join(","))
+        .and_then(|()| csv.flush())
+        .map_err(|e| ServiceError::io(path, e))
+}
+
+/// The three curves of a run as PNG files: test reward, training cost and
+/// takeover rate against steps.
+///
+/// # Errors
+/// [`ServiceError::Io`] when a file cannot be written.
+pub fn write_plots(dir: &Path, rows: &[Row]) -> Result<()> {
+    let xs: Vec<f64> = rows.iter().map(|r| r.step as f64).collect();
+    let curves: [(&str, &str, Vec<f64>); 3] = [
+        (
+            "test_reward.png",
+            "TEST REWARD",
+            rows.iter().map(|r| r.test.reward).collect(),
+        ),
+        (
+            "train_cost.png",
+            "TRAINING COST PER EPISODE",
+            rows.iter().map(|r| r.train_cost).collect(),
+        ),
+        (
+            "takeover_rate.png",
+            "EPISODE TAKEOVER RATE",
+            rows.iter().map(|r| r.episode_takeover_rate).collect(),
+        ),
+    ];
+    for (file, title, ys) in curves {
+        let path = dir.join(file);
+        ts2c_sim::plot::line_plot(title, &xs, &ys, &path)
+            .map_err(|e| ServiceError::io(&path, std::io::Error::other(e.to_string())))?;
+    }
+    Ok(())
+}
+
+/// Writes `report.md`: the run in a paragraph, then student and teacher side by side.
+///
+/// # Errors
+/// [`ServiceError::Io`].
+pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> {
+    let path = dir.join("report.md");
+    let text = format!(
+        "# Run {name}\n\n\
+         Task {task}, teacher `{teacher}`, rule {rule:?}, {steps} env steps ({warmup} warmup), \
+         {updates} student updates, {wall:.0} s wall ({sps:.1} env steps/s after warmup).\n\n\
+         Training: takeover rate after warmup {to:.3} (takeovers over steps, all workers), \
+         total training cost {cost:.1}, {pen} transitions penalised for a takeover at s'.\n\
+         Per-evaluation metrics: `metrics.csv` (plots: `test_reward.png`, `train_cost.png`, \
+         `takeover_rate.png`; its `episode_takeover_rate` is the mean per-episode share over \
+         the last 20 episodes, warmup included); resolved config: `config.toml`; \
+         policy: `checkpoints/policy.safetensors`; learner checkpoint: `checkpoints/learner/`.\n\n\
+         ## Test scores ({eps} held-out episodes)\n\n\
+         | | reward | success | cost |\n|---|---|---|---|\n\
+         | student | {sr:.1} | {ss:.2} | {sc:.2} |\n\
+         | teacher | {tr:.1} | {ts:.2} | {tc:.2} |\n",
+        name = cfg.name,
+        task = cfg.task,
+        teacher = cfg.teacher,
+        rule = cfg.rule,
+        steps = r.env_steps,
+        warmup = cfg.warmup_steps,
+        updates = r.updates,
+        wall = r.wall_s,
+        sps = r.steps_per_s_after_warmup,
+        to = r.takeover_rate_after_warmup,
+        cost = r.train_cost,
+        pen = r.penalised_transitions,
+        eps = cfg.final_eval_episodes,
+        sr = r.student.reward,
+        ss = r.student.success,
+        sc = r.student.cost,
+        tr = r.teacher.reward,
+        ts = r.teacher.success,
+        tc = r.teacher.cost,
+    );
+    std::fs::write(&path, text).map_err(|e| ServiceError::io(&path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_read_back_and_a_foreign_csv_is_refused_not_truncated() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.csv");
+        let row = Row {
+            step: 100,
+            train_reward: 1.5,
+            test: Score {
+                reward: 2.5,
+                success: 0.5,
+                cost: 0.25,
+            },
+            ..Row::default()
+        };
+        let mut csv = open_csv(&path, &[]).unwrap();
+        append_row(&mut csv, &path, &row).unwrap();
+        assert_eq!(read_rows(&path).unwrap(), vec![row]);
+        std::fs::write(&path, "step,reward\n1,2\n").unwrap();
+        assert!(read_rows(&path).is_err());
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            "step,reward\n1,2\n"
+        );
+        assert!(read_rows(&dir.path().join("none.csv")).unwrap().is_empty());
+    }
+}

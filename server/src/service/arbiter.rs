@@ -1,0 +1,335 @@
+//! The arbiter as a service: its domain object on a dedicated thread behind a
+//! bounded queue, shared by the gRPC and zenoh front ends, with an optional
+//! external teacher that answers within a deadline or is replaced by a fallback.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use tokio::sync::{mpsc, oneshot};
+
+use super::teacher_link::{TeacherCounters, TeacherLink};
+use super::thread::{self, QUEUE_DEPTH};
+use super::{Limits, Refusals};
+use crate::error::{Result, ServiceError};
+use crate::roles::arbiter::{Arbiter, ArbiterCounters, ArbiterDecision, DecideQuery};
+use crate::roles::checkpoint::RoleCheckpoint;
+use crate::roles::transition::OwnedTransition;
+
+/// The arbiter's answer to one query.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct DecideOutcome {
+    /// One decision per state, in order.
+    pub decisions: Vec<ArbiterDecision>,
+    /// Decided in warmup.
+    pub warmup: bool,
+    /// Ensemble updates so far.
+    pub ensemble_updates: u64,
+}
+
+/// Hands a decision to whoever asked, on the arbiter thread (e.g. a zenoh reply).
+pub type ReplyFn = Box<dyn FnOnce(Result<DecideOutcome>) + Send>;
+
+/// What an arbiter reports from outside: its counters, the refusals, the external teacher's.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct ArbiterStatus {
+    /// The domain counters (decided, takeovers, ensemble updates, fallbacks).
+    pub counters: ArbiterCounters,
+    /// Refused with INVALID_ARGUMENT.
+    pub refused_invalid_argument: u64,
+    /// Refused with RESOURCE_EXHAUSTED.
+    pub refused_resource_exhausted: u64,
+    /// Refused with NOT_FOUND.
+    pub refused_not_found: u64,
+    /// The external teacher's counters (all zero without one).
+    pub teacher: TeacherCounters,
+}
+
+/// How the arbiter uses an external teacher.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ExternalTeacherConfig {
+    /// How long one query may wait for the teacher's answer.
+    pub deadline: Duration,
+    /// Action per item when the teacher is late or gone (e.g. braking);
+    /// `None`: the arbiter's hosted teacher answers.
+    pub fallback: Option<Vec<f32>>,
+}
+
+/// Requests the arbiter thread serves.
+enum Job {
+    Decide(DecideQuery, ReplyFn),
+    Observe(Vec<OwnedTransition>),
+    Checkpoint(PathBuf, oneshot::Sender<Result<()>>),
+    Counters(oneshot::Sender<ArbiterCounters>),
+}
+
+/// A cloneable handle to a running arbiter.
+#[derive(Clone)]
+pub struct ArbiterHandle {
+    tx: mpsc::Sender<Job>,
+    run_id: Arc<str>,
+    limits: Limits,
+    timeout: Duration,
+    refusals: Arc<Refusals>,
+    external: Option<(TeacherLink, ExternalTeacherConfig)>,
+    /// The runtime the handle was made on (asks to an external teacher run there).
+    runtime: Option<tokio::runtime::Handle>,
+    /// The ensemble still learns from transitions (warmup, or `train_after_warmup`).
+    learning: Arc<AtomicBool>,
+    /// The arbiter hosts a teacher of its own.
+    hosted: bool,
+}
+
+impl ArbiterHandle {
+    /// Moves `arbiter` onto its own thread; requests queue (at most
+    /// [`QUEUE_DEPTH`]) and each waits at most `timeout` for its answer.
+    ///
+    /// # Errors
+    /// [`ServiceError::Internal`] when the thread cannot start.
+    pub fn spawn(arbiter: Arbiter, timeout: Duration) -> Result<Self> {
+        let cfg = arbiter.config();
+        let run_id: Arc<str> = cfg.run_id.as_str().into();
+        let limits = Limits {
+            obs_dim: cfg.obs_dim,
+            act_dim: cfg.act_dim,
+            max_batch: cfg.max_batch,
+        };
+        let (tx, rx) = mpsc::channel::<Job>(QUEUE_DEPTH);
+        let learning = Arc::new(AtomicBool::new(
+            arbiter.in_warmup() || cfg.train_after_warmup,
+        ));
+        let hosted = arbiter.hosts_teacher();
+        let (thread_run, thread_learning) = (run_id.clone(), learning.clone());
+        thread::spawn("ts2c-arbiter", move || {
+            serve(arbiter, rx, &thread_run, &thread_learning);
+        })?;
+        Ok(Self {
+            tx,
+            run_id,
+            limits,
+            timeout,
+            refusals: Arc::default(),
+            external: None,
+            runtime: tokio::runtime::Handle::try_current().ok(),
+            learning,
+            hosted,
+        })
+    }
+
+    /// Asks the teacher connected to `link` for queries that carry no teacher
+    /// action, as `config` says. While none is connected, a hosted teacher
+    /// answers (that is no fallback); without one, the fallback drives.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when the fallback has the wrong length or leaves [-1, 1].
+    pub fn with_external_teacher(
+        mut self,
+        link: TeacherLink,
+        config: ExternalTeacherConfig,
+    ) -> Result<Self> {
+        if let Some(f) = &config.fallback
+            && (f.len() != self.limits.act_dim || f.iter().any(|a| !a.is_finite() || a.abs() > 1.0))
+        {
+            return Err(ServiceError::InvalidArgument(format!(
+                "fallback action {f:?} must have {} values in [-1, 1]",
+                self.limits.act_dim
+            )));
+        }
+        self.external = Some((link, config));
+        Ok(self)
+    }
+
+    /// The external teacher's link, when one is configured.
+    pub fn teacher_link(&self) -> Option<&TeacherLink> {
+        self.external.as_ref().map(|(link, _)| link)
+    }
+
+    /// Run id served.
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    /// What a query must fit.
+    pub fn limits(&self) -> Limits {
+        self.limits
+    }
+
+    /// Refused requests (the wire layer counts them here).
+    pub fn refusals(&self) -> &Refusals {
+        &self.refusals
+    }
+
+    /// Feeds transitions to the ensemble's store (it trains on them during warmup).
+    ///
+    /// # Errors
+    /// [`ServiceError::DeadlineExceeded`] when the queue stays full; [`ServiceError::Unavailable`] after shutdown.
+    ///
+    /// # Cancel safety
+    /// Cancel safe: nothing is queued unless the send completes.
+    pub async fn observe(&self, batch: Vec<OwnedTransition>) -> Result<()> {
+        thread::send(&self.tx, Job::Observe(batch), self.timeout, "arbiter").await
+    }
+
+    /// Writes the arbiter's checkpoint into `dir` (see [`Arbiter`]'s [`RoleCheckpoint`]), between two jobs.
+    ///
+    /// # Errors
+    /// I/O errors; [`ServiceError::DeadlineExceeded`] or [`ServiceError::Unavailable`].
+    ///
+    /// # Cancel safety
+    /// Cancelling drops the answer; the checkpoint may still be written.
+    pub async fn checkpoint(&self, dir: &Path) -> Result<()> {
+        let (tx, rx) = oneshot::channel();
+        self.call(Job::Checkpoint(dir.into(), tx), rx).await?
+    }
+
+    /// Counters, refusals and the external teacher's counters.
+    ///
+    /// # Errors
+    /// [`ServiceError::DeadlineExceeded`] or [`ServiceError::Unavailable`].
+    ///
+    /// # Cancel safety
+    /// Cancel safe.
+    pub async fn status(&self) -> Result<ArbiterStatus> {
+        let (tx, rx) = oneshot::channel();
+        let counters = self.call(Job::Counters(tx), rx).await?;
+        let load = |c: &std::sync::atomic::AtomicU64| c.load(Ordering::Relaxed);
+        Ok(ArbiterStatus {
+            counters,
+            refused_invalid_argument: load(&self.refusals.invalid_argument),
+            refused_resource_exhausted: load(&self.refusals.resource_exhausted),
+            refused_not_found: load(&self.refusals.not_found),
+            teacher: self
+                .teacher_link()
+                .map(TeacherLink::counters)
+                .unwrap_or_default(),
+        })
+    }
+
+    /// Whether the ensemble still learns from observed transitions; after warmup
+    /// (unless `train_after_warmup`) front ends need not send them.
+    pub fn ensemble_learning(&self) -> bool {
+        self.learning.load(Ordering::Relaxed)
+    }
+
+    /// Queues `job` and waits for its answer on `rx`, each within the timeout.
+    async fn call<T>(&self, job: Job, rx: oneshot::Receiver<T>) -> Result<T> {
+        thread::call(&self.tx, job, rx, self.timeout, "arbiter").await
+    }
+
+    /// Decides `q` and calls `reply` with the answer, without waiting: the
+    /// arbiter thread calls it right after deciding (no async hop; zenoh replies
+    /// this way). A full queue ([`ServiceError::ResourceExhausted`]) and a
+    /// stopped arbiter call `reply` at once with the error. A batch that needs
+    /// the external teacher goes through [`ArbiterHandle::decide`] on a task.
+    pub fn decide_then(&self, q: DecideQuery, reply: ReplyFn) {
+        if self.asks_external(&q) {
+            let handle = self.clone();
+            match self
+                .runtime
+                .clone()
+                .or_else(|| tokio::runtime::Handle::try_current().ok())
+            {
+                Some(rt) => {
+                    rt.spawn(async move { reply(handle.decide(q).await) });
+                }
+                None => reply(Err(ServiceError::Unavailable(
+                    "no runtime to ask the external teacher from".into(),
+                ))),
+            }
+            return;
+        }
+        let refused = match self.tx.try_send(Job::Decide(q, reply)) {
+            Ok(()) => return,
+            Err(mpsc::error::TrySendError::Full(job)) => (
+                job,
+                ServiceError::ResourceExhausted(format!(
+                    "arbiter queue full ({QUEUE_DEPTH} requests)"
+                )),
+            ),
+            Err(mpsc::error::TrySendError::Closed(job)) => {
+                (job, ServiceError::Unavailable("arbiter stopped".into()))
+            }
+        };
+        if let (Job::Decide(_, reply), e) = refused {
+            reply(Err(e));
+        }
+    }
+
+    /// Decides a checked query, asking the external teacher first where it must.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when no teacher answers for a state;
+    /// [`ServiceError::DeadlineExceeded`] when the queue or the arbiter does not
+    /// answer within the timeout; [`ServiceError::Unavailable`] when the arbiter thread is gone.
+    ///
+    /// # Cancel safety
+    /// Cancelling drops the reply; the arbiter still decides the batch.
+    pub async fn decide(&self, mut q: DecideQuery) -> Result<DecideOutcome> {
+        if let Some((link, cfg)) = &self.external
+            && self.asks_external(&q)
+        {
+            let ad = self.limits.act_dim;
+            q.teacher_action = match link.ask(&q.obs, q.batch, ad, cfg.deadline).await {
+                Some(actions) => Some(actions),
+                None => {
+                    q.fallback = true;
+                    cfg.fallback.as_ref().map(|f| f.repeat(q.batch))
+                }
+            };
+        }
+        let (tx, rx) = oneshot::channel();
+        let reply: ReplyFn = Box::new(move |r| {
+            let _ = tx.send(r);
+        });
+        self.call(Job::Decide(q, reply), rx).await?
+    }
+}
+
+impl ArbiterHandle {
+    /// Whether `q` goes to the external teacher: it carries no teacher action,
+    /// and a teacher is connected or nobody else can answer.
+    fn asks_external(&self, q: &DecideQuery) -> bool {
+        q.teacher_action.is_none()
+            && self
+                .external
+                .as_ref()
+                .is_some_and(|(link, _)| link.connected() || !self.hosted)
+    }
+}
+
+/// The arbiter thread: serves jobs until every handle is gone.
+fn serve(mut arbiter: Arbiter, mut rx: mpsc::Receiver<Job>, run: &str, learning: &AtomicBool) {
+    while let Some(job) = rx.blocking_recv() {
+        match job {
+            Job::Decide(q, reply) => {
+                let span = tracing::debug_span!("decide", run = %run, items = q.batch);
+                let _enter = span.enter();
+                let warmup = arbiter.in_warmup();
+                let outcome = arbiter.decide(&q).map(|decisions| DecideOutcome {
+                    decisions,
+                    warmup,
+                    ensemble_updates: arbiter.counters().ensemble_updates,
+                });
+                reply(outcome);
+            }
+            Job::Checkpoint(dir, reply) => {
+                let _ = reply.send(arbiter.save(&dir));
+            }
+            Job::Counters(reply) => {
+                let _ = reply.send(arbiter.counters());
+            }
+            Job::Observe(batch) => {
+                for t in &batch {
+                    if let Err(e) = arbiter.observe(&t.as_transition()) {
+                        tracing::warn!(error = %e, "transition refused by the arbiter");
+                    }
+                }
+            }
+        }
+        learning.store(
+            arbiter.in_warmup() || arbiter.config().train_after_warmup,
+            Ordering::Relaxed,
+        );
+    }
+}

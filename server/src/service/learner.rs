@@ -1,0 +1,262 @@
+//! The learner as a service: its domain object on a dedicated thread that
+//! trains whenever updates are owed and serves pushes, policy and stats
+//! between updates.
+//!
+//! Back-pressure: a push is acknowledged only once training is no more than
+//! `max_ahead` steps behind, so workers that wait for their acks never run
+//! further ahead than that. Every stored transition, whatever path brought it,
+//! is handed on to the `stored` channel: the arbiter's ensemble learns from it.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::{mpsc, oneshot};
+use ts2c_core::SacStats;
+
+use super::thread::{self, QUEUE_DEPTH};
+use super::{Limits, Refusals};
+use crate::error::Result;
+use crate::roles::checkpoint::RoleCheckpoint;
+use crate::roles::learner::{Learner, LearnerCounters};
+use crate::roles::transition::OwnedTransition;
+
+/// The answer to a push, once it is stored and training is close enough behind.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PushAck {
+    /// Transitions stored.
+    pub accepted: u64,
+    /// Transitions dropped as already stored.
+    pub duplicates: u64,
+}
+
+/// The learner's counters and last losses, as a stats call reports them.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LearnerStatus {
+    /// Domain counters (stored, duplicates, updates, policy version, penalised).
+    pub counters: LearnerCounters,
+    /// Transitions held in the replay store.
+    pub replay_len: u64,
+    /// Statistics of the last update.
+    pub last: SacStats,
+    /// Updates still owed to reach the update-to-data ratio.
+    pub updates_owed: u64,
+    /// Requests refused as bad input.
+    pub refused: u64,
+}
+
+enum Job {
+    Push(Vec<OwnedTransition>, oneshot::Sender<Result<PushAck>>),
+    Policy(oneshot::Sender<Result<(u64, Vec<u8>)>>),
+    Status(oneshot::Sender<LearnerStatus>),
+    Checkpoint(PathBuf, oneshot::Sender<Result<()>>),
+}
+
+/// A cloneable handle to a running learner.
+#[derive(Clone)]
+pub struct LearnerHandle {
+    tx: mpsc::Sender<Job>,
+    run_id: Arc<str>,
+    limits: Limits,
+    timeout: Duration,
+    refusals: Arc<Refusals>,
+}
+
+impl LearnerHandle {
+    /// Moves `learner` onto its own thread. Each request waits at most
+    /// `timeout` (a push: including the back-pressure wait). Every batch it
+    /// stores goes to `stored`, when given (a full channel makes the thread wait).
+    ///
+    /// # Errors
+    /// [`ServiceError::Internal`] when the thread cannot start.
+    pub fn spawn(
+        learner: Learner,
+        timeout: Duration,
+        stored: Option<mpsc::Sender<Vec<OwnedTransition>>>,
+    ) -> Result<Self> {
+        let cfg = learner.config();
+        let run_id: Arc<str> = cfg.run_id.as_str().into();
+        let limits = Limits {
+            obs_dim: cfg.obs_dim,
+            act_dim: cfg.act_dim,
+            max_batch: cfg.max_push,
+        };
+        let (tx, rx) = mpsc::channel::<Job>(QUEUE_DEPTH);
+        let refusals = Arc::new(Refusals::default());
+        let counted = refusals.clone();
+        thread::spawn("ts2c-learner", move || serve(learner, rx, &counted, stored))?;
+        Ok(Self {
+            tx,
+            run_id,
+            limits,
+            timeout,
+            refusals,
+        })
+    }
+
+    /// Run id served.
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    /// What a push must fit (`max_batch` is the largest push).
+    pub fn limits(&self) -> Limits {
+        self.limits
+    }
+
+    /// Refused requests (the wire layer counts them here).
+    pub fn refusals(&self) -> &Refusals {
+        &self.refusals
+    }
+
+    async fn call<T>(&self, job: Job, reply: oneshot::Receiver<T>) -> Result<T> {
+        thread::call(&self.tx, job, reply, self.timeout, "learner").await
+    }
+
+    /// Stores checked transitions, acknowledged under back-pressure.
+    ///
+    /// # Errors
+    /// [`ServiceError::OutOfOrder`] on a gap in seqs; deadline or shutdown errors.
+    ///
+    /// # Cancel safety
+    /// Cancelling drops the acknowledgement; the transitions may still be stored.
+    pub async fn push(&self, batch: Vec<OwnedTransition>) -> Result<PushAck> {
+        let (tx, rx) = oneshot::channel();
+        self.call(Job::Push(batch, tx), rx).await?
+    }
+
+    /// The current policy's version and safetensors bytes.
+    ///
+    /// # Errors
+    /// Deadline or shutdown errors.
+    ///
+    /// # Cancel safety
+    /// Cancel safe.
+    pub async fn policy(&self) -> Result<(u64, Vec<u8>)> {
+        let (tx, rx) = oneshot::channel();
+        self.call(Job::Policy(tx), rx).await?
+    }
+
+    /// Counters and the last losses.
+    ///
+    /// # Errors
+    /// Deadline or shutdown errors.
+    ///
+    /// # Cancel safety
+    /// Cancel safe.
+    pub async fn status(&self) -> Result<LearnerStatus> {
+        let (tx, rx) = oneshot::channel();
+        let mut status = self.call(Job::Status(tx), rx).await?;
+        status.refused = self.refusals.total();
+        Ok(status)
+    }
+
+    /// Writes the learner's checkpoint (student, optimisers, counters, seqs, replay) into `dir`,
+    /// between two updates.
+    ///
+    /// # Errors
+    /// I/O errors; deadline or shutdown errors.
+    ///
+    /// # Cancel safety
+    /// Cancelling drops the answer; the checkpoint may still be written.
+    pub async fn checkpoint(&self, dir: &Path) -> Result<()> {
+        let (tx, rx) = oneshot::channel();
+        self.call(Job::Checkpoint(dir.to_path_buf(), tx), rx)
+            .await?
+    }
+}
+
+fn status(learner: &Learner) -> LearnerStatus {
+    LearnerStatus {
+        counters: learner.counters(),
+        replay_len: learner.replay_len() as u64,
+        last: learner.last_stats(),
+        updates_owed: learner.updates_owed(),
+        refused: 0,
+    }
+}
+
+/// An acknowledgement held back until training catches up.
+type HeldAck = (oneshot::Sender<Result<PushAck>>, PushAck);
+
+/// The learner thread: trains while updates are owed, looking at the queue
+/// between updates; stops when every handle is gone or an update fails (a
+/// bug: handles then get UNAVAILABLE instead of a learner that spins).
+fn serve(
+    mut learner: Learner,
+    mut rx: mpsc::Receiver<Job>,
+    refusals: &Refusals,
+    stored: Option<mpsc::Sender<Vec<OwnedTransition>>>,
+) {
+    let mut held: Vec<HeldAck> = Vec::new();
+    loop {
+        let job = if learner.updates_owed() > 0 {
+            match rx.try_recv() {
+                Ok(job) => Some(job),
+                Err(mpsc::error::TryRecvError::Empty) => None,
+                Err(mpsc::error::TryRecvError::Disconnected) => break,
+            }
+        } else {
+            match rx.blocking_recv() {
+                Some(job) => Some(job),
+                None => break,
+            }
+        };
+        match job {
+            Some(Job::Push(batch, reply)) => {
+                let ack = push(&mut learner, batch, stored.as_ref());
+                match ack {
+                    Ok(ack) if learner.too_far_ahead() => held.push((reply, ack)),
+                    other => {
+                        if let Err(e) = &other {
+                            refusals.count(e);
+                        }
+                        let _ = reply.send(other);
+                    }
+                }
+            }
+            Some(Job::Policy(reply)) => {
+                let _ = reply.send(learner.policy());
+            }
+            Some(Job::Checkpoint(dir, reply)) => {
+                let _ = reply.send(learner.save(&dir));
+            }
+            Some(Job::Status(reply)) => {
+                let _ = reply.send(status(&learner));
+            }
+            None => {
+                let span = tracing::trace_span!("update");
+                let _enter = span.enter();
+                if let Err(e) = learner.update() {
+                    tracing::error!(error = %e, "student update failed; the learner stops");
+                    break;
+                }
+                if !learner.too_far_ahead() {
+                    for (reply, ack) in held.drain(..) {
+                        let _ = reply.send(Ok(ack));
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Stores `batch` and hands what was new to `stored`.
+fn push(
+    learner: &mut Learner,
+    batch: Vec<OwnedTransition>,
+    stored: Option<&mpsc::Sender<Vec<OwnedTransition>>>,
+) -> Result<PushAck> {
+    let pushed = learner.push(batch)?;
+    let ack = PushAck {
+        accepted: pushed.stored.len() as u64,
+        duplicates: pushed.duplicates,
+    };
+    if let Some(tx) = stored
+        && !pushed.stored.is_empty()
+        && tx.blocking_send(pushed.stored).is_err()
+    {
+        tracing::debug!("nobody takes stored transitions any more");
+    }
+    Ok(ack)
+}

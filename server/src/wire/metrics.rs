@@ -1,0 +1,136 @@
+//! The payloads of `ts2c/<run>/metrics`: one `Metrics` message per finished
+//! training episode (kind [`KIND_EPISODE`]), per worker report ([`KIND_WORKER`])
+//! and per evaluation of the student ([`KIND_EVAL`]); the value names of each
+//! kind are written and read only here.
+
+use std::collections::HashMap;
+
+use ts2c_proto::v1 as pb;
+
+use crate::roles::task::Score;
+use crate::roles::worker::{EpisodeStats, WorkerCounters};
+
+/// A finished training episode.
+pub const KIND_EPISODE: &str = "episode";
+/// A worker's running counters.
+pub const KIND_WORKER: &str = "worker";
+/// A test of the student on held-out episodes.
+pub const KIND_EVAL: &str = "eval";
+
+fn metrics(kind: &str, run: &str, source: &str, step: u64, values: &[(&str, f64)]) -> pb::Metrics {
+    pb::Metrics {
+        run_id: run.into(),
+        source: source.into(),
+        step,
+        values: values.iter().map(|(k, v)| ((*k).into(), *v)).collect(),
+        kind: kind.into(),
+    }
+}
+
+/// Reads value `name` (0 when absent).
+fn value(values: &HashMap<String, f64>, name: &str) -> f64 {
+    values.get(name).copied().unwrap_or(0.0)
+}
+
+/// The metrics of a finished episode at `step` (the worker's env steps).
+pub fn episode(run: &str, source: &str, step: u64, e: &EpisodeStats) -> pb::Metrics {
+    let values = [
+        ("reward", e.reward),
+        ("cost", e.cost),
+        ("length", e.length as f64),
+        ("takeover_rate", e.takeover_rate),
+    ];
+    metrics(KIND_EPISODE, run, source, step, &values)
+}
+
+/// Reads an episode back from [`episode`]'s message.
+pub fn episode_stats(m: &pb::Metrics) -> EpisodeStats {
+    let v = |k| value(&m.values, k);
+    EpisodeStats {
+        reward: v("reward"),
+        cost: v("cost"),
+        length: v("length") as u64,
+        takeover_rate: v("takeover_rate"),
+    }
+}
+
+/// A worker's counters.
+pub fn worker(run: &str, source: &str, c: &WorkerCounters) -> pb::Metrics {
+    let values = [
+        ("steps", c.steps as f64),
+        ("steps_after_warmup", c.steps_after_warmup as f64),
+        ("takeovers_after_warmup", c.takeovers_after_warmup as f64),
+        ("ensemble_updates", c.ensemble_updates as f64),
+        ("policy_version", c.policy_version as f64),
+        ("resent", c.resent as f64),
+        ("done", f64::from(u8::from(c.done))),
+    ];
+    metrics(KIND_WORKER, run, source, c.steps, &values)
+}
+
+/// Reads counters back from [`worker`]'s message.
+pub fn worker_counters(m: &pb::Metrics) -> WorkerCounters {
+    let v = |k| value(&m.values, k) as u64;
+    WorkerCounters {
+        steps: v("steps"),
+        steps_after_warmup: v("steps_after_warmup"),
+        takeovers_after_warmup: v("takeovers_after_warmup"),
+        ensemble_updates: v("ensemble_updates"),
+        policy_version: v("policy_version"),
+        resent: v("resent"),
+        done: v("done") == 1,
+    }
+}
+
+/// A test of the student at `step` stored env steps.
+pub fn evaluation(run: &str, source: &str, step: u64, s: &Score) -> pb::Metrics {
+    let values = [
+        ("test_reward", s.reward),
+        ("test_success", s.success),
+        ("test_cost", s.cost),
+    ];
+    metrics(KIND_EVAL, run, source, step, &values)
+}
+
+/// Reads a score back from [`evaluation`]'s message.
+pub fn evaluation_score(m: &pb::Metrics) -> Score {
+    let v = |k| value(&m.values, k);
+    Score {
+        reward: v("test_reward"),
+        success: v("test_success"),
+        cost: v("test_cost"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_kind_reads_back_what_was_written() {
+        let e = EpisodeStats {
+            reward: 1.5,
+            cost: 2.0,
+            length: 7,
+            takeover_rate: 0.25,
+        };
+        assert_eq!(episode_stats(&episode("r", "w", 3, &e)), e);
+        let c = WorkerCounters {
+            steps: 9,
+            steps_after_warmup: 4,
+            takeovers_after_warmup: 1,
+            ensemble_updates: 5,
+            policy_version: 2,
+            resent: 1,
+            done: true,
+        };
+        assert_eq!(worker_counters(&worker("r", "w", &c)), c);
+        let s = Score {
+            reward: 3.0,
+            success: 0.5,
+            cost: 0.1,
+        };
+        let m = evaluation("r", "recorder", 10, &s);
+        assert_eq!((m.kind.as_str(), evaluation_score(&m)), (KIND_EVAL, s));
+    }
+}

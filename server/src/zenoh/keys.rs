@@ -1,0 +1,52 @@
+//! All of a run's zenoh keys, in one place (payloads are `ts2c.v1` messages):
+//!
+//! | key | who puts / answers | payload |
+//! |---|---|---|
+//! | `ts2c/<run>/decide` | arbiter (queryable) | `DecideRequest` -> `DecideResponse` |
+//! | `ts2c/<run>/transitions` | workers | `PushTransitionsRequest` (named, numbered batches) |
+//! | `ts2c/<run>/acks/<worker>` | learner | `TransitionsAck` |
+//! | `ts2c/<run>/stored` | learner: what it stored, from any path; the arbiter's ensemble learns from it | `PushTransitionsRequest` |
+//! | `ts2c/<run>/policy` | learner (put on each new version, and queryable) | `Policy` |
+//! | `ts2c/<run>/metrics` | workers, recorder | `Metrics` |
+//! | `ts2c/<run>/status/learner` | learner, every 100 ms | `LearnerStats` |
+
+/// The zenoh keys of one run.
+#[derive(Clone, Debug)]
+pub struct Keys {
+    run: String,
+}
+
+impl Keys {
+    /// The keys of run `run`.
+    pub fn new(run: &str) -> Self {
+        Self { run: run.into() }
+    }
+    /// The arbiter's decide queryable.
+    pub fn decide(&self) -> String {
+        format!("ts2c/{}/decide", self.run)
+    }
+    /// Transitions published by workers.
+    pub fn transitions(&self) -> String {
+        format!("ts2c/{}/transitions", self.run)
+    }
+    /// The learner's acks to `worker`.
+    pub fn acks(&self, worker: &str) -> String {
+        format!("ts2c/{}/acks/{worker}", self.run)
+    }
+    /// Transitions the learner stored (from workers or gRPC), for the arbiter's ensemble.
+    pub fn stored(&self) -> String {
+        format!("ts2c/{}/stored", self.run)
+    }
+    /// Policy versions (put) and the current policy (queryable).
+    pub fn policy(&self) -> String {
+        format!("ts2c/{}/policy", self.run)
+    }
+    /// Episodes, worker counters and evaluations.
+    pub fn metrics(&self) -> String {
+        format!("ts2c/{}/metrics", self.run)
+    }
+    /// The learner's status.
+    pub fn learner_status(&self) -> String {
+        format!("ts2c/{}/status/learner", self.run)
+    }
+}

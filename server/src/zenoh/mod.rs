@@ -1,0 +1,17 @@
+//! zenoh adapters: every key of a run ([`keys`]), sessions that never scout
+//! by multicast ([`session`]), put/subscribe helpers ([`pubsub`]), the
+//! decide queryable and its client ([`decide`]) and the worker's outbox
+//! ([`outbox`]). Payloads are the prost-encoded `ts2c.v1` messages, so gRPC
+//! and zenoh share one schema.
+//!
+//! Adapters only: the loops that use them are in `run`, checks in `wire`.
+
+pub mod decide;
+pub mod keys;
+pub mod outbox;
+pub mod pubsub;
+pub mod session;
+
+pub use decide::{DecideClient, serve_decide};
+pub use keys::Keys;
+pub use session::{free_loopback_port, open_loopback_pair, open_session, session_config};
