@@ -1,5 +1,5 @@
 //! The teacher's Q-ensemble: N critics with their own init, Adam and target net,
-//! all regressing to one shared target (`ts2c-paper.tex`, eq. `td`).
+//! all regressing to one shared target (Xue et al., ICLR 2023, Eq. 8).
 //!
 //! `y = r + gamma (1 - d) mean_j Qtarget_j(s', a')`, with `a'` the teacher's
 //! action at `s'` plus clipped Gaussian noise, or the recorded next action when

@@ -16,7 +16,7 @@ use crate::real::Real;
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum RuleConfig {
-    /// TS2C value-based rule (`ts2c-paper.tex`, eq. `ts2c_to`).
+    /// TS2C value-based rule (Xue et al., ICLR 2023, Eq. 9).
     Ts2c {
         /// Threshold on the mean value gap. Default 1.2 (paper).
         #[serde(default = "defaults::eps1")]
@@ -341,7 +341,7 @@ fn member_expectation(v: &EnsembleValues, member: usize, offset: usize, b: usize
         / k as f64
 }
 
-/// TS2C: `mean_i[E_t Q_i - E_s Q_i] > eps1` or `var_i[E_s Q_i] > eps2` (`ts2c-paper.tex`, eq. `ts2c_to`).
+/// TS2C: `mean_i[E_t Q_i - E_s Q_i] > eps1` or `var_i[E_s Q_i] > eps2` (Xue et al., ICLR 2023, Eq. 9).
 struct Ts2cRule<T> {
     eps1: f64,
     eps2: f64,

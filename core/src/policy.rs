@@ -229,7 +229,7 @@ impl<T: Real> SquashedGaussian<T> {
     /// Uses the reparameterisation `u = mean + noise * std`: the Gaussian term of
     /// the log-prob contributes only `-1` per dimension to `d/d log_std`, and the
     /// squash term `-log(1 - a^2 + eps)` contributes `sq = 2a(1-a^2)/(1-a^2+eps)`
-    /// to `d/du` (see `ts2c-paper.tex`, eq. `loss-pi`).
+    /// to `d/du` (see Xue et al., ICLR 2023, Eq. 11).
     pub fn backward(
         &self,
         cache: &mut PolicyCache<T>,

@@ -4,7 +4,7 @@
 //! alpha, then both critics, then the actor against the *updated* critics, then
 //! Polyak averaging of both targets. The critic target is the paper's
 //! `y' = r - lambda * T(s') + gamma (1 - d) [min Qtarget(s', a') - alpha log pi(a'|s')]`
-//! (`ts2c-paper.tex`, eq. `loss-q`); lambda = 0 gives plain SAC.
+//! (Xue et al., ICLR 2023, Eq. 10); lambda = 0 gives plain SAC.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -122,7 +122,7 @@ pub struct SacStats {
 }
 
 /// The per-sample soft Bellman target with the intervention penalty
-/// (`ts2c-paper.tex`, eq. `loss-q`): `(r - lambda T(s')) + ((1 - d) gamma) (min_q' - alpha logp')`,
+/// (Xue et al., ICLR 2023, Eq. 10): `(r - lambda T(s')) + ((1 - d) gamma) (min_q' - alpha logp')`,
 /// in SB3's order of operations.
 #[allow(clippy::too_many_arguments)]
 pub fn soft_q_target<T: Real>(
@@ -149,7 +149,7 @@ pub fn mse<T: Real>(q: &[T], y: &[T]) -> f64 {
     sum / q.len() as f64
 }
 
-/// SAC's actor loss `mean(alpha log pi - min Q)` (`ts2c-paper.tex`, eq. `loss-pi`).
+/// SAC's actor loss `mean(alpha log pi - min Q)` (Xue et al., ICLR 2023, Eq. 11).
 pub fn actor_loss<T: Real>(log_prob: &[T], min_q: &[T], alpha: T) -> f64 {
     let sum: f64 = log_prob
         .iter()

@@ -1,8 +1,7 @@
 //! One SAC update against Stable-Baselines3 / torch ground truth (float64).
 //!
-//! `data/sac-reference.json` and the script that produced it
-//! (`data/make_reference.py`, gymnasium/SB3/torch) are copied from
-//! `shared/reference/`; see that folder's README for every convention.
+//! `data/sac-reference.json` was produced by `data/make_reference.py`
+//! (gymnasium/SB3/torch); `data/README.md` gives every convention.
 
 use rand::SeedableRng;
 use serde_json::Value;

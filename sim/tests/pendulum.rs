@@ -1,5 +1,5 @@
-//! Pendulum against gymnasium's Pendulum-v1 (`data/pendulum-v1.json`, copied from
-//! `shared/reference/`, produced by gymnasium 1.4.0) and against the formulas by hand.
+//! Pendulum against gymnasium's Pendulum-v1 (`data/pendulum-v1.json`, produced by
+//! gymnasium 1.4.0 with `core/tests/data/make_reference.py`) and against the formulas by hand.
 //!
 //! The formulas and their order are gymnasium's; the last bits are not always:
 //! numpy evaluates `sin` with its own SIMD routines, which differ from the

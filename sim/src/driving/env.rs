@@ -31,7 +31,7 @@ pub struct RewardConfig {
     /// Cost of leaving the road. Default 1.
     pub out_of_road_cost: f32,
     /// Charge the crash penalty and cost on every step in contact (MetaDrive's
-    /// accounting) instead of once when a contact begins (DESIGN: "1 on each crash
+    /// accounting) instead of once when a contact begins (design rule: "1 on each crash
     /// event"). Default false: a car that cannot back out of a contact would
     /// otherwise pay for it until the horizon.
     pub crash_every_step: bool,
