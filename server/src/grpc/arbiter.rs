@@ -9,6 +9,7 @@ use ts2c_proto::v1 as pb;
 
 use crate::error::Result;
 use crate::service::ArbiterHandle;
+use crate::stop::Stop;
 use crate::wire;
 
 /// Answers a `DecideStream` may have in flight to a slow reader.
@@ -17,12 +18,13 @@ const STREAM_DEPTH: usize = 16;
 /// The `ts2c.v1.Arbiter` service.
 pub struct ArbiterGrpc {
     handle: ArbiterHandle,
+    stop: Stop,
 }
 
 impl ArbiterGrpc {
-    /// The service over `handle`.
-    pub fn new(handle: ArbiterHandle) -> Self {
-        Self { handle }
+    /// The service over `handle`; its streams end when `stop` fires.
+    pub fn new(handle: ArbiterHandle, stop: Stop) -> Self {
+        Self { handle, stop }
     }
 }
 
@@ -68,9 +70,10 @@ impl ts2c_proto::v1::arbiter_server::Arbiter for ArbiterGrpc {
                 }
             }
         });
-        Ok(Response::new(Box::pin(
-            tokio_stream::wrappers::ReceiverStream::new(rx),
-        )))
+        Ok(Response::new(Box::pin(super::until_stopped(
+            rx,
+            self.stop.clone(),
+        ))))
     }
 
     async fn stats(

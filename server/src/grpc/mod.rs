@@ -22,6 +22,7 @@ pub use teacher::TeacherGrpc;
 
 use crate::error::{Result, ServiceError};
 use crate::service::{ArbiterHandle, LearnerHandle, TeacherLink};
+use crate::stop::Stop;
 
 /// tonic's own decode limit, above ours (`wire::MAX_MESSAGE_BYTES`) so that
 /// our check answers with a clear message.
@@ -68,6 +69,30 @@ impl Services {
     }
 }
 
+/// A stream of what `rx` yields that ends when `stop` fires (or `rx` closes).
+fn until_stopped<T: Send + 'static>(
+    mut rx: tokio::sync::mpsc::Receiver<T>,
+    stop: Stop,
+) -> tokio_stream::wrappers::ReceiverStream<T> {
+    let (tx, out) = tokio::sync::mpsc::channel(1);
+    tokio::spawn(async move {
+        let stopped = stop.wait();
+        tokio::pin!(stopped);
+        loop {
+            tokio::select! {
+                item = rx.recv() => {
+                    let Some(item) = item else { break };
+                    if tx.send(item).await.is_err() {
+                        break;
+                    }
+                }
+                () = &mut stopped => break,
+            }
+        }
+    });
+    tokio_stream::wrappers::ReceiverStream::new(out)
+}
+
 /// A reflection builder over our schema that advertises only `names`.
 fn reflection(names: &[&'static str]) -> tonic_reflection::server::Builder<'static> {
     names.iter().fold(
@@ -93,6 +118,13 @@ pub async fn serve(
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<()> {
     let names = services.names();
+    // Long-lived streams (Teacher.Connect, DecideStream) end when the server stops:
+    // graceful shutdown waits for open streams, and a connected teacher never closes its own.
+    let (end_streams, streams_end) = crate::stop::stop_signal();
+    let shutdown = async move {
+        shutdown.await;
+        end_streams.stop();
+    };
     let reflection_err = |e| ServiceError::Internal(format!("reflection: {e}"));
     let reflection_v1 = reflection(&names).build_v1().map_err(reflection_err)?;
     let reflection_v1alpha = reflection(&names).build_v1alpha().map_err(reflection_err)?;
@@ -101,7 +133,7 @@ pub async fn serve(
         Some(handle) => {
             reporter.set_serving::<ArbiterServer<ArbiterGrpc>>().await;
             Some(
-                ArbiterServer::new(ArbiterGrpc::new(handle))
+                ArbiterServer::new(ArbiterGrpc::new(handle, streams_end.clone()))
                     .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
                     .max_encoding_message_size(TRANSPORT_LIMIT_BYTES),
             )
@@ -122,7 +154,10 @@ pub async fn serve(
     let teacher = match services.teacher {
         Some(link) => {
             reporter.set_serving::<TeacherServer<TeacherGrpc>>().await;
-            Some(TeacherServer::new(TeacherGrpc::new(link)))
+            Some(TeacherServer::new(TeacherGrpc::new(
+                link,
+                streams_end.clone(),
+            )))
         }
         None => None,
     };

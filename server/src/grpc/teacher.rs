@@ -8,16 +8,18 @@ use tonic::{Request, Response, Status, Streaming};
 use ts2c_proto::v1 as pb;
 
 use crate::service::{TeacherAsk, TeacherLink};
+use crate::stop::Stop;
 
 /// The `ts2c.v1.Teacher` service.
 pub struct TeacherGrpc {
     link: TeacherLink,
+    stop: Stop,
 }
 
 impl TeacherGrpc {
-    /// The service over `link`.
-    pub fn new(link: TeacherLink) -> Self {
-        Self { link }
+    /// The service over `link`; its streams end when `stop` fires.
+    pub fn new(link: TeacherLink, stop: Stop) -> Self {
+        Self { link, stop }
     }
 }
 
@@ -62,7 +64,7 @@ impl ts2c_proto::v1::teacher_server::Teacher for TeacherGrpc {
             link.detach(conn_id);
             tracing::info!(conn_id, "external teacher gone; the fallback drives");
         });
-        let queries = tokio_stream::wrappers::ReceiverStream::new(rx).map(|ask| Ok(query(ask)));
+        let queries = super::until_stopped(rx, self.stop.clone()).map(|ask| Ok(query(ask)));
         Ok(Response::new(Box::pin(queries)))
     }
 }
