@@ -171,7 +171,12 @@ fn three_processes_train_pendulum_over_zenoh_on_loopback() {
     a.expect_success(Duration::from_secs(30));
 
     assert_eq!(field(&worker_out, "steps"), 1200.0);
-    assert!(field(&worker_out, "takeovers_after_warmup") >= 0.0);
+    let after = field(&worker_out, "steps_after_warmup");
+    assert!(after > 0.0, "the worker ran past warmup");
+    assert!(
+        field(&worker_out, "takeovers_after_warmup") <= after,
+        "takeovers after warmup are counted among the steps after warmup"
+    );
     assert!(
         field(&worker_out, "policy_version") > 0.0,
         "policies reach the worker"
