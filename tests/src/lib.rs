@@ -50,6 +50,54 @@ pub async fn start_arbiter(config: ArbiterConfig) -> ArbiterServerGuard {
     }
 }
 
+/// An arbiter guarded by an external teacher, served over gRPC on loopback
+/// until the test ends: run `run_id`, obs 3 / act 1, the `always` rule (the
+/// teacher drives every state), asking the teacher that dials in on the
+/// returned link within `deadline` and braking with `fallback` when it cannot.
+pub async fn start_arbiter_with_teacher(
+    run_id: &str,
+    deadline: Duration,
+    fallback: Vec<f32>,
+) -> (ts2c_server::service::TeacherLink, ArbiterHandle, SocketAddr) {
+    let config = ArbiterConfig {
+        run_id: run_id.into(),
+        obs_dim: 3,
+        act_dim: 1,
+        rule: ts2c_core::RuleConfig::Always,
+        ensemble: ts2c_core::EnsembleConfig {
+            members: 2,
+            hidden: vec![8],
+            ..ts2c_core::EnsembleConfig::default()
+        },
+        warmup_steps: 0,
+        replay_capacity: 10,
+        ..ArbiterConfig::default()
+    };
+    let link = ts2c_server::service::TeacherLink::default();
+    let handle = ArbiterHandle::spawn(
+        Arbiter::new(config, None).expect("arbiter config"),
+        Duration::from_secs(5),
+    )
+    .expect("arbiter thread")
+    .with_external_teacher(
+        link.clone(),
+        ts2c_server::service::ExternalTeacherConfig {
+            deadline,
+            fallback: Some(fallback),
+        },
+    )
+    .expect("fallback fits");
+    let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
+        .await
+        .expect("bind loopback");
+    tokio::spawn(ts2c_server::grpc::serve(
+        ts2c_server::grpc::Services::arbiter(handle.clone()),
+        listener,
+        std::future::pending(),
+    ));
+    (link, handle, addr)
+}
+
 /// A learner served over gRPC in this process.
 pub async fn start_learner(
     config: ts2c_server::roles::learner::LearnerConfig,

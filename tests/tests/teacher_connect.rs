@@ -4,11 +4,9 @@
 use std::time::{Duration, Instant};
 
 use ts2c_client::{ExternalTeacher, RemoteEnv, connect};
-use ts2c_core::{EnsembleConfig, RuleConfig};
 use ts2c_proto::v1 as pb;
-use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig};
 use ts2c_server::service::TeacherLink;
-use ts2c_server::service::{ArbiterHandle, ExternalTeacherConfig};
+use ts2c_tests::start_arbiter_with_teacher;
 
 const DEADLINE: Duration = Duration::from_millis(50);
 const BRAKE: [f32; 1] = [-0.5];
@@ -35,43 +33,10 @@ async fn wait_until(what: &str, mut cond: impl FnMut() -> bool) {
     }
 }
 
-/// An arbiter for `run_id` (obs 3, act 1, the `always` rule) whose teacher
-/// dials in on the returned link, falling back to [`BRAKE`] after [`DEADLINE`];
-/// served over gRPC on loopback at the returned URL until the test ends.
+/// An arbiter for `run_id` whose teacher dials in on the returned link,
+/// falling back to [`BRAKE`] after [`DEADLINE`], at the returned URL.
 async fn start_arbiter(run_id: &str) -> (TeacherLink, String) {
-    let config = ArbiterConfig {
-        run_id: run_id.into(),
-        obs_dim: 3,
-        act_dim: 1,
-        rule: RuleConfig::Always,
-        ensemble: EnsembleConfig {
-            members: 2,
-            hidden: vec![8],
-            ..EnsembleConfig::default()
-        },
-        warmup_steps: 0,
-        replay_capacity: 10,
-        ..ArbiterConfig::default()
-    };
-    let link = TeacherLink::default();
-    let handle = ArbiterHandle::spawn(Arbiter::new(config, None).unwrap(), Duration::from_secs(5))
-        .unwrap()
-        .with_external_teacher(
-            link.clone(),
-            ExternalTeacherConfig {
-                deadline: DEADLINE,
-                fallback: Some(BRAKE.to_vec()),
-            },
-        )
-        .unwrap();
-    let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
-        .await
-        .unwrap();
-    tokio::spawn(ts2c_server::grpc::serve(
-        ts2c_server::grpc::Services::arbiter(handle),
-        listener,
-        std::future::pending(),
-    ));
+    let (link, _, addr) = start_arbiter_with_teacher(run_id, DEADLINE, BRAKE.to_vec()).await;
     (link, format!("http://{addr}"))
 }
 

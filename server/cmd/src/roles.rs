@@ -87,6 +87,21 @@ fn say(role: &'static str) -> impl FnMut(Progress<'_>) {
     }
 }
 
+/// Serves `services` over gRPC on `addr` until `stop`, when an address is given.
+async fn serve_grpc(
+    addr: Option<std::net::SocketAddr>,
+    services: Services,
+    stop: &ts2c_server::stop::Stop,
+    role: &str,
+) -> anyhow::Result<Option<assembly::RoleTask>> {
+    let Some(addr) = addr else {
+        return Ok(None);
+    };
+    let (local, task) = assembly::start_grpc(addr, services, stop).await?;
+    eprintln!("[ts2c {role}] gRPC on {local}");
+    Ok(Some(task))
+}
+
 pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
     let cfg = args.role.config.load()?;
     cli::runtime()?.block_on(async {
@@ -95,15 +110,8 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
         let arbiter =
             assembly::start_arbiter(&session, &cfg, !args.fresh, &stop, &mut say("arbiter"))
                 .context("starting the arbiter")?;
-        let grpc = match args.grpc {
-            None => None,
-            Some(addr) => {
-                let services = Services::arbiter(arbiter.handle.clone());
-                let (local, task) = assembly::start_grpc(addr, services, &stop).await?;
-                eprintln!("[ts2c arbiter] gRPC on {local}");
-                Some(task)
-            }
-        };
+        let services = Services::arbiter(arbiter.handle.clone());
+        let grpc = serve_grpc(args.grpc, services, &stop, "arbiter").await?;
         eprintln!(
             "[ts2c arbiter] run {} on zenoh (listen {:?}, connect {:?})",
             cfg.name, args.role.listen, args.role.connect
@@ -137,18 +145,11 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
         let (stop_all, stop) = stop_signal();
         let learner = assembly::start_learner(&session, &cfg, !args.fresh, &stop, &mut say("learner"))
             .context("starting the learner")?;
-        let grpc = match args.grpc {
-            None => None,
-            Some(addr) => {
-                let services = Services {
-                    learner: Some(learner.handle.clone()),
-                    ..Services::default()
-                };
-                let (local, task) = assembly::start_grpc(addr, services, &stop).await?;
-                eprintln!("[ts2c learner] gRPC on {local}");
-                Some(task)
-            }
+        let services = Services {
+            learner: Some(learner.handle.clone()),
+            ..Services::default()
         };
+        let grpc = serve_grpc(args.grpc, services, &stop, "learner").await?;
         eprintln!(
             "[ts2c learner] run {} on zenoh (listen {:?}, connect {:?})",
             cfg.name, args.role.listen, args.role.connect

@@ -3,48 +3,13 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use ts2c_core::{EnsembleConfig, RuleConfig};
 use ts2c_proto::v1 as pb;
-use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig};
-use ts2c_server::service::TeacherLink;
-use ts2c_server::service::{ArbiterHandle, ExternalTeacherConfig};
 use ts2c_sim::pendulum_teacher::PendulumTeacher;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn teacher_process_answers_then_the_fallback_takes_over_when_it_is_killed() {
-    let config = ArbiterConfig {
-        run_id: "p".into(),
-        obs_dim: 3,
-        act_dim: 1,
-        rule: RuleConfig::Always,
-        ensemble: EnsembleConfig {
-            members: 2,
-            hidden: vec![8],
-            ..EnsembleConfig::default()
-        },
-        warmup_steps: 0,
-        replay_capacity: 10,
-        ..ArbiterConfig::default()
-    };
-    let link = TeacherLink::default();
-    let handle = ArbiterHandle::spawn(Arbiter::new(config, None).unwrap(), Duration::from_secs(5))
-        .unwrap()
-        .with_external_teacher(
-            link.clone(),
-            ExternalTeacherConfig {
-                deadline: Duration::from_millis(500),
-                fallback: Some(vec![-1.0]),
-            },
-        )
-        .unwrap();
-    let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
-        .await
-        .unwrap();
-    tokio::spawn(ts2c_server::grpc::serve(
-        ts2c_server::grpc::Services::arbiter(handle.clone()),
-        listener,
-        std::future::pending(),
-    ));
+    let (link, handle, addr) =
+        ts2c_tests::start_arbiter_with_teacher("p", Duration::from_millis(500), vec![-1.0]).await;
     let mut child = Command::new(env!("CARGO_BIN_EXE_ts2c"))
         .args([
             "teacher",

@@ -7,6 +7,7 @@
 //! with the environment (a rule-based driver reading the scene), its action
 //! arrives in the query; otherwise the arbiter's hosted policy answers.
 
+use std::borrow::Cow;
 use std::path::Path;
 
 use rand::{Rng, SeedableRng};
@@ -129,6 +130,9 @@ pub struct ArbiterCounters {
     /// States where the fallback drove for a late or absent external teacher.
     pub fallbacks: u64,
 }
+
+/// `[batch, K, act_dim]` samples of a K-sample rule: the query's, or drawn here.
+type Samples<'q> = Cow<'q, [f32]>;
 
 /// Teacher, ensemble and rule.
 pub struct Arbiter {
@@ -277,14 +281,14 @@ impl Arbiter {
     /// After warmup: the rule decides each state from the ensemble; the
     /// behaviour action is `a_t` on takeover, else `a_s`.
     fn rule_decisions(&mut self, q: &DecideQuery, teacher: &[f32]) -> Result<Vec<ArbiterDecision>> {
-        let (student_samples, teacher_samples) = self.samples(q, teacher);
+        let samples = self.samples(q, teacher);
         let query = DecisionQuery {
             batch: q.batch,
             obs: &q.obs,
             student_action: &q.student_action,
             teacher_action: teacher,
-            student_samples: student_samples.as_deref(),
-            teacher_samples: teacher_samples.as_deref(),
+            student_samples: samples.as_ref().map(|(s, _)| &**s),
+            teacher_samples: samples.as_ref().map(|(_, t)| &**t),
             teacher_std: None,
         };
         self.rule
@@ -304,27 +308,29 @@ impl Arbiter {
             .collect())
     }
 
-    /// The K samples of a K-sample rule: given in the query, or drawn around the proposals.
-    fn samples(
+    /// The student's and the teacher's K samples of a K-sample rule: given in
+    /// the query (borrowed), or drawn around the proposals.
+    fn samples<'q>(
         &mut self,
-        q: &DecideQuery,
+        q: &'q DecideQuery,
         teacher: &[f32],
-    ) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
+    ) -> Option<(Samples<'q>, Samples<'q>)> {
         let k = self.config.rule.samples();
         if k == 0 {
-            return (None, None);
+            return None;
         }
         let (ad, std) = (self.config.act_dim, self.config.sample_std);
-        let draw = |given: &Option<Vec<f32>>, around: &[f32], rng: &mut ChaCha8Rng| {
-            given.clone().unwrap_or_else(|| {
+        let draw = |given: &'q Option<Vec<f32>>, around: &[f32], rng: &mut ChaCha8Rng| match given {
+            Some(given) => Cow::Borrowed(given.as_slice()),
+            None => {
                 let mut out = Vec::new();
                 gaussian_samples(around, ad, std, k, rng, &mut out);
-                out
-            })
+                Cow::Owned(out)
+            }
         };
         let student = draw(&q.student_samples, &q.student_action, &mut self.rng);
         let teacher = draw(&q.teacher_samples, teacher, &mut self.rng);
-        (Some(student), Some(teacher))
+        Some((student, teacher))
     }
 
     /// Feeds one transition to the ensemble's store and, while the ensemble

@@ -4,7 +4,7 @@
 use ts2c_core::{Branch, Decision};
 use ts2c_proto::v1 as pb;
 
-use super::{check_floats, check_run, check_unit};
+use super::{check_count, check_floats, check_run, check_unit};
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::{ArbiterDecision, DecideQuery};
 use crate::service::{ArbiterHandle, DecideOutcome, Limits};
@@ -36,15 +36,7 @@ pub fn checked_query(req: &pb::DecideRequest, handle: &ArbiterHandle) -> Result<
 pub fn query(req: &pb::DecideRequest, run_id: &str, limits: Limits) -> Result<DecideQuery> {
     check_run(&req.run_id, run_id, "arbiter")?;
     let n = req.items.len();
-    if n == 0 {
-        return Err(ServiceError::InvalidArgument("empty batch".into()));
-    }
-    if n > limits.max_batch {
-        return Err(ServiceError::ResourceExhausted(format!(
-            "batch of {n} items exceeds the limit of {}",
-            limits.max_batch
-        )));
-    }
+    check_count(n, limits.max_batch, "batch", "items")?;
     let (od, ad) = (limits.obs_dim, limits.act_dim);
     let first = &req.items[0];
     let k_student = first.student_samples.len() / ad.max(1);
@@ -209,8 +201,6 @@ pub fn outcome(resp: pb::DecideResponse, batch: usize, act_dim: usize) -> Result
                 warmup: resp.warmup,
                 fallback: d.reason == REASON_FALLBACK,
                 decision: Decision {
-                    takeover: d.takeover,
-                    branch,
                     mean_dq: Some(d.mean_dq),
                     q_teacher_mean: Some(d.q_teacher_mean),
                     q_student_mean: Some(d.q_student_mean),

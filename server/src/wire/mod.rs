@@ -77,6 +77,19 @@ pub fn check_worker_id(id: &str) -> Result<()> {
     }
 }
 
+/// Checks that a `kind` (batch, push) of `n` `unit`s is neither empty nor over `max`.
+fn check_count(n: usize, max: usize, kind: &str, unit: &str) -> Result<()> {
+    if n == 0 {
+        return Err(ServiceError::InvalidArgument(format!("empty {kind}")));
+    }
+    if n > max {
+        return Err(ServiceError::ResourceExhausted(format!(
+            "{kind} of {n} {unit} exceeds the limit of {max}"
+        )));
+    }
+    Ok(())
+}
+
 /// Checks `v` of item `index` has `want` finite values.
 fn check_floats(what: &str, index: usize, v: &[f32], want: usize) -> Result<()> {
     if v.len() != want {

@@ -3,7 +3,7 @@
 
 use ts2c_proto::v1 as pb;
 
-use super::{check_floats, check_run, check_unit, check_worker_id};
+use super::{check_count, check_floats, check_run, check_unit, check_worker_id};
 use crate::error::{Result, ServiceError};
 use crate::roles::transition::OwnedTransition;
 use crate::service::{LearnerHandle, Limits};
@@ -38,16 +38,12 @@ pub fn transitions(
     limits: Limits,
 ) -> Result<Vec<OwnedTransition>> {
     check_run(&req.run_id, run_id, "learner")?;
-    let n = req.transitions.len();
-    if n == 0 {
-        return Err(ServiceError::InvalidArgument("empty push".into()));
-    }
-    if n > limits.max_batch {
-        return Err(ServiceError::ResourceExhausted(format!(
-            "push of {n} transitions exceeds the limit of {}",
-            limits.max_batch
-        )));
-    }
+    check_count(
+        req.transitions.len(),
+        limits.max_batch,
+        "push",
+        "transitions",
+    )?;
     if !req.worker_id.is_empty() {
         check_worker_id(&req.worker_id)?;
     }
