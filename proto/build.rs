@@ -16,8 +16,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     std::fs::write(out.join("ts2c_descriptor.bin"), fds.encode_to_vec())?;
     // No generated `Client::connect(addr)`: it would clash with the rpc
     // `Teacher.Connect`; clients are built from a `Channel` with `new`.
+    // Decode errors are INVALID_ARGUMENT and counted (see src/codec.rs).
     tonic_prost_build::configure()
         .build_transport(false)
+        .codec_path("crate::codec::Ts2cCodec")
         .compile_fds(fds)?;
     Ok(())
 }

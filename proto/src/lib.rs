@@ -5,9 +5,10 @@
 //! The same messages are the gRPC payloads and the zenoh payloads. Generated
 //! code stays in [`v1`]; conversions to domain types live with the services.
 
-#![allow(missing_docs, unreachable_pub)] // generated code
+pub mod codec;
 
-/// The `ts2c.v1` package.
+/// The `ts2c.v1` package (generated code).
+#[allow(missing_docs, unreachable_pub)]
 pub mod v1 {
     tonic::include_proto!("ts2c.v1");
 }

@@ -264,3 +264,66 @@ async fn health_and_reflection_are_served() {
         "{names:?}"
     );
 }
+
+/// Sends its bytes as they are: a client that does not speak protobuf.
+#[derive(Clone, Default)]
+struct RawCodec;
+
+struct RawEncoder;
+
+impl tonic::codec::Encoder for RawEncoder {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+
+    fn encode(
+        &mut self,
+        item: Vec<u8>,
+        dst: &mut tonic::codec::EncodeBuf<'_>,
+    ) -> Result<(), tonic::Status> {
+        bytes::BufMut::put_slice(dst, &item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = pb::DecideResponse;
+    type Encoder = RawEncoder;
+    type Decoder = tonic_prost::ProstDecoder<pb::DecideResponse>;
+
+    fn encoder(&mut self) -> RawEncoder {
+        RawEncoder
+    }
+
+    fn decoder(&mut self) -> Self::Decoder {
+        tonic_prost::ProstDecoder::default()
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_body_that_is_not_protobuf_is_an_invalid_argument_and_counted() {
+    let server = start_arbiter(config(0)).await;
+    let ch = channel(server.addr).await;
+    let before = ts2c_proto::codec::undecodable_messages();
+    let mut raw = tonic::client::Grpc::new(ch.clone());
+    raw.ready().await.unwrap();
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static("/ts2c.v1.Arbiter/Decide");
+    // 0xff starts a field with wire type 7, which protobuf does not have.
+    let status = raw
+        .unary(tonic::Request::new(vec![0xff; 16]), path, RawCodec)
+        .await
+        .expect_err("not protobuf");
+    assert_eq!(status.code(), Code::InvalidArgument, "{status:?}");
+    assert!(
+        status.message().contains("not a DecideRequest"),
+        "{status:?}"
+    );
+    let stats = ArbiterClient::new(ch)
+        .stats(pb::StatsRequest {
+            run_id: "test".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(stats.undecodable > before, "counted: {stats:?}");
+}

@@ -5,12 +5,13 @@
 
 use std::time::Duration;
 
-use super::assembly::{self, joined};
+use super::assembly::{self, RoleTask, joined};
 use super::config::TrainConfig;
 use super::recorder::{self, Progress};
 use super::report::RunReport;
 use crate::error::{Result, ServiceError};
 use crate::grpc::Services;
+use crate::roles::worker::WorkerCounters;
 use crate::zenoh::open_session;
 
 /// How long a worker may take to stop once the run is over.
@@ -64,9 +65,28 @@ pub async fn train(
         ))),
     };
     stop_all.stop();
-    let mut first_error = recorded.as_ref().err().map(ToString::to_string);
+    let first_error =
+        join_roles(workers, arbiter.task, learner.task, grpc, recorded.is_err()).await;
+    let _ = session.close().await;
+    match (recorded, first_error) {
+        (Ok(report), None) => Ok(report),
+        (Err(e), _) => Err(e),
+        (Ok(_), Some(e)) => Err(ServiceError::Internal(e)),
+    }
+}
+
+/// Waits for every role of the run to stop (aborting the workers when the run
+/// failed); returns the first error any of them reported.
+async fn join_roles(
+    workers: Vec<RoleTask<WorkerCounters>>,
+    arbiter: RoleTask,
+    learner: RoleTask,
+    grpc: Option<RoleTask>,
+    failed: bool,
+) -> Option<String> {
+    let mut first_error = None;
     for w in workers {
-        if recorded.is_err() {
+        if failed {
             w.abort();
         }
         let stopped = tokio::time::timeout(WORKER_STOP_WAIT, joined(w)).await;
@@ -78,7 +98,7 @@ pub async fn train(
             first_error.get_or_insert(e);
         }
     }
-    for (name, task) in [("arbiter", arbiter.task), ("learner", learner.task)] {
+    for (name, task) in [("arbiter", arbiter), ("learner", learner)] {
         if let Err(e) = joined(task).await {
             first_error.get_or_insert(format!("{name}: {e}"));
         }
@@ -86,10 +106,5 @@ pub async fn train(
     if let Some(task) = grpc {
         let _ = joined(task).await;
     }
-    let _ = session.close().await;
-    match (recorded, first_error) {
-        (Ok(report), None) => Ok(report),
-        (Err(e), _) => Err(e),
-        (Ok(_), Some(e)) => Err(ServiceError::Internal(e)),
-    }
+    first_error
 }

@@ -102,32 +102,15 @@ impl TeacherLink {
         deadline: Duration,
     ) -> Option<Vec<f32>> {
         let query_id = self.next_id.fetch_add(1, Ordering::Relaxed);
-        let (tx, rx) = oneshot::channel();
-        let sent = {
-            let Ok(mut guard) = self.current.lock() else {
-                return None;
-            };
-            match guard.as_mut() {
-                Some(conn) => {
-                    let q = TeacherAsk {
-                        query_id,
-                        obs: obs.to_vec(),
-                        batch,
-                        deadline,
-                    };
-                    let ok = conn.queries.try_send(q).is_ok();
-                    if ok {
-                        conn.pending.insert(query_id, tx);
-                    }
-                    ok
-                }
-                None => false,
-            }
-        };
-        if !sent {
+        let Some(rx) = self.send(TeacherAsk {
+            query_id,
+            obs: obs.to_vec(),
+            batch,
+            deadline,
+        }) else {
             self.tally.absent.fetch_add(1, Ordering::Relaxed);
             return None;
-        }
+        };
         match tokio::time::timeout(deadline, rx).await {
             Ok(Ok(action)) => {
                 let valid = action.len() == batch * act_dim
@@ -155,6 +138,18 @@ impl TeacherLink {
                 None
             }
         }
+    }
+
+    /// Queues `ask` on the connected teacher's stream; the receiver gets its
+    /// answer. `None` when no teacher is connected or its queue is full.
+    fn send(&self, ask: TeacherAsk) -> Option<oneshot::Receiver<Vec<f32>>> {
+        let mut guard = self.current.lock().ok()?;
+        let conn = guard.as_mut()?;
+        let (tx, rx) = oneshot::channel();
+        let query_id = ask.query_id;
+        conn.queries.try_send(ask).ok()?;
+        conn.pending.insert(query_id, tx);
+        Some(rx)
     }
 
     /// Makes the teacher behind `queries` the connected one (it replaces any

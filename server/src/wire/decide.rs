@@ -53,48 +53,62 @@ pub fn query(req: &pb::DecideRequest, run_id: &str, limits: Limits) -> Result<De
         fallback: false,
     };
     for (i, item) in req.items.iter().enumerate() {
-        check_floats("obs", i, &item.obs, od)?;
-        check_floats("student_action", i, &item.student_action, ad)?;
-        check_unit("student_action", i, &item.student_action)?;
-        q.obs.extend_from_slice(&item.obs);
-        q.student_action.extend_from_slice(&item.student_action);
-        let optional = [
-            (
-                "teacher_action",
-                &item.teacher_action,
-                &mut q.teacher_action,
-                1,
-            ),
-            (
-                "student_samples",
-                &item.student_samples,
-                &mut q.student_samples,
-                k_student,
-            ),
-            (
-                "teacher_samples",
-                &item.teacher_samples,
-                &mut q.teacher_samples,
-                k_teacher,
-            ),
-        ];
-        for (name, got, dst, k) in optional {
-            let Some(dst) = dst else {
-                if got.is_empty() {
-                    continue;
-                }
-                return Err(ServiceError::InvalidArgument(format!(
-                    "item {i}: {name} given, but item 0 has none (all items or none)"
-                )));
-            };
-            check_floats(name, i, got, k * ad)?;
-            if name == "teacher_action" {
-                check_unit(name, i, got)?;
-            }
-            dst.extend_from_slice(got);
-        }
+        append_item(&mut q, i, item, limits, [k_student, k_teacher])?;
     }
     Ok(q)
+}
+
+/// Checks item `i` and appends it to `q`; `k` is the sample count of the
+/// student and the teacher (from item 0).
+fn append_item(
+    q: &mut DecideQuery,
+    i: usize,
+    item: &pb::DecideItem,
+    limits: Limits,
+    [k_student, k_teacher]: [usize; 2],
+) -> Result<()> {
+    let (od, ad) = (limits.obs_dim, limits.act_dim);
+    check_floats("obs", i, &item.obs, od)?;
+    check_floats("student_action", i, &item.student_action, ad)?;
+    check_unit("student_action", i, &item.student_action)?;
+    q.obs.extend_from_slice(&item.obs);
+    q.student_action.extend_from_slice(&item.student_action);
+    let optional = [
+        (
+            "teacher_action",
+            &item.teacher_action,
+            &mut q.teacher_action,
+            1,
+        ),
+        (
+            "student_samples",
+            &item.student_samples,
+            &mut q.student_samples,
+            k_student,
+        ),
+        (
+            "teacher_samples",
+            &item.teacher_samples,
+            &mut q.teacher_samples,
+            k_teacher,
+        ),
+    ];
+    for (name, got, dst, k) in optional {
+        let Some(dst) = dst else {
+            if got.is_empty() {
+                continue;
+            }
+            return Err(ServiceError::InvalidArgument(format!(
+                "item {i}: {name} given, but item 0 has none (all items or none)"
+            )));
+        };
+        check_floats(name, i, got, k * ad)?;
+        if name == "teacher_action" {
+            check_unit(name, i, got)?;
+        }
+        dst.extend_from_slice(got);
+    }
+    Ok(())
 }
 
 /// The request a worker sends for `q`.

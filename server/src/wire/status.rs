@@ -41,6 +41,7 @@ pub fn learner_stats(s: &LearnerStatus, finished: bool) -> pb::LearnerStats {
         policy_version: c.policy_version,
         updates_owed: s.updates_owed,
         finished,
+        undecodable: ts2c_proto::codec::undecodable_messages(),
     }
 }
 
@@ -61,5 +62,6 @@ pub fn arbiter_stats(s: &ArbiterStatus) -> pb::ArbiterStats {
         teacher_absent: t.absent,
         teacher_invalid: t.invalid,
         teacher_connections: t.connections,
+        undecodable: ts2c_proto::codec::undecodable_messages(),
     }
 }

@@ -140,6 +140,7 @@ async fn ensemble_alone(budget: Duration) -> anyhow::Result<Vec<Figure>> {
 /// zenoh: the arbiter's session listens, the worker's connects, over TCP loopback.
 async fn over_zenoh(handle: &ArbiterHandle, budget: Duration) -> anyhow::Result<Vec<Figure>> {
     let (arbiter_session, worker_session) = open_loopback_pair().await?;
+    let (arbiter_echo, worker_echo) = (arbiter_session.clone(), worker_session.clone());
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let served = handle.clone();
     let server = tokio::spawn(async move {
@@ -159,9 +160,69 @@ async fn over_zenoh(handle: &ArbiterHandle, budget: Duration) -> anyhow::Result<
         Ok(())
     })
     .await?;
+    let mut out = figures("decide_zenoh_b16", &lat, true);
+    out.extend(zenoh_echo(&arbiter_echo, &worker_echo, budget).await?);
     let _ = stop.send(());
     server.await??;
-    Ok(figures("decide_zenoh_b16", &lat, true))
+    Ok(out)
+}
+
+/// The transport alone: a query carrying a 16-state `DecideRequest`, answered
+/// on zenoh's thread at once with a 16-decision `DecideResponse` (the floor
+/// under `decide_zenoh_b16`).
+async fn zenoh_echo(
+    server: &zenoh::Session,
+    client: &zenoh::Session,
+    budget: Duration,
+) -> anyhow::Result<Vec<Figure>> {
+    use prost::Message;
+    let key = "ts2c/bench/echo";
+    let answer = pb::DecideResponse {
+        decisions: (0..16)
+            .map(|_| pb::Decision {
+                action: vec![0.1, -0.2],
+                teacher_action: vec![0.3, 0.0],
+                reason: "student".into(),
+                ..Default::default()
+            })
+            .collect(),
+        ..Default::default()
+    }
+    .encode_to_vec();
+    let queryable = server
+        .declare_queryable(key)
+        .callback(move |query| {
+            use zenoh::Wait;
+            let _ = query.reply(query.key_expr().clone(), answer.clone()).wait();
+        })
+        .await
+        .map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
+    let payload = request(16).encode_to_vec();
+    let ask = || async {
+        let replies = client
+            .get(key)
+            .payload(payload.clone())
+            .timeout(Duration::from_secs(2))
+            .await
+            .map_err(|e| anyhow::anyhow!("query {key}: {e}"))?;
+        replies
+            .recv_async()
+            .await
+            .map_err(|e| anyhow::anyhow!("no echo: {e}"))?;
+        anyhow::Ok(())
+    };
+    for _ in 0..100 {
+        if ask().await.is_ok() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let lat = latencies(budget, ask).await?;
+    queryable
+        .undeclare()
+        .await
+        .map_err(|e| anyhow::anyhow!("undeclaring {key}: {e}"))?;
+    Ok(figures("zenoh_echo_b16", &lat, true))
 }
 
 /// gRPC over a loopback connection: unary at batch 1 and 16, and `DecideStream` at 16.
