@@ -22,6 +22,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Print the resolved run config (defaults, `--config FILE`, `--set` overrides) as TOML.
+    Config(cli::ConfigArgs),
     /// Measure speed (one JSON object per line with --json).
     Bench(bench::BenchArgs),
     /// Score a built-in teacher or a policy checkpoint on held-out seeds.
@@ -54,6 +56,7 @@ fn run() -> anyhow::Result<ExitCode> {
         .with_writer(std::io::stderr)
         .init();
     match cli.command {
+        Command::Config(args) => print!("{}", toml::to_string_pretty(&args.load()?)?),
         Command::Bench(args) => bench::run(&args)?,
         Command::Eval(args) => eval::run(&args)?,
         Command::Render(args) => render::run(&args)?,

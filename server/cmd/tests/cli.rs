@@ -195,3 +195,53 @@ fn bench_prints_the_contract_fields() {
     assert_eq!(sim[0]["bench"], "driving_steps_per_s");
     assert_eq!(sim[1]["bench"], "driving_reset_ms");
 }
+
+/// `key = value` for every leaf of `table`, keys dotted.
+fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<(String, toml::Value)>) {
+    for (k, v) in table {
+        let key = format!("{prefix}{k}");
+        match v {
+            toml::Value::Table(t) => flatten(&format!("{key}."), t, out),
+            v => out.push((key, v.clone())),
+        }
+    }
+}
+
+#[test]
+fn readme_configuration_reference_matches_the_defaults() {
+    let out = ts2c(&["config"]);
+    assert!(out.status.success(), "{out:?}");
+    let defaults: toml::Table = String::from_utf8_lossy(&out.stdout).parse().unwrap();
+    let mut fields = Vec::new();
+    flatten("", &defaults, &mut fields);
+    let readme =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../README.md")).unwrap();
+    let section = readme
+        .split("## Configuration reference")
+        .nth(1)
+        .expect("README has a configuration reference");
+    let rows: Vec<(String, String)> = section
+        .lines()
+        .filter_map(|l| {
+            let cells: Vec<&str> = l.split(" | ").collect();
+            let key = cells.first()?.strip_prefix("| `")?.strip_suffix('`')?;
+            Some((key.to_string(), cells.get(1)?.trim_matches('`').to_string()))
+        })
+        .collect();
+    for (key, value) in &fields {
+        let Some((_, cell)) = rows.iter().find(|(k, _)| k == key) else {
+            panic!("README's configuration reference has no row for `{key}`");
+        };
+        let documented: toml::Table = format!("v = {cell}")
+            .parse()
+            .unwrap_or_else(|e| panic!("README's default of `{key}` is not TOML: {cell} ({e})"));
+        assert_eq!(&documented["v"], value, "README's default of `{key}`");
+    }
+    for (key, cell) in &rows {
+        let known = fields.iter().any(|(k, _)| k == key);
+        assert!(
+            known || cell == "unset",
+            "README documents `{key}`, which the config does not have"
+        );
+    }
+}

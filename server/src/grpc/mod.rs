@@ -129,38 +129,28 @@ pub async fn serve(
     let reflection_v1 = reflection(&names).build_v1().map_err(reflection_err)?;
     let reflection_v1alpha = reflection(&names).build_v1alpha().map_err(reflection_err)?;
     let (reporter, health) = tonic_health::server::health_reporter();
-    let arbiter = match services.arbiter {
-        Some(handle) => {
-            reporter.set_serving::<ArbiterServer<ArbiterGrpc>>().await;
-            Some(
-                ArbiterServer::new(ArbiterGrpc::new(handle, streams_end.clone()))
-                    .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
-                    .max_encoding_message_size(TRANSPORT_LIMIT_BYTES),
-            )
-        }
-        None => None,
-    };
-    let learner = match services.learner {
-        Some(handle) => {
-            reporter.set_serving::<LearnerServer<LearnerGrpc>>().await;
-            Some(
-                LearnerServer::new(LearnerGrpc::new(handle))
-                    .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
-                    .max_encoding_message_size(TRANSPORT_LIMIT_BYTES),
-            )
-        }
-        None => None,
-    };
-    let teacher = match services.teacher {
-        Some(link) => {
-            reporter.set_serving::<TeacherServer<TeacherGrpc>>().await;
-            Some(TeacherServer::new(TeacherGrpc::new(
-                link,
-                streams_end.clone(),
-            )))
-        }
-        None => None,
-    };
+    if services.arbiter.is_some() {
+        reporter.set_serving::<ArbiterServer<ArbiterGrpc>>().await;
+    }
+    if services.learner.is_some() {
+        reporter.set_serving::<LearnerServer<LearnerGrpc>>().await;
+    }
+    if services.teacher.is_some() {
+        reporter.set_serving::<TeacherServer<TeacherGrpc>>().await;
+    }
+    let arbiter = services.arbiter.map(|handle| {
+        ArbiterServer::new(ArbiterGrpc::new(handle, streams_end.clone()))
+            .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
+            .max_encoding_message_size(TRANSPORT_LIMIT_BYTES)
+    });
+    let learner = services.learner.map(|handle| {
+        LearnerServer::new(LearnerGrpc::new(handle))
+            .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
+            .max_encoding_message_size(TRANSPORT_LIMIT_BYTES)
+    });
+    let teacher = services
+        .teacher
+        .map(|link| TeacherServer::new(TeacherGrpc::new(link, streams_end.clone())));
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     // No per-request timeout: Teacher.Connect and DecideStream are long-lived
     // streams; unary calls are bounded by the services' own deadlines.
