@@ -79,11 +79,8 @@ fn figures(name: &str, lat: &[f64], p99: bool) -> Vec<Figure> {
 }
 
 pub(crate) fn run(budget: Duration) -> anyhow::Result<Vec<Figure>> {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .context("starting the runtime")?;
+    // The runtime every service of ts2c runs on (two workers), client and server in it.
+    let rt = crate::cli::runtime()?;
     let mut out = rt.block_on(measure(budget))?;
     drop(rt);
     out.extend(train_rate(budget)?);
@@ -161,24 +158,28 @@ async fn over_zenoh(handle: &ArbiterHandle, budget: Duration) -> anyhow::Result<
     })
     .await?;
     let mut out = figures("decide_zenoh_b16", &lat, true);
-    out.extend(zenoh_echo(&arbiter_echo, &worker_echo, budget).await?);
+    for n in [1, 16] {
+        out.extend(zenoh_echo(&arbiter_echo, &worker_echo, n, budget).await?);
+    }
     let _ = stop.send(());
     server.await??;
     Ok(out)
 }
 
-/// The transport alone: a query carrying a 16-state `DecideRequest`, answered
-/// on zenoh's thread at once with a 16-decision `DecideResponse` (the floor
+/// The transport alone: a query carrying an `n`-state `DecideRequest`, answered
+/// on zenoh's thread at once with an `n`-decision `DecideResponse` (the floor
 /// under `decide_zenoh_b16`).
 async fn zenoh_echo(
     server: &zenoh::Session,
     client: &zenoh::Session,
+    n: usize,
     budget: Duration,
 ) -> anyhow::Result<Vec<Figure>> {
     use prost::Message;
-    let key = "ts2c/bench/echo";
+    let key = format!("ts2c/bench/echo{n}");
+    let key = key.as_str();
     let answer = pb::DecideResponse {
-        decisions: (0..16)
+        decisions: (0..n)
             .map(|_| pb::Decision {
                 action: vec![0.1, -0.2],
                 teacher_action: vec![0.3, 0.0],
@@ -197,7 +198,7 @@ async fn zenoh_echo(
         })
         .await
         .map_err(|e| anyhow::anyhow!("declaring {key}: {e}"))?;
-    let payload = request(16).encode_to_vec();
+    let payload = request(n).encode_to_vec();
     let ask = || async {
         let replies = client
             .get(key)
@@ -222,7 +223,7 @@ async fn zenoh_echo(
         .undeclare()
         .await
         .map_err(|e| anyhow::anyhow!("undeclaring {key}: {e}"))?;
-    Ok(figures("zenoh_echo_b16", &lat, true))
+    Ok(figures(&format!("zenoh_echo_b{n}"), &lat, true))
 }
 
 /// gRPC over a loopback connection: unary at batch 1 and 16, and `DecideStream` at 16.
