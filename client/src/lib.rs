@@ -68,7 +68,8 @@ impl RemoteEnv {
         }
     }
 
-    /// Decides one batch of `(obs, student_action)` pairs (teacher actions optional).
+    /// Decides one batch of `(obs, student_action)` pairs (teacher actions optional),
+    /// states this environment is about to step: they count toward the run's warmup.
     ///
     /// # Errors
     /// [`ClientError::Status`] with the arbiter's refusal.
@@ -80,6 +81,7 @@ impl RemoteEnv {
             run_id: self.run_id.clone(),
             worker_id: self.worker_id.clone(),
             items,
+            env_steps: true,
         };
         Ok(self.arbiter.decide(req).await?.into_inner())
     }

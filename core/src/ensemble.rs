@@ -61,7 +61,12 @@ pub type TeacherFn<'a, T> = dyn FnMut(&[T], usize, &mut [T]) + 'a;
 pub enum NextAction<'a, T> {
     /// Ask the teacher at `s'`; the ensemble adds its noise and clips to [-1, 1].
     Teacher(&'a mut TeacherFn<'a, T>),
-    /// Use these recorded actions as they are (`[batch, act_dim]`).
+    /// A programmatic teacher's actions recorded at `s'` (`[batch, act_dim]`):
+    /// the same noise and clipping as [`NextAction::Teacher`], so the target
+    /// follows Eq. 8 whether the teacher is queried here or ran elsewhere.
+    RecordedTeacher(&'a [T]),
+    /// Use these recorded actions as they are (`[batch, act_dim]`): a human
+    /// teacher's, whose own variability is the noise.
     Recorded(&'a [T]),
 }
 
@@ -295,7 +300,7 @@ impl<T: Real> QEnsemble<T> {
     }
 
     /// The shared target `y = r + ((1 - d) gamma) mean_j Qtarget_j(s', a')` for `batch`,
-    /// with `a'` from `next` (noised and clipped when it comes from the teacher).
+    /// with `a'` from `next` (noised and clipped unless it is a human's recorded action).
     ///
     /// # Errors
     /// [`Error::Shape`] when the batch or recorded actions have the wrong size.
@@ -309,16 +314,12 @@ impl<T: Real> QEnsemble<T> {
         }
         let n_act = batch.size * self.act_dim;
         self.next_action.resize(n_act, T::zero());
-        match next {
+        let noisy = match next {
             NextAction::Teacher(teacher) => {
                 teacher(&batch.next_obs, batch.size, &mut self.next_action);
-                let std = self.config.target_noise_std;
-                for a in &mut self.next_action {
-                    let noise: f64 = self.rng.sample(StandardNormal);
-                    *a = (*a + T::of(std * noise)).max(-T::one()).min(T::one());
-                }
+                true
             }
-            NextAction::Recorded(actions) => {
+            NextAction::RecordedTeacher(actions) | NextAction::Recorded(actions) => {
                 if actions.len() != n_act {
                     return Err(Error::Shape(format!(
                         "recorded next actions: {} values, expected {n_act}",
@@ -326,6 +327,14 @@ impl<T: Real> QEnsemble<T> {
                     )));
                 }
                 self.next_action.copy_from_slice(actions);
+                matches!(next, NextAction::RecordedTeacher(_))
+            }
+        };
+        if noisy {
+            let std = self.config.target_noise_std;
+            for a in &mut self.next_action {
+                let noise: f64 = self.rng.sample(StandardNormal);
+                *a = (*a + T::of(std * noise)).max(-T::one()).min(T::one());
             }
         }
         let dims = (self.obs_dim, self.act_dim);
@@ -472,6 +481,38 @@ mod tests {
             .to_vec();
         assert_eq!(asked, 2);
         assert!((y2[0] - y[0]).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_recorded_teacher_action_gets_the_same_target_noise_as_a_queried_one() {
+        let config = EnsembleConfig {
+            members: 2,
+            hidden: vec![4],
+            target_noise_std: 0.5,
+            ..EnsembleConfig::default()
+        };
+        let batch = tiny_batch();
+        let recorded = [0.2, -0.4];
+        let ens = || QEnsemble::<f64>::new(1, 1, config.clone(), 5).unwrap();
+        let (mut a, mut b, mut c) = (ens(), ens(), ens());
+        let mut teacher = |_obs: &[f64], _n: usize, out: &mut [f64]| out.copy_from_slice(&recorded);
+        let queried = a
+            .target(&batch, NextAction::Teacher(&mut teacher))
+            .unwrap()
+            .to_vec();
+        let recorded_teacher = b
+            .target(&batch, NextAction::RecordedTeacher(&recorded))
+            .unwrap()
+            .to_vec();
+        let human = c
+            .target(&batch, NextAction::Recorded(&recorded))
+            .unwrap()
+            .to_vec();
+        assert_eq!(queried, recorded_teacher, "same noise draws, same target");
+        assert!(
+            (human[0] - queried[0]).abs() > 1e-9,
+            "a human's action is used as given: {human:?} vs {queried:?}"
+        );
     }
 
     #[test]

@@ -1,10 +1,11 @@
 //! The arbiter's ensemble trains on the transitions it is fed during warmup,
-//! with a hosted teacher answering at s' and without one (the recorded action).
+//! with a hosted teacher answering at s' and without one (the recorded action);
+//! warmup is counted in the run's own environment steps.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use ts2c_core::{EnsembleConfig, SquashedGaussian, Transition};
-use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig};
+use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig, DecideQuery};
 use ts2c_server::roles::task::HostedTeacher;
 
 fn config() -> ArbiterConfig {
@@ -67,4 +68,72 @@ fn warmup_transitions_train_the_ensemble_with_and_without_a_hosted_teacher() {
     let mut hosted = Arbiter::new(config(), Some(HostedTeacher::Policy(policy))).unwrap();
     feed(&mut hosted, 10);
     assert_eq!(hosted.counters().ensemble_updates, 7);
+}
+
+/// A query of `n` pendulum-shaped states (obs 2, act 1 here), from the run's
+/// envs or from outside.
+fn query(n: usize, env_steps: bool) -> DecideQuery {
+    DecideQuery {
+        batch: n,
+        obs: vec![0.5; n * 2],
+        student_action: vec![0.1; n],
+        episode_step: vec![0; n],
+        teacher_action: Some(vec![0.2; n]),
+        env_steps,
+        ..DecideQuery::default()
+    }
+}
+
+#[test]
+fn warmup_counts_the_runs_env_steps_not_outside_decisions() {
+    let mut arbiter = Arbiter::new(
+        ArbiterConfig {
+            warmup_steps: 10,
+            ..config()
+        },
+        None,
+    )
+    .unwrap();
+    for _ in 0..5 {
+        let d = arbiter.decide(&query(16, false)).unwrap();
+        assert!(d.iter().all(|d| d.warmup), "outside callers see warmup");
+    }
+    assert!(
+        arbiter.in_warmup(),
+        "80 outside decisions leave warmup alone"
+    );
+    arbiter.decide(&query(8, true)).unwrap();
+    assert!(arbiter.in_warmup());
+    let last = arbiter.decide(&query(2, true)).unwrap();
+    assert!(last.iter().all(|d| d.warmup));
+    assert!(!arbiter.in_warmup(), "10 env steps end a warmup of 10");
+    let c = arbiter.counters();
+    assert_eq!((c.decided, c.env_steps), (90, 10));
+    let after = arbiter.decide(&query(1, true)).unwrap();
+    assert!(!after[0].warmup);
+}
+
+#[test]
+fn a_recorded_programmatic_teacher_action_gets_the_target_noise_a_humans_does_not() {
+    let ensemble_after = |noise: f64, human: bool| {
+        let mut cfg = config();
+        cfg.ensemble.target_noise_std = noise;
+        cfg.human_teacher = human;
+        let mut arbiter = Arbiter::new(cfg, None).unwrap();
+        feed(&mut arbiter, 10);
+        let mut v = ts2c_core::EnsembleValues::default();
+        let mut ens = arbiter.ensemble().clone();
+        ens.evaluate(&[0.3, -0.3], &[0.1], 1, &mut v).unwrap();
+        v.mean[0]
+    };
+    assert_ne!(
+        ensemble_after(0.0, false),
+        ensemble_after(0.5, false),
+        "target_noise_std acts on recorded actions"
+    );
+    assert_eq!(
+        ensemble_after(0.0, true),
+        ensemble_after(0.5, true),
+        "a human's recorded action is used as given"
+    );
 }

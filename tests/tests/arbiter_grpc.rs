@@ -46,6 +46,15 @@ fn request(n: usize) -> pb::DecideRequest {
         run_id: "test".into(),
         worker_id: "w0".into(),
         items: (0..n).map(item).collect(),
+        env_steps: false,
+    }
+}
+
+/// `request(n)` for states of the run's own environments (they advance warmup).
+fn env_request(n: usize) -> pb::DecideRequest {
+    pb::DecideRequest {
+        env_steps: true,
+        ..request(n)
     }
 }
 
@@ -86,7 +95,11 @@ async fn remote_client_gets_decisions_for_a_batch() {
 async fn warmup_lets_the_teacher_drive_with_noise() {
     let server = start_arbiter(config(20)).await;
     let mut client = ArbiterClient::new(channel(server.addr).await);
-    let reply = client.decide(request(16)).await.unwrap().into_inner();
+    for _ in 0..3 {
+        let outside = client.decide(request(16)).await.unwrap().into_inner();
+        assert!(outside.warmup, "outside calls leave the schedule alone");
+    }
+    let reply = client.decide(env_request(16)).await.unwrap().into_inner();
     assert!(reply.warmup);
     assert!(
         reply
@@ -99,8 +112,8 @@ async fn warmup_lets_the_teacher_drive_with_noise() {
         reply.decisions.iter().any(|d| d.action[0] != 0.25),
         "noise is added"
     );
-    // 16 + 16 > 20: the second call leaves warmup.
-    let second = client.decide(request(16)).await.unwrap().into_inner();
+    // 16 + 16 > 20 env steps: the second call leaves warmup.
+    let second = client.decide(env_request(16)).await.unwrap().into_inner();
     assert!(
         second.warmup,
         "decided while still in warmup at the call's start"

@@ -53,6 +53,7 @@ async fn worker_batch_decided_over_zenoh_and_bad_input_refused() {
         run_id: "zt".into(),
         worker_id: "w".into(),
         items: (0..16).map(item).collect(),
+        env_steps: false,
     };
     let reply = client
         .decide_when_ready(&req, 100)

@@ -1,5 +1,6 @@
 //! Every example config in deploy/configs/ parses into a valid run config whose
-//! task and rule match its file name, so the documented commands keep working.
+//! task and method match its file name (`<task>-<method>.toml`), so the
+//! documented commands keep working and each file runs what it is named after.
 
 use ts2c_core::RuleConfig;
 use ts2c_server::run::{Task, TrainConfig};
@@ -23,7 +24,7 @@ fn deploy_configs_parse_validate_and_match_their_names() {
             toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         cfg.validate()
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        let (task, rule) = stem.split_once('-').expect("<task>-<rule>.toml");
+        let (task, method) = stem.split_once('-').expect("<task>-<method>.toml");
         assert_eq!(cfg.name, stem, "{stem}: run name");
         assert_eq!(
             cfg.task,
@@ -40,13 +41,22 @@ fn deploy_configs_parse_validate_and_match_their_names() {
             RuleConfig::None => "none",
             RuleConfig::Always => "always",
         };
-        assert_eq!(kind, rule, "{stem}: rule");
+        let penalised = cfg.sac.intervention_penalty > 0.0;
+        let guarded = (kind, cfg.warmup_steps > 0, penalised);
+        let want = match method {
+            "ts2c" => ("ts2c", true, true),
+            "ts2c-action" => ("action", true, true),
+            "importance" => ("importance", true, true),
+            "sac" => ("none", false, false),
+            other => panic!("unknown method {other}"),
+        };
+        assert_eq!(guarded, want, "{stem}: (rule, warmup, penalty)");
         seen.push(stem);
     }
     seen.sort();
     let want: Vec<String> = ["driving", "pendulum"]
         .iter()
-        .flat_map(|t| ["action", "importance", "none", "ts2c"].map(|r| format!("{t}-{r}")))
+        .flat_map(|t| ["importance", "sac", "ts2c", "ts2c-action"].map(|m| format!("{t}-{m}")))
         .collect();
     assert_eq!(seen, want);
 }

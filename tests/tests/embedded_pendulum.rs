@@ -31,7 +31,7 @@ async fn embedded_pendulum_run_flows_end_to_end() {
             batch_size: 64,
             ..EnsembleConfig::default()
         },
-        learning_starts: 200,
+        learning_starts: Some(200),
         max_ahead: 64,
         sync_every: 50,
         eval_every: 400,
@@ -56,10 +56,19 @@ async fn embedded_pendulum_run_flows_end_to_end() {
         "one update per step after learning_starts: {}",
         report.updates
     );
-    assert!(
-        report.penalised_transitions > 0,
-        "warmup takeovers reach the learner as takeover(s')"
+    let d = report.decisions;
+    assert_eq!(
+        (d.warmup, d.steps()),
+        (400, 1200),
+        "warmup is the run's first 400 env steps: {d:?}"
     );
+    assert!(
+        report.penalised_transitions <= d.interventions() + 2,
+        "only the rule's interventions after warmup are penalised (the last step's \
+         decision, one per env, completes without an env step): {} penalised, {d:?}",
+        report.penalised_transitions
+    );
+    assert!(report.train_cost_warmup == 0.0 && report.train_cost_after_warmup == 0.0);
     assert!(
         report.policy_version >= 10
             && report.worker_policy_version > 0
@@ -85,6 +94,10 @@ async fn embedded_pendulum_run_flows_end_to_end() {
     let rows: Vec<&str> = csv.lines().collect();
     assert!(rows[0].starts_with(
         "step,train_reward,train_cost,episode_takeover_rate,test_reward,test_success,test_cost,alpha"
+    ));
+    assert!(rows[0].ends_with(
+        "cost_warmup,cost_after_warmup,decided_warmup,decided_student,decided_value_gap,\
+         decided_uncertainty,decided_action_unlikely,decided_value_range,decided_always,decided_fallback"
     ));
     assert_eq!(rows.len(), 4, "{csv}");
     let report_md = std::fs::read_to_string(dir.join("report.md")).unwrap();

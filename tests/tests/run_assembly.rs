@@ -35,7 +35,7 @@ fn pendulum(name: &str, runs: &std::path::Path) -> TrainConfig {
             batch_size: 8,
             ..EnsembleConfig::default()
         },
-        learning_starts: 100,
+        learning_starts: Some(100),
         eval_every: 300,
         eval_episodes: 1,
         final_eval_episodes: 1,
@@ -214,6 +214,7 @@ async fn the_external_teachers_answers_drive_an_embedded_run() {
             student_action: vec![0.0],
             ..Default::default()
         }],
+        env_steps: false,
     };
     let reply = client.decide(req).await.unwrap().into_inner();
     assert_eq!(reply.decisions[0].teacher_action, vec![0.75]);

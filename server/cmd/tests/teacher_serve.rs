@@ -40,6 +40,7 @@ async fn teacher_process_answers_then_the_fallback_takes_over_when_it_is_killed(
             student_action: vec![0.0],
             ..Default::default()
         }],
+        env_steps: false,
     };
     let query = ts2c_server::wire::decide::checked_query(&req, &handle).unwrap();
     let reply = handle.decide(query.clone()).await.unwrap();

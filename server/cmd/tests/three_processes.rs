@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use ts2c_tests::RoleProcess;
 
-/// A small Pendulum run: warmup 300 steps, then TS2C.
+/// A small Pendulum run: warmup 300 steps, then TS2C (eps1 0).
 fn write_config(dir: &Path, name: &str, total_steps: u64) -> std::path::PathBuf {
     let path = dir.join(format!("{name}.toml"));
     let text = format!(
@@ -31,6 +31,9 @@ grpc = ""
 
 [rule]
 kind = "ts2c"
+# So small an ensemble after 300 steps sees no gap of the paper's 1.2: intervene
+# wherever the teacher's value is higher, so takeover(s') has something to flow.
+eps1 = 0.0
 
 [sac]
 hidden = [32, 32]
@@ -190,9 +193,26 @@ fn three_processes_train_pendulum_over_zenoh_on_loopback() {
         field(&report, "updates") >= 1000.0,
         "one update per step after learning_starts"
     );
+    let interventions: f64 = [
+        "value_gap",
+        "uncertainty",
+        "action_unlikely",
+        "value_range",
+        "always",
+    ]
+    .iter()
+    .map(|k| field(&report, k))
+    .sum();
+    let penalised = field(&report, "penalised_transitions");
     assert!(
-        field(&report, "penalised_transitions") > 0.0,
-        "takeover(s') flows"
+        interventions > 0.0 && penalised > 0.0 && penalised <= interventions + 2.0,
+        "takeover(s') flows for the rule's interventions after warmup only: \
+         {penalised} penalised, {interventions} interventions"
+    );
+    assert_eq!(
+        field(&report, "warmup"),
+        300.0,
+        "warmup decided 300 env steps"
     );
     assert!(
         field(&report, "ensemble_updates") > 0.0,

@@ -1,7 +1,7 @@
 //! The arbiter's domain logic: the teacher, its Q-ensemble and the intervention
 //! rule, deciding a whole batch of states per call.
 //!
-//! During warmup (the first `warmup_steps` decided states) the teacher drives
+//! During warmup (the run's first `warmup_steps` environment steps) the teacher drives
 //! alone with clipped Gaussian noise and the ensemble trains on the
 //! transitions it is fed; afterwards the rule decides. Where the teacher runs
 //! with the environment (a rule-based driver reading the scene), its action
@@ -37,7 +37,8 @@ pub struct ArbiterConfig {
     pub rule: RuleConfig,
     /// The teacher Q-ensemble.
     pub ensemble: EnsembleConfig,
-    /// States decided by the teacher alone before the rule takes over. Default 50,000 (paper).
+    /// The run's environment steps decided by the teacher alone before the rule
+    /// takes over. Default 50,000 (paper).
     pub warmup_steps: u64,
     /// Std of the Gaussian noise on the teacher's warmup actions. Default 0.5 (paper).
     pub warmup_noise_std: f64,
@@ -49,6 +50,10 @@ pub struct ArbiterConfig {
     pub max_batch: usize,
     /// Std around a deterministic teacher's or student's action for K-sample rules. Default 0.2.
     pub sample_std: f64,
+    /// The teacher whose actions arrive with the transitions is a person: its
+    /// recorded action at `s'` enters the ensemble's TD target as given, where a
+    /// programmatic teacher's gets the target noise of Eq. 8. Default false.
+    pub human_teacher: bool,
     /// Seed of the ensemble init and all noise. Default 0.
     pub seed: u64,
 }
@@ -67,6 +72,7 @@ impl Default for ArbiterConfig {
             replay_capacity: 200_000,
             max_batch: 1024,
             sample_std: 0.2,
+            human_teacher: false,
             seed: 0,
         }
     }
@@ -92,6 +98,10 @@ pub struct DecideQuery {
     /// The teacher's actions come from the fallback (the external teacher was
     /// late or gone): where the teacher drives, the fallback does.
     pub fallback: bool,
+    /// These are states of the run's own environments about to be stepped with
+    /// the answers: they advance the run's schedule (warmup). Queries from
+    /// outside (a client probing what the arbiter would do) leave it false.
+    pub env_steps: bool,
 }
 
 /// The answer for one state.
@@ -114,13 +124,24 @@ impl ArbiterDecision {
     pub fn fallback_drove(&self) -> bool {
         self.fallback && self.decision.takeover
     }
+
+    /// An intervention of the rule after warmup: what the penalty `-lambda T(s')`
+    /// of the student's critic target charges (Eq. 10). The teacher drives in
+    /// warmup too, but by the schedule, not because the rule intervened.
+    pub fn intervened(&self) -> bool {
+        self.decision.takeover && !self.warmup
+    }
 }
 
 /// Counters a service reports.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct ArbiterCounters {
     /// States decided.
     pub decided: u64,
+    /// States decided for the run's own environment steps ([`DecideQuery::env_steps`]):
+    /// the clock of the warmup schedule.
+    pub env_steps: u64,
     /// States the teacher took over (warmup included).
     pub takeovers: u64,
     /// Transitions the ensemble trained on.
@@ -208,9 +229,10 @@ impl Arbiter {
         self.teacher.is_some()
     }
 
-    /// Still in warmup.
+    /// Still in warmup: fewer of the run's own environment steps decided than
+    /// `warmup_steps` (decisions for outside callers do not count).
     pub fn in_warmup(&self) -> bool {
-        self.counters.decided < self.config.warmup_steps
+        self.counters.env_steps < self.config.warmup_steps
     }
 
     /// The ensemble (for checkpoints and inspection).
@@ -232,6 +254,9 @@ impl Arbiter {
             self.rule_decisions(q, &teacher)?
         };
         self.counters.decided += q.batch as u64;
+        if q.env_steps {
+            self.counters.env_steps += q.batch as u64;
+        }
         for d in &out {
             self.counters.takeovers += u64::from(d.decision.takeover);
             self.counters.fallbacks += u64::from(d.fallback_drove());
@@ -335,8 +360,9 @@ impl Arbiter {
 
     /// Feeds one transition to the ensemble's store and, while the ensemble
     /// trains, runs one update (once a batch is available). The target's next
-    /// action is the hosted teacher's at `s'` plus noise, or the recorded
-    /// teacher action when no teacher is hosted.
+    /// action is the hosted teacher's at `s'`, or the recorded teacher action
+    /// when no teacher is hosted, plus the target noise (a human's recorded
+    /// action is used as given).
     ///
     /// # Errors
     /// [`ServiceError::InvalidArgument`] on a malformed transition (nothing is stored).
@@ -361,8 +387,12 @@ impl Arbiter {
             None => {
                 // No queryable teacher here: a' is the teacher's action recorded at s'.
                 let recorded = self.batch.next_teacher_action.clone();
-                self.ensemble
-                    .update(&self.batch, NextAction::Recorded(&recorded))?;
+                let next = if self.config.human_teacher {
+                    NextAction::Recorded(&recorded)
+                } else {
+                    NextAction::RecordedTeacher(&recorded)
+                };
+                self.ensemble.update(&self.batch, next)?;
             }
         }
         self.counters.ensemble_updates += 1;

@@ -4,7 +4,7 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use ts2c_core::{PolicyCache, SquashedGaussian};
+use ts2c_core::{Branch, PolicyCache, SquashedGaussian};
 use ts2c_sim::driving::{DrivingConfig, DrivingEnv, RuleTeacher, Teacher};
 use ts2c_sim::{BatchedEnv, Pendulum, StepBatch};
 
@@ -83,6 +83,114 @@ pub struct EpisodeStats {
     pub takeover_rate: f64,
 }
 
+/// The run's env steps by what decided them: warmup, or the branch of the
+/// rule that fired after warmup. Every step is in exactly one of the first
+/// seven; `fallback` counts, among the takeovers, those where the fallback drove
+/// for a late or absent external teacher.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct DecisionCounts {
+    /// Decided in warmup (the teacher drove, with noise).
+    pub warmup: u64,
+    /// After warmup, the student kept control.
+    pub student: u64,
+    /// TS2C: the mean value gap exceeded eps1.
+    pub value_gap: u64,
+    /// TS2C: the ensemble variance of the student's value exceeded eps2.
+    pub uncertainty: u64,
+    /// Action rule: the student's action was unlikely under the teacher.
+    pub action_unlikely: u64,
+    /// Importance Advising: the range of Q over teacher actions exceeded eps.
+    pub value_range: u64,
+    /// The `always` rule.
+    pub always: u64,
+    /// Takeovers where the fallback drove.
+    pub fallback: u64,
+}
+
+impl DecisionCounts {
+    /// Every count with its name, in `metrics.csv`'s order.
+    pub fn named(&self) -> [(&'static str, u64); 8] {
+        [
+            ("warmup", self.warmup),
+            ("student", self.student),
+            ("value_gap", self.value_gap),
+            ("uncertainty", self.uncertainty),
+            ("action_unlikely", self.action_unlikely),
+            ("value_range", self.value_range),
+            ("always", self.always),
+            ("fallback", self.fallback),
+        ]
+    }
+
+    /// The names of the counts in metrics and `metrics.csv`: `decided_<branch>`,
+    /// in [`DecisionCounts::named`]'s order.
+    pub fn value_names() -> [String; 8] {
+        Self::default()
+            .named()
+            .map(|(name, _)| format!("decided_{name}"))
+    }
+
+    /// The counts from [`DecisionCounts::named`]'s values, in its order.
+    pub fn from_values(v: [u64; 8]) -> Self {
+        let [
+            warmup,
+            student,
+            value_gap,
+            uncertainty,
+            action_unlikely,
+            value_range,
+            always,
+            fallback,
+        ] = v;
+        Self {
+            warmup,
+            student,
+            value_gap,
+            uncertainty,
+            action_unlikely,
+            value_range,
+            always,
+            fallback,
+        }
+    }
+
+    /// Counts one step's decisions.
+    pub fn add(&mut self, decisions: &[ArbiterDecision]) {
+        for d in decisions {
+            self.fallback += u64::from(d.fallback_drove());
+            let count = if d.warmup {
+                &mut self.warmup
+            } else {
+                match d.decision.branch {
+                    Branch::Student => &mut self.student,
+                    Branch::ValueGap => &mut self.value_gap,
+                    Branch::Uncertainty => &mut self.uncertainty,
+                    Branch::ActionUnlikely => &mut self.action_unlikely,
+                    Branch::ValueRange => &mut self.value_range,
+                    Branch::Always => &mut self.always,
+                }
+            };
+            *count += 1;
+        }
+    }
+
+    /// Env steps counted (every step is in one of the seven deciders).
+    pub fn steps(&self) -> u64 {
+        self.warmup + self.student + self.interventions()
+    }
+
+    /// The rule's interventions after warmup (every branch but `student`).
+    pub fn interventions(&self) -> u64 {
+        self.value_gap + self.uncertainty + self.action_unlikely + self.value_range + self.always
+    }
+
+    /// The sum with `other` (counts of several workers).
+    pub fn plus(self, other: Self) -> Self {
+        let (a, b) = (self.named(), other.named());
+        Self::from_values(std::array::from_fn(|i| a[i].1 + b[i].1))
+    }
+}
+
 /// What a worker did, as it reports it in its metrics (kind "worker").
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct WorkerCounters {
@@ -92,6 +200,12 @@ pub struct WorkerCounters {
     pub steps_after_warmup: u64,
     /// Teacher takeovers after warmup.
     pub takeovers_after_warmup: u64,
+    /// Env steps by what decided them.
+    pub decisions: DecisionCounts,
+    /// Training cost summed over the steps decided in warmup.
+    pub cost_warmup: f64,
+    /// Training cost summed over the steps decided after warmup.
+    pub cost_after_warmup: f64,
     /// The arbiter's ensemble updates, as of the last decision.
     pub ensemble_updates: u64,
     /// Policy version the worker acts with.
@@ -131,6 +245,8 @@ pub struct StepOutput {
     pub episodes: Vec<EpisodeStats>,
     /// Teacher takeovers among this step's decisions.
     pub takeovers: usize,
+    /// The summed cost of this step's envs.
+    pub cost: f64,
     /// This step was decided in warmup.
     pub warmup: bool,
 }
@@ -241,6 +357,7 @@ impl Worker {
             student_action: self.cache.action().to_vec(),
             episode_step: self.episode.iter().map(|e| e.length).collect(),
             teacher_action: with_teacher.then(|| self.teacher.clone()),
+            env_steps: true,
             ..DecideQuery::default()
         }
     }
@@ -284,7 +401,7 @@ impl Worker {
         }
         for (d, pending) in decisions.iter().zip(&mut self.pending) {
             if let Some(mut t) = pending.take() {
-                t.takeover_next = d.decision.takeover;
+                t.takeover_next = d.intervened();
                 t.next_teacher_action = d.teacher_action.clone();
                 out.push(t);
             }
@@ -310,6 +427,7 @@ impl Worker {
         };
         self.complete_pending(decisions, &mut output.transitions)?;
         self.step_envs(decisions)?;
+        output.cost = self.out.cost.iter().map(|&c| f64::from(c)).sum();
         let (od, ad) = (self.obs.len() / self.num_envs(), self.policy.act_dim());
         for (i, d) in decisions.iter().enumerate() {
             let t = OwnedTransition {

@@ -49,8 +49,11 @@ pub struct TrainConfig {
     pub sac: SacConfig,
     /// The teacher Q-ensemble.
     pub ensemble: EnsembleConfig,
-    /// Transitions before the first student update. Default 1,000.
-    pub learning_starts: u64,
+    /// Transitions stored before the first student update. Default unset: when
+    /// warmup ends (`warmup_steps`), as in Algorithm 1 of the paper, where the
+    /// student learns only once the rule decides. Set it to learn from the
+    /// teacher's warmup data too (or, with no warmup, to collect a first batch).
+    pub learning_starts: Option<u64>,
     /// The learner holds acks while this many steps are stored but not yet trained on. Default 256.
     pub max_ahead: u64,
     /// New policy version every this many updates (published to the workers). Default 100.
@@ -67,7 +70,8 @@ pub struct TrainConfig {
     pub eval_episodes: u64,
     /// Final evaluation episodes. Default 50 (driving: seeds 100..150).
     pub final_eval_episodes: u64,
-    /// Driving episode horizon while training. Default 1000.
+    /// Driving episode horizon while training. Default 1000
+    /// (`ts2c_sim::driving::TRAINING_HORIZON`; the paper's profile sets its 2000).
     pub horizon: u32,
     /// Replay capacity. Default 1,000,000.
     pub replay_capacity: usize,
@@ -81,6 +85,10 @@ pub struct TrainConfig {
     /// Action that drives when the external teacher is late or gone, e.g. `[0.0, -1.0]`
     /// (brake); empty: the run's own teacher answers. Default empty.
     pub teacher_fallback: Vec<f32>,
+    /// The external teacher is a person: its recorded actions enter the
+    /// ensemble's TD target as given, without the target noise a programmatic
+    /// teacher's get (Eq. 8). Default false.
+    pub human_teacher: bool,
 }
 
 impl Default for TrainConfig {
@@ -103,7 +111,7 @@ impl Default for TrainConfig {
                 ..SacConfig::default()
             },
             ensemble: EnsembleConfig::default(),
-            learning_starts: 1_000,
+            learning_starts: None,
             max_ahead: 256,
             sync_every: 100,
             checkpoint_every: 10_000,
@@ -111,12 +119,13 @@ impl Default for TrainConfig {
             eval_every: 10_000,
             eval_episodes: 10,
             final_eval_episodes: 50,
-            horizon: 1000,
+            horizon: DrivingConfig::training().horizon,
             replay_capacity: 1_000_000,
             seed: 0,
             grpc: "127.0.0.1:50051".into(),
             teacher_deadline_ms: 50,
             teacher_fallback: Vec::new(),
+            human_teacher: false,
         }
     }
 }
@@ -130,6 +139,12 @@ impl TrainConfig {
     /// The run directory.
     pub fn run_dir(&self) -> PathBuf {
         self.runs_dir.join(&self.name)
+    }
+
+    /// Transitions the learner stores before its first update: `learning_starts`,
+    /// or the end of warmup when it is unset.
+    pub fn learning_starts(&self) -> u64 {
+        self.learning_starts.unwrap_or(self.warmup_steps)
     }
 
     /// Where the learner checkpoints itself (and resumes from).
@@ -210,6 +225,7 @@ impl TrainConfig {
             replay_capacity: self
                 .replay_capacity
                 .min(self.warmup_steps.max(1) as usize * 2),
+            human_teacher: self.human_teacher,
             seed: self.seed,
             ..ArbiterConfig::default()
         };
@@ -229,7 +245,7 @@ impl TrainConfig {
             act_dim,
             sac: self.sac.clone(),
             replay_capacity: self.replay_capacity.min(self.total_steps.max(1) as usize),
-            learning_starts: self.learning_starts,
+            learning_starts: self.learning_starts(),
             max_ahead: self.max_ahead,
             sync_every: self.sync_every,
             seed: self.seed,
@@ -271,5 +287,36 @@ impl TrainConfig {
             .map_or(0, |d| d.as_micros() as u64 & 0xff_ffff_ffff);
         let id = format!("worker-{index}-{incarnation:010x}");
         Worker::new(&id, env, actor, version, seed)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_student_starts_learning_when_warmup_ends_unless_told_otherwise() {
+        let cfg = TrainConfig {
+            warmup_steps: 3_000,
+            ..TrainConfig::default()
+        };
+        assert_eq!(cfg.learner().unwrap().config().learning_starts, 3_000);
+        let early = TrainConfig {
+            learning_starts: Some(500),
+            ..cfg
+        };
+        assert_eq!(early.learner().unwrap().config().learning_starts, 500);
+    }
+
+    #[test]
+    fn the_training_horizon_is_the_scenes_one_setting() {
+        assert_eq!(
+            TrainConfig::default().horizon,
+            ts2c_sim::driving::TRAINING_HORIZON
+        );
+        assert_eq!(
+            DrivingConfig::training().horizon,
+            ts2c_sim::driving::TRAINING_HORIZON
+        );
     }
 }

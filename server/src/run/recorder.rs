@@ -281,6 +281,7 @@ impl<'a> Recorder<'a> {
         let mean = |f: fn(&EpisodeStats) -> f64| {
             recent.iter().map(f).sum::<f64>() / recent.len().max(1) as f64
         };
+        let totals = self.worker_totals();
         Ok(Row {
             step: stats.env_steps,
             train_reward: mean(|e| e.reward),
@@ -290,7 +291,32 @@ impl<'a> Recorder<'a> {
             alpha: stats.alpha,
             critic_loss: stats.critic_loss,
             actor_loss: stats.actor_loss,
+            cost_warmup: totals.cost_warmup,
+            cost_after_warmup: totals.cost_after_warmup,
+            decisions: totals.decisions,
         })
+    }
+
+    /// The workers' latest counters, summed.
+    fn worker_totals(&self) -> WorkerCounters {
+        self.workers
+            .values()
+            .fold(WorkerCounters::default(), |t, w| WorkerCounters {
+                steps: t.steps + w.steps,
+                steps_after_warmup: t.steps_after_warmup + w.steps_after_warmup,
+                takeovers_after_warmup: t.takeovers_after_warmup + w.takeovers_after_warmup,
+                decisions: t.decisions.plus(w.decisions),
+                cost_warmup: t.cost_warmup + w.cost_warmup,
+                cost_after_warmup: t.cost_after_warmup + w.cost_after_warmup,
+                ensemble_updates: t.ensemble_updates.max(w.ensemble_updates),
+                policy_version: if t.steps == 0 {
+                    w.policy_version
+                } else {
+                    t.policy_version.min(w.policy_version)
+                },
+                resent: t.resent + w.resent,
+                done: t.done && w.done,
+            })
     }
 
     /// Saves the final policy, scores student and teacher, writes `report.md`.
@@ -333,34 +359,27 @@ impl<'a> Recorder<'a> {
         student: Score,
         teacher: Score,
     ) -> RunReport {
-        let sum = |f: fn(&WorkerCounters) -> u64| self.workers.values().map(f).sum::<u64>();
-        let after = sum(|w| w.steps_after_warmup);
+        let totals = self.worker_totals();
+        let after = totals.steps_after_warmup;
         RunReport {
             env_steps: self.last.env_steps,
             updates: self.last.updates,
             wall_s: start.elapsed().as_secs_f64(),
             steps_per_s_after_warmup: self.speed.steps_per_s(),
             takeover_rate_after_warmup: if after > 0 {
-                sum(|w| w.takeovers_after_warmup) as f64 / after as f64
+                totals.takeovers_after_warmup as f64 / after as f64
             } else {
                 0.0
             },
             train_cost: self.episodes.iter().map(|e| e.cost).sum(),
+            train_cost_warmup: totals.cost_warmup,
+            train_cost_after_warmup: totals.cost_after_warmup,
+            decisions: totals.decisions,
             penalised_transitions: self.last.takeover_next,
             policy_version,
-            ensemble_updates: self
-                .workers
-                .values()
-                .map(|w| w.ensemble_updates)
-                .max()
-                .unwrap_or(0),
-            worker_policy_version: self
-                .workers
-                .values()
-                .map(|w| w.policy_version)
-                .min()
-                .unwrap_or(0),
-            resent_batches: sum(|w| w.resent),
+            ensemble_updates: totals.ensemble_updates,
+            worker_policy_version: totals.policy_version,
+            resent_batches: totals.resent,
             student,
             teacher,
             dir: self.dir.clone(),

@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use super::config::TrainConfig;
 use crate::error::{Result, ServiceError};
 use crate::roles::task::Score;
+use crate::roles::worker::DecisionCounts;
 
 /// What a run did.
 #[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
@@ -28,9 +29,16 @@ pub struct RunReport {
     pub steps_per_s_after_warmup: f64,
     /// Teacher takeovers after warmup over steps after warmup (all workers).
     pub takeover_rate_after_warmup: f64,
-    /// Summed training cost.
+    /// Summed training cost of the finished episodes.
     pub train_cost: f64,
-    /// Transitions the learner stored with `takeover(s')` (penalised).
+    /// Training cost of the steps decided in warmup (all workers, every step).
+    pub train_cost_warmup: f64,
+    /// Training cost of the steps decided after warmup (all workers, every step).
+    pub train_cost_after_warmup: f64,
+    /// The run's env steps by what decided them (all workers).
+    pub decisions: DecisionCounts,
+    /// Transitions the learner stored with `takeover(s')`: penalised for an
+    /// intervention of the rule at `s'` (never for warmup).
     pub penalised_transitions: u64,
     /// Final policy version.
     pub policy_version: u64,
@@ -67,13 +75,34 @@ pub struct Row {
     pub critic_loss: f64,
     /// Last actor loss.
     pub actor_loss: f64,
+    /// Training cost so far over the steps decided in warmup (all workers).
+    pub cost_warmup: f64,
+    /// Training cost so far over the steps decided after warmup (all workers).
+    pub cost_after_warmup: f64,
+    /// The run's env steps so far by what decided them (all workers).
+    pub decisions: DecisionCounts,
 }
 
-/// The header of `metrics.csv`; a file with another one is not ours to append to.
-pub const CSV_HEADER: &str = "step,train_reward,train_cost,episode_takeover_rate,test_reward,test_success,test_cost,alpha,critic_loss,actor_loss";
+/// The header of `metrics.csv`; a file with another one is not ours to append
+/// to. After the scores and losses come the cost split and the decision counts
+/// ([`DecisionCounts::value_names`]), both cumulative since the run started.
+pub fn csv_header() -> String {
+    let mut header = "step,train_reward,train_cost,episode_takeover_rate,test_reward,test_success,test_cost,alpha,critic_loss,actor_loss,cost_warmup,cost_after_warmup".to_string();
+    for name in DecisionCounts::value_names() {
+        header.push(',');
+        header.push_str(&name);
+    }
+    header
+}
+
+/// The first decision count's column; they and the step are integers.
+const COUNTS_FROM: usize = 12;
+/// Values in a row.
+const COLUMNS: usize = COUNTS_FROM + 8;
 
 impl Row {
-    fn values(&self) -> [f64; 10] {
+    fn values(&self) -> [f64; COLUMNS] {
+        let d = self.decisions.named();
         [
             self.step as f64,
             self.train_reward,
@@ -85,10 +114,20 @@ impl Row {
             self.alpha,
             self.critic_loss,
             self.actor_loss,
+            self.cost_warmup,
+            self.cost_after_warmup,
+            d[0].1 as f64,
+            d[1].1 as f64,
+            d[2].1 as f64,
+            d[3].1 as f64,
+            d[4].1 as f64,
+            d[5].1 as f64,
+            d[6].1 as f64,
+            d[7].1 as f64,
         ]
     }
 
-    fn from_values(v: &[f64; 10]) -> Self {
+    fn from_values(v: &[f64; COLUMNS]) -> Self {
         Self {
             step: v[0] as u64,
             train_reward: v[1],
@@ -102,6 +141,11 @@ impl Row {
             alpha: v[7],
             critic_loss: v[8],
             actor_loss: v[9],
+            cost_warmup: v[10],
+            cost_after_warmup: v[11],
+            decisions: DecisionCounts::from_values(std::array::from_fn(|i| {
+                v[COUNTS_FROM + i] as u64
+            })),
         }
     }
 }
@@ -119,9 +163,10 @@ pub fn read_rows(path: &Path) -> Result<Vec<Row>> {
     };
     let bad = |what: String| ServiceError::InvalidArgument(format!("{}: {what}", path.display()));
     let mut lines = text.lines();
-    if lines.next() != Some(CSV_HEADER) {
+    let header = csv_header();
+    if lines.next() != Some(header.as_str()) {
         return Err(bad(format!(
-            "header is not {CSV_HEADER:?}; move the file away to resume"
+            "header is not {header:?}; move the file away to resume"
         )));
     }
     lines
@@ -132,9 +177,9 @@ pub fn read_rows(path: &Path) -> Result<Vec<Row>> {
                 .map(str::parse)
                 .collect::<std::result::Result<_, _>>()
                 .map_err(|e| bad(format!("line {}: {e}", i + 2)))?;
-            let values: [f64; 10] = values
+            let values: [f64; COLUMNS] = values
                 .try_into()
-                .map_err(|_| bad(format!("line {}: not 10 values", i + 2)))?;
+                .map_err(|_| bad(format!("line {}: not {COLUMNS} values", i + 2)))?;
             Ok(Row::from_values(&values))
         })
         .collect()
@@ -148,7 +193,7 @@ pub fn open_csv(path: &Path, rows: &[Row]) -> Result<std::fs::File> {
     let io = |e| ServiceError::io(path, e);
     if rows.is_empty() {
         let mut f = std::fs::File::create(path).map_err(io)?;
-        writeln!(f, "{CSV_HEADER}").map_err(io)?;
+        writeln!(f, "{}", csv_header()).map_err(io)?;
         return Ok(f);
     }
     std::fs::OpenOptions::new()
@@ -167,7 +212,7 @@ pub fn append_row(csv: &mut std::fs::File, path: &Path, row: &Row) -> Result<()>
         .iter()
         .enumerate()
         .map(|(i, v)| {
-            if i == 0 {
+            if i == 0 || i >= COUNTS_FROM {
                 format!("{v}")
             } else {
                 format!("{v:.6}")
@@ -222,7 +267,10 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
          Task {task}, teacher `{teacher}`, rule {rule:?}, {steps} env steps ({warmup} warmup), \
          {updates} student updates, {wall:.0} s wall ({sps:.1} env steps/s after warmup).\n\n\
          Training: takeover rate after warmup {to:.3} (takeovers over steps, all workers), \
-         total training cost {cost:.1}, {pen} transitions penalised for a takeover at s'.\n\
+         training cost {cost_w:.1} in warmup and {cost_a:.1} after, {pen} transitions penalised \
+         for an intervention of the rule at s' ({iv} interventions after warmup; warmup steps \
+         are not interventions and carry no penalty).\n\n\
+         Decisions ({decided} env steps): {branches}.\n\n\
          Per-evaluation metrics: `metrics.csv` (plots: `test_reward.png`, `train_cost.png`, \
          `takeover_rate.png`; its `episode_takeover_rate` is the mean per-episode share over \
          the last 20 episodes, warmup included); resolved config: `config.toml`; \
@@ -241,8 +289,18 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
         wall = r.wall_s,
         sps = r.steps_per_s_after_warmup,
         to = r.takeover_rate_after_warmup,
-        cost = r.train_cost,
+        cost_w = r.train_cost_warmup,
+        cost_a = r.train_cost_after_warmup,
         pen = r.penalised_transitions,
+        iv = r.decisions.interventions(),
+        decided = r.decisions.steps(),
+        branches = r
+            .decisions
+            .named()
+            .iter()
+            .map(|(name, n)| format!("{name} {n}"))
+            .collect::<Vec<_>>()
+            .join(", "),
         eps = cfg.final_eval_episodes,
         sr = r.student.reward,
         ss = r.student.success,

@@ -124,7 +124,11 @@ impl<'a> WorkerRun<'a> {
         let n = self.worker.num_envs() as u64;
         self.counters.steps += n;
         self.counters.ensemble_updates = outcome.ensemble_updates;
-        if !outcome.warmup {
+        self.counters.decisions.add(&outcome.decisions);
+        if out.warmup {
+            self.counters.cost_warmup += out.cost;
+        } else {
+            self.counters.cost_after_warmup += out.cost;
             self.counters.steps_after_warmup += n;
             self.counters.takeovers_after_warmup += out.takeovers as u64;
         }
@@ -174,7 +178,11 @@ impl<'a> WorkerRun<'a> {
     /// The last step's transitions wait for takeover(s'): one more decision
     /// completes them; then every batch must be acknowledged.
     async fn complete_last(&mut self) -> Result<()> {
-        let query = self.worker.propose();
+        let query = DecideQuery {
+            // No env is stepped with these answers: the schedule does not advance.
+            env_steps: false,
+            ..self.worker.propose()
+        };
         let outcome = self.decide(&query).await?;
         let last = self.worker.finish(&outcome.decisions)?;
         if !last.is_empty() {

@@ -51,6 +51,7 @@ pub fn query(req: &pb::DecideRequest, run_id: &str, limits: Limits) -> Result<De
         student_samples: (k_student > 0).then(|| Vec::with_capacity(n * k_student * ad)),
         teacher_samples: (k_teacher > 0).then(|| Vec::with_capacity(n * k_teacher * ad)),
         fallback: false,
+        env_steps: req.env_steps,
     };
     for (i, item) in req.items.iter().enumerate() {
         append_item(&mut q, i, item, limits, [k_student, k_teacher])?;
@@ -135,6 +136,7 @@ pub fn request(run_id: &str, worker_id: &str, q: &DecideQuery) -> pb::DecideRequ
         run_id: run_id.into(),
         worker_id: worker_id.into(),
         items,
+        env_steps: q.env_steps,
     }
 }
 

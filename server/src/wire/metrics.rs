@@ -8,7 +8,7 @@ use std::collections::HashMap;
 use ts2c_proto::v1 as pb;
 
 use crate::roles::task::Score;
-use crate::roles::worker::{EpisodeStats, WorkerCounters};
+use crate::roles::worker::{DecisionCounts, EpisodeStats, WorkerCounters};
 
 /// A finished training episode.
 pub const KIND_EPISODE: &str = "episode";
@@ -60,21 +60,32 @@ pub fn worker(run: &str, source: &str, c: &WorkerCounters) -> pb::Metrics {
         ("steps", c.steps as f64),
         ("steps_after_warmup", c.steps_after_warmup as f64),
         ("takeovers_after_warmup", c.takeovers_after_warmup as f64),
+        ("cost_warmup", c.cost_warmup),
+        ("cost_after_warmup", c.cost_after_warmup),
         ("ensemble_updates", c.ensemble_updates as f64),
         ("policy_version", c.policy_version as f64),
         ("resent", c.resent as f64),
         ("done", f64::from(u8::from(c.done))),
     ];
-    metrics(KIND_WORKER, run, source, c.steps, &values)
+    let mut m = metrics(KIND_WORKER, run, source, c.steps, &values);
+    let names = DecisionCounts::value_names();
+    for (name, (_, n)) in names.into_iter().zip(c.decisions.named()) {
+        m.values.insert(name, n as f64);
+    }
+    m
 }
 
 /// Reads counters back from [`worker`]'s message.
 pub fn worker_counters(m: &pb::Metrics) -> WorkerCounters {
     let v = |k| value(&m.values, k) as u64;
+    let names = DecisionCounts::value_names();
     WorkerCounters {
         steps: v("steps"),
         steps_after_warmup: v("steps_after_warmup"),
         takeovers_after_warmup: v("takeovers_after_warmup"),
+        decisions: DecisionCounts::from_values(names.map(|name| value(&m.values, &name) as u64)),
+        cost_warmup: value(&m.values, "cost_warmup"),
+        cost_after_warmup: value(&m.values, "cost_after_warmup"),
         ensemble_updates: v("ensemble_updates"),
         policy_version: v("policy_version"),
         resent: v("resent"),
@@ -119,6 +130,9 @@ mod tests {
             steps: 9,
             steps_after_warmup: 4,
             takeovers_after_warmup: 1,
+            decisions: DecisionCounts::from_values([5, 3, 1, 0, 0, 0, 0, 1]),
+            cost_warmup: 0.5,
+            cost_after_warmup: 1.25,
             ensemble_updates: 5,
             policy_version: 2,
             resent: 1,

@@ -58,7 +58,7 @@ impl Default for RewardConfig {
 pub struct DrivingConfig {
     /// Scene seeds episodes draw from. Default `0..100` (the training seeds; test seeds are `100..150`).
     pub seeds: Range<u64>,
-    /// Steps before truncation. Default 1000 (the test horizon; training uses 2000).
+    /// Steps before truncation. Default 1000 (the test horizon, and [`super::TRAINING_HORIZON`]).
     pub horizon: u32,
     /// Physics substeps per 0.1 s step. Default 2.
     pub substeps: usize,
@@ -90,11 +90,11 @@ impl Default for DrivingConfig {
 }
 
 impl DrivingConfig {
-    /// The training setting: seeds `0..100`, horizon 2000.
+    /// The training setting: seeds `0..100`, horizon [`super::TRAINING_HORIZON`].
     pub fn training() -> Self {
         Self {
             seeds: super::TRAIN_SEEDS,
-            horizon: 2000,
+            horizon: super::TRAINING_HORIZON,
             ..Self::default()
         }
     }

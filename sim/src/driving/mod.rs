@@ -34,3 +34,8 @@ pub const STEP_DT: f32 = 0.1;
 pub const TRAIN_SEEDS: std::ops::Range<u64> = 0..100;
 /// Held-out test scene seeds.
 pub const TEST_SEEDS: std::ops::Range<u64> = 100..150;
+/// Steps before a training episode is cut: 1000, the test horizon, on the
+/// 2-core budget (a stalled student wastes at most 1000 of its steps per
+/// episode; the rule teachers finish in about 600). The paper trains at 2000
+/// (its appendix tables), which `deploy/configs/paper/` sets.
+pub const TRAINING_HORIZON: u32 = 1000;

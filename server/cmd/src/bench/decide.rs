@@ -35,6 +35,7 @@ fn request(n: usize) -> pb::DecideRequest {
                 ..Default::default()
             })
             .collect(),
+        env_steps: false,
     }
 }
 
@@ -299,7 +300,6 @@ fn train_rate(budget: Duration) -> anyhow::Result<Vec<Figure>> {
         name: "bench-train".into(),
         runs_dir: runs.clone(),
         warmup_steps: 400,
-        learning_starts: 400,
         total_steps: 400 + after_warmup,
         eval_every: u64::MAX / 2,
         final_eval_episodes: 1,
