@@ -24,7 +24,9 @@ pub enum RuleConfig {
         /// Threshold on the ensemble variance of the student's value. Default 2.5 (paper).
         #[serde(default = "defaults::eps2")]
         eps2: f64,
-        /// K samples per policy to estimate the expectations; 0 uses the proposed actions. Default 0.
+        /// K samples from each policy to estimate the expectations of Eq. 9; 0
+        /// uses the proposed actions (one draw each). A deterministic teacher's
+        /// expectation is its action: nothing is sampled for it. Default 0.
         #[serde(default)]
         samples: usize,
     },
@@ -100,11 +102,20 @@ impl RuleConfig {
         }
     }
 
-    /// Teacher actions per state the caller must sample into [`DecisionQuery::teacher_samples`]
-    /// (and student ones into `student_samples` for TS2C); 0 means none.
+    /// Teacher actions per state the rule estimates its expectations from
+    /// ([`DecisionQuery::teacher_samples`]); 0 means none.
     pub fn samples(&self) -> usize {
         match self {
             Self::Ts2c { samples, .. } | Self::Importance { samples, .. } => *samples,
+            _ => 0,
+        }
+    }
+
+    /// Student actions per state the rule estimates `E_{a ~ pi_s}` from
+    /// ([`DecisionQuery::student_samples`], TS2C only); 0 means none.
+    pub fn student_samples(&self) -> usize {
+        match self {
+            Self::Ts2c { samples, .. } => *samples,
             _ => 0,
         }
     }

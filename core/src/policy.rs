@@ -205,6 +205,30 @@ impl<T: Real> SquashedGaussian<T> {
         }
     }
 
+    /// `k` draws per state for `batch` states, `[batch, k, act_dim]` into `out`:
+    /// the samples behind a K-sample estimate of `E_{a ~ pi(.|s)} Q(s, a)` (Eq. 9).
+    /// One forward pass over the states repeated `k` times each.
+    pub fn sample_k(
+        &self,
+        obs: &[T],
+        batch: usize,
+        k: usize,
+        cache: &mut PolicyCache<T>,
+        rng: &mut impl Rng,
+        out: &mut Vec<T>,
+    ) {
+        let od = self.obs_dim();
+        let mut repeated = Vec::with_capacity(batch * k * od);
+        for state in obs.chunks_exact(od).take(batch) {
+            for _ in 0..k {
+                repeated.extend_from_slice(state);
+            }
+        }
+        self.sample(&repeated, batch * k, cache, rng);
+        out.clear();
+        out.extend_from_slice(cache.action());
+    }
+
     /// Deterministic action `tanh(mean)` for `batch` rows, written to `out`.
     pub fn deterministic(
         &self,
@@ -360,5 +384,59 @@ mod tests {
             "{} vs {want}",
             cache.log_prob()[0]
         );
+    }
+
+    #[test]
+    fn k_samples_are_draws_of_each_state_in_order() {
+        // Zero weights: every state has mean 0.3 and std e^-0.5, so the sample
+        // mean of many draws is E[tanh(0.3 + N(0, e^-1))].
+        let shape = MlpShape::new(2, &[1], 2).unwrap();
+        let mut params = vec![0.0; shape.num_params()];
+        let bias = shape.bias_range(1);
+        params[bias.start] = 0.3;
+        params[bias.start + 1] = -0.5;
+        let policy = SquashedGaussian::from_net(
+            Mlp::from_params(shape, params).unwrap(),
+            PolicyConfig::default(),
+        )
+        .unwrap();
+        let (mut cache, mut out) = (PolicyCache::default(), Vec::new());
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        policy.sample_k(
+            &[0.1, 0.2, 0.3, 0.4],
+            2,
+            4000,
+            &mut cache,
+            &mut rng,
+            &mut out,
+        );
+        assert_eq!(out.len(), 2 * 4000);
+        // The same draws as one sample over the states repeated in place.
+        let repeated: Vec<f64> = [[0.1, 0.2]; 4000]
+            .iter()
+            .chain(&[[0.3, 0.4]; 4000])
+            .flatten()
+            .copied()
+            .collect();
+        policy.sample(
+            &repeated,
+            8000,
+            &mut cache,
+            &mut ChaCha8Rng::seed_from_u64(3),
+        );
+        assert_eq!(out, cache.action());
+        // Numerical expectation by a fine grid over the Gaussian.
+        let std = (-0.5f64).exp();
+        let (mut num, mut den) = (0.0, 0.0);
+        for i in -4000..=4000 {
+            let z = f64::from(i) / 500.0;
+            let w = (-z * z / 2.0).exp();
+            num += w * (0.3 + std * z).tanh();
+            den += w;
+        }
+        for state in out.chunks(4000) {
+            let mean = state.iter().sum::<f64>() / 4000.0;
+            assert!((mean - num / den).abs() < 0.02, "{mean} vs {}", num / den);
+        }
     }
 }

@@ -48,7 +48,9 @@ pub struct ArbiterConfig {
     pub replay_capacity: usize,
     /// Largest batch one query may carry. Default 1024.
     pub max_batch: usize,
-    /// Std around a deterministic teacher's or student's action for K-sample rules. Default 0.2.
+    /// Importance Advising with a deterministic teacher: the std of the
+    /// Gaussian around its action that stands in for its distribution (the
+    /// range of Q over one action is 0). Default 0.2.
     pub sample_std: f64,
     /// The teacher whose actions arrive with the transitions is a person: its
     /// recorded action at `s'` enters the ensemble's TD target as given, where a
@@ -195,6 +197,21 @@ impl Arbiter {
             config.seed,
         )?;
         let rule = config.rule.build()?;
+        let k = config.rule.samples();
+        if k > 0 && !matches!(teacher, Some(HostedTeacher::Policy(_))) {
+            let stand_in = matches!(config.rule, RuleConfig::Importance { .. });
+            tracing::info!(
+                samples = k,
+                stand_in_std = stand_in.then_some(config.sample_std),
+                "the teacher is deterministic (a rule, or actions given with each query): \
+                 its expectation is its action and no teacher samples are drawn{}",
+                if stand_in {
+                    "; Importance Advising draws N(a_t, sample_std^2) instead"
+                } else {
+                    ""
+                }
+            );
+        }
         let store = ReplayStore::new(
             config.obs_dim,
             config.act_dim,
@@ -333,8 +350,13 @@ impl Arbiter {
             .collect())
     }
 
-    /// The student's and the teacher's K samples of a K-sample rule: given in
-    /// the query (borrowed), or drawn around the proposals.
+    /// The student's and the teacher's samples of a K-sample rule (the
+    /// expectations of Eq. 9): given in the query (borrowed), else drawn from
+    /// the hosted teacher's policy. Without student samples the proposal is
+    /// the one draw from `pi_s`; a deterministic teacher's expectation is its
+    /// action (nothing is drawn), except for Importance Advising, whose range
+    /// over one action would be 0: there `N(a_t, sample_std^2)` stands in for
+    /// the teacher's distribution.
     fn samples<'q>(
         &mut self,
         q: &'q DecideQuery,
@@ -344,18 +366,34 @@ impl Arbiter {
         if k == 0 {
             return None;
         }
-        let (ad, std) = (self.config.act_dim, self.config.sample_std);
-        let draw = |given: &'q Option<Vec<f32>>, around: &[f32], rng: &mut ChaCha8Rng| match given {
-            Some(given) => Cow::Borrowed(given.as_slice()),
-            None => {
-                let mut out = Vec::new();
-                gaussian_samples(around, ad, std, k, rng, &mut out);
-                Cow::Owned(out)
-            }
-        };
-        let student = draw(&q.student_samples, &q.student_action, &mut self.rng);
-        let teacher = draw(&q.teacher_samples, teacher, &mut self.rng);
-        Some((student, teacher))
+        let student = Cow::Borrowed(
+            q.student_samples
+                .as_deref()
+                .unwrap_or(q.student_action.as_slice()),
+        );
+        if let Some(given) = &q.teacher_samples {
+            return Some((student, Cow::Borrowed(given.as_slice())));
+        }
+        let mut drawn = Vec::new();
+        let hosted_answered = q.teacher_action.is_none();
+        if let Some(policy) = self.teacher.as_ref().filter(|_| hosted_answered)
+            && policy.sample_k(
+                &q.obs,
+                q.batch,
+                k,
+                &mut self.teacher_cache,
+                &mut self.rng,
+                &mut drawn,
+            )
+        {
+            return Some((student, Cow::Owned(drawn)));
+        }
+        if matches!(self.config.rule, RuleConfig::Importance { .. }) {
+            let (ad, std) = (self.config.act_dim, self.config.sample_std);
+            gaussian_samples(teacher, ad, std, k, &mut self.rng, &mut drawn);
+            return Some((student, Cow::Owned(drawn)));
+        }
+        Some((student, Cow::Owned(teacher.to_vec())))
     }
 
     /// Feeds one transition to the ensemble's store and, while the ensemble

@@ -132,6 +132,27 @@ impl HostedTeacher {
         }
     }
 
+    /// `k` draws per state from the teacher's policy, `[batch, k, act_dim]`
+    /// into `out`; false (nothing drawn) for a deterministic teacher, whose
+    /// expectation is its action.
+    pub fn sample_k(
+        &self,
+        obs: &[f32],
+        batch: usize,
+        k: usize,
+        cache: &mut PolicyCache<f32>,
+        rng: &mut impl rand::Rng,
+        out: &mut Vec<f32>,
+    ) -> bool {
+        match self {
+            Self::Policy(p) => {
+                p.sample_k(obs, batch, k, cache, rng, out);
+                true
+            }
+            Self::Pendulum(_) => false,
+        }
+    }
+
     /// Writes `[batch, act_dim]` actions for `[batch, obs_dim]` observations.
     pub fn act(&self, obs: &[f32], batch: usize, cache: &mut PolicyCache<f32>, out: &mut [f32]) {
         match self {

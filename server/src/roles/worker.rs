@@ -265,6 +265,7 @@ pub struct Worker {
     pending: Vec<Option<OwnedTransition>>,
     seq: Vec<u64>,
     episode: Vec<EpisodeTally>,
+    student_samples: usize,
 }
 
 impl Worker {
@@ -308,7 +309,16 @@ impl Worker {
             pending: (0..n).map(|_| None).collect(),
             seq: vec![0; n],
             episode: vec![EpisodeTally::default(); n],
+            student_samples: 0,
         })
+    }
+
+    /// Sends `k` draws of the student's policy per state with each query, for
+    /// a rule that estimates `E_{a ~ pi_s}` from K samples (0: none).
+    #[must_use]
+    pub fn with_student_samples(mut self, k: usize) -> Self {
+        self.student_samples = k;
+        self
     }
 
     /// This worker's id (tags its transitions).
@@ -344,17 +354,27 @@ impl Worker {
         Ok(())
     }
 
-    /// The query for the current states: the student's sampled proposals and,
-    /// where the teacher runs with the envs, its actions.
+    /// The query for the current states: the student's sampled proposals (and
+    /// K more draws when asked for) and, where the teacher runs with the envs,
+    /// its actions.
     pub fn propose(&mut self) -> DecideQuery {
         let n = self.num_envs();
         self.policy
             .sample(&self.obs, n, &mut self.cache, &mut self.rng);
+        let student_action = self.cache.action().to_vec();
+        let student_samples = (self.student_samples > 0).then(|| {
+            let mut out = Vec::new();
+            let k = self.student_samples;
+            self.policy
+                .sample_k(&self.obs, n, k, &mut self.cache, &mut self.rng, &mut out);
+            out
+        });
         let with_teacher = self.env.teacher_actions(&mut self.teacher);
         DecideQuery {
             batch: n,
             obs: self.obs.clone(),
-            student_action: self.cache.action().to_vec(),
+            student_action,
+            student_samples,
             episode_step: self.episode.iter().map(|e| e.length).collect(),
             teacher_action: with_teacher.then(|| self.teacher.clone()),
             env_steps: true,

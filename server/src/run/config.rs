@@ -286,7 +286,8 @@ impl TrainConfig {
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_micros() as u64 & 0xff_ffff_ffff);
         let id = format!("worker-{index}-{incarnation:010x}");
-        Worker::new(&id, env, actor, version, seed)
+        Ok(Worker::new(&id, env, actor, version, seed)?
+            .with_student_samples(self.rule.student_samples()))
     }
 }
 
