@@ -7,7 +7,8 @@ use std::time::{Duration, Instant};
 
 use ts2c_tests::RoleProcess;
 
-/// A small Pendulum run: warmup 300 steps, then TS2C (eps1 0).
+/// A small Pendulum run: warmup 300 steps, then TS2C with thresholds
+/// calibrated to 5% of the warmup states (the default).
 fn write_config(dir: &Path, name: &str, total_steps: u64) -> std::path::PathBuf {
     let path = dir.join(format!("{name}.toml"));
     let text = format!(
@@ -31,9 +32,6 @@ grpc = ""
 
 [rule]
 kind = "ts2c"
-# So small an ensemble after 300 steps sees no gap of the paper's 1.2: intervene
-# wherever the teacher's value is higher, so takeover(s') has something to flow.
-eps1 = 0.0
 
 [sac]
 hidden = [32, 32]
@@ -207,7 +205,7 @@ fn three_processes_train_pendulum_over_zenoh_on_loopback() {
     assert!(
         interventions > 0.0 && penalised > 0.0 && penalised <= interventions + 2.0,
         "takeover(s') flows for the rule's interventions after warmup only: \
-         {penalised} penalised, {interventions} interventions"
+         {penalised} penalised, {interventions} interventions: {report}"
     );
     assert_eq!(
         field(&report, "warmup"),

@@ -20,6 +20,7 @@ use ts2c_core::{
 };
 
 use crate::error::{Result, ServiceError};
+use crate::roles::calibration::{Calibrated, CalibrationConfig, CalibrationStates};
 use crate::roles::checkpoint::{self, RoleCheckpoint};
 use crate::roles::task::HostedTeacher;
 
@@ -37,6 +38,8 @@ pub struct ArbiterConfig {
     pub rule: RuleConfig,
     /// The teacher Q-ensemble.
     pub ensemble: EnsembleConfig,
+    /// TS2C's thresholds calibrated at the end of warmup. Default off.
+    pub calibration: CalibrationConfig,
     /// The run's environment steps decided by the teacher alone before the rule
     /// takes over. Default 50,000 (paper).
     pub warmup_steps: u64,
@@ -68,6 +71,7 @@ impl Default for ArbiterConfig {
             act_dim: 0,
             rule: RuleConfig::ts2c(),
             ensemble: EnsembleConfig::default(),
+            calibration: CalibrationConfig::default(),
             warmup_steps: 50_000,
             warmup_noise_std: 0.5,
             train_after_warmup: false,
@@ -169,6 +173,17 @@ pub struct Arbiter {
     rng: ChaCha8Rng,
     counters: ArbiterCounters,
     decisions: Vec<Decision>,
+    calibration: Option<CalibrationStates>,
+    calibrated: Option<Calibrated>,
+}
+
+/// What an arbiter checkpoint keeps besides its nets (JSON).
+#[derive(serde::Serialize, serde::Deserialize)]
+struct SavedState {
+    #[serde(flatten)]
+    counters: ArbiterCounters,
+    #[serde(default)]
+    calibrated: Option<Calibrated>,
 }
 
 impl Arbiter {
@@ -197,6 +212,13 @@ impl Arbiter {
             config.seed,
         )?;
         let rule = config.rule.build()?;
+        config.calibration.validate()?;
+        let calibrates = matches!(config.rule, RuleConfig::Ts2c { .. })
+            && config.calibration.takeover_rate > 0.0
+            && config.warmup_steps > 0;
+        let calibration = calibrates.then(|| {
+            CalibrationStates::new(config.obs_dim, config.act_dim, config.calibration.states)
+        });
         let k = config.rule.samples();
         if k > 0 && !matches!(teacher, Some(HostedTeacher::Policy(_))) {
             let stand_in = matches!(config.rule, RuleConfig::Importance { .. });
@@ -228,7 +250,70 @@ impl Arbiter {
             store,
             counters: ArbiterCounters::default(),
             decisions: Vec::new(),
+            calibration,
+            calibrated: None,
         })
+    }
+
+    /// The thresholds calibrated at the end of warmup, once they are.
+    pub fn calibrated(&self) -> Option<Calibrated> {
+        self.calibrated
+    }
+
+    /// The TS2C thresholds the rule decides with now (configured or
+    /// calibrated); `None` for other rules.
+    pub fn thresholds(&self) -> Option<(f64, f64)> {
+        match self.config.rule {
+            RuleConfig::Ts2c { eps1, eps2, .. } => Some((eps1, eps2)),
+            _ => None,
+        }
+    }
+
+    /// Sets TS2C's thresholds from the kept warmup states (once, when warmup
+    /// has ended). With no state kept (an arbiter restarted after warmup from
+    /// a checkpoint without a calibration) the configured thresholds stay.
+    ///
+    /// # Errors
+    /// Ensemble errors (the states stay, so the next decision tries again).
+    fn calibrate(&mut self) -> Result<()> {
+        let Some(states) = &self.calibration else {
+            return Ok(());
+        };
+        if states.is_empty() {
+            tracing::warn!("no warmup state kept to calibrate on: the configured eps1/eps2 stay");
+            self.calibration = None;
+            return Ok(());
+        }
+        let c = states.calibrate(&mut self.ensemble, &self.config.calibration)?;
+        tracing::info!(
+            eps1 = c.eps1,
+            eps2 = c.eps2,
+            states = c.states,
+            rate = c.rate,
+            gap_median = c.gap_p50,
+            var_median = c.var_p50,
+            "TS2C thresholds calibrated at the end of warmup"
+        );
+        self.set_thresholds(c)
+    }
+
+    /// Decides with calibrated thresholds from now on.
+    ///
+    /// # Errors
+    /// [`ServiceError::Core`] for thresholds that are not finite (an ensemble gone NaN).
+    fn set_thresholds(&mut self, c: Calibrated) -> Result<()> {
+        if let RuleConfig::Ts2c { samples, .. } = self.config.rule {
+            let rule = RuleConfig::Ts2c {
+                eps1: c.eps1,
+                eps2: c.eps2,
+                samples,
+            };
+            self.rule = rule.build()?;
+            self.config.rule = rule;
+        }
+        self.calibration = None;
+        self.calibrated = Some(c);
+        Ok(())
     }
 
     /// The settings.
@@ -266,8 +351,14 @@ impl Arbiter {
     pub fn decide(&mut self, q: &DecideQuery) -> Result<Vec<ArbiterDecision>> {
         let teacher = self.teacher_actions(q)?;
         let out = if self.in_warmup() {
+            if q.env_steps
+                && let Some(states) = &mut self.calibration
+            {
+                states.keep(&q.obs, &q.student_action, &teacher, q.batch);
+            }
             self.warmup_decisions(q, &teacher)
         } else {
+            self.calibrate()?;
             self.rule_decisions(q, &teacher)?
         };
         self.counters.decided += q.batch as u64;
@@ -453,13 +544,16 @@ impl RoleCheckpoint for Arbiter {
             Self::STATE_FILE,
             Self::STORE_FILE,
             ck,
-            &self.counters,
+            &SavedState {
+                counters: self.counters,
+                calibrated: self.calibrated,
+            },
             &self.store,
         )
     }
 
     fn restore(&mut self, dir: &Path) -> Result<()> {
-        let (ck, counters, store) = checkpoint::read(
+        let (ck, saved, store): (_, SavedState, _) = checkpoint::read(
             dir,
             Self::STATE_FILE,
             Self::STORE_FILE,
@@ -467,8 +561,11 @@ impl RoleCheckpoint for Arbiter {
         )?;
         self.ensemble.restore_from(&ck, "ensemble")?;
         self.rng = ck.get_rng("arbiter.rng")?;
-        self.counters = counters;
+        self.counters = saved.counters;
         self.store = store;
+        if let Some(c) = saved.calibrated {
+            self.set_thresholds(c)?;
+        }
         Ok(())
     }
 }

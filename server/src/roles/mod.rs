@@ -1,5 +1,6 @@
 //! The domain logic of a run's three roles, with no I/O: the [`arbiter`]
-//! (teacher, Q-ensemble, intervention rule), the [`learner`] (replay store and
+//! (teacher, Q-ensemble, intervention rule, the [`calibration`] of its
+//! thresholds), the [`learner`] (replay store and
 //! SAC student) and the [`worker`] (a batch of environments and the student's
 //! local policy), plus what they share: the [`task`]s and their teachers, the
 //! [`transition`] they pass around and the [`checkpoint`] shape.
@@ -9,6 +10,7 @@
 //! threads and behind transports.
 
 pub mod arbiter;
+pub mod calibration;
 pub mod checkpoint;
 pub mod learner;
 pub mod task;

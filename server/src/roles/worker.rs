@@ -208,6 +208,10 @@ pub struct WorkerCounters {
     pub cost_after_warmup: f64,
     /// The arbiter's ensemble updates, as of the last decision.
     pub ensemble_updates: u64,
+    /// The TS2C thresholds of the last decision (0 for other rules).
+    pub eps1: f64,
+    /// See `eps1`.
+    pub eps2: f64,
     /// Policy version the worker acts with.
     pub policy_version: u64,
     /// Transition batches re-published after a missing ack.

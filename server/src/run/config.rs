@@ -11,6 +11,7 @@ use ts2c_sim::driving::DrivingConfig;
 
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::{Arbiter, ArbiterConfig};
+use crate::roles::calibration::CalibrationConfig;
 use crate::roles::learner::{Learner, LearnerConfig};
 pub use crate::roles::task::Task;
 use crate::roles::worker::{Worker, WorkerEnv};
@@ -31,8 +32,12 @@ pub struct TrainConfig {
     /// Teacher: `rule-low|rule-medium|rule-high` (driving), `pendulum-rule|pendulum-mediocre` (pendulum).
     /// Default `rule-medium`.
     pub teacher: String,
-    /// Intervention rule. Default TS2C (eps1 1.2, eps2 2.5).
+    /// Intervention rule. Default TS2C (eps1 1.2, eps2 2.5: the paper's, replaced
+    /// by the calibration unless `calibration.takeover_rate` is 0).
     pub rule: RuleConfig,
+    /// TS2C's thresholds calibrated at the end of warmup to intervene on 5% of
+    /// the last warmup states (the paper's rate).
+    pub calibration: CalibrationConfig,
     /// Environment steps in total, over all workers. Default 80,000.
     pub total_steps: u64,
     /// Sim workers sharing `total_steps` (each runs its share). Default 1.
@@ -99,6 +104,7 @@ impl Default for TrainConfig {
             task: Task::Driving,
             teacher: "rule-medium".into(),
             rule: RuleConfig::ts2c(),
+            calibration: CalibrationConfig::paper_rate(),
             total_steps: 80_000,
             workers: 1,
             num_envs: 4,
@@ -195,6 +201,7 @@ impl TrainConfig {
         if self.teacher_deadline_ms == 0 {
             return bad("teacher_deadline_ms must be at least 1".into());
         }
+        self.calibration.validate()?;
         self.task.check_teacher(&self.teacher)
     }
 
@@ -219,6 +226,7 @@ impl TrainConfig {
             obs_dim,
             act_dim,
             rule: self.rule.clone(),
+            calibration: self.calibration.clone(),
             ensemble: self.ensemble.clone(),
             warmup_steps: self.warmup_steps,
             warmup_noise_std: self.warmup_noise_std,

@@ -309,6 +309,16 @@ impl<'a> Recorder<'a> {
                 cost_warmup: t.cost_warmup + w.cost_warmup,
                 cost_after_warmup: t.cost_after_warmup + w.cost_after_warmup,
                 ensemble_updates: t.ensemble_updates.max(w.ensemble_updates),
+                eps1: if w.steps_after_warmup > 0 {
+                    w.eps1
+                } else {
+                    t.eps1
+                },
+                eps2: if w.steps_after_warmup > 0 {
+                    w.eps2
+                } else {
+                    t.eps2
+                },
                 policy_version: if t.steps == 0 {
                     w.policy_version
                 } else {
@@ -378,6 +388,8 @@ impl<'a> Recorder<'a> {
             penalised_transitions: self.last.takeover_next,
             policy_version,
             ensemble_updates: totals.ensemble_updates,
+            eps1: totals.eps1,
+            eps2: totals.eps2,
             worker_policy_version: totals.policy_version,
             resent_batches: totals.resent,
             student,

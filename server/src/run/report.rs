@@ -44,6 +44,11 @@ pub struct RunReport {
     pub policy_version: u64,
     /// Teacher Q-ensemble updates (all in warmup unless configured otherwise).
     pub ensemble_updates: u64,
+    /// The TS2C value-gap threshold the rule decided with after warmup
+    /// (calibrated, or as configured; 0 for other rules).
+    pub eps1: f64,
+    /// The TS2C variance threshold, likewise.
+    pub eps2: f64,
     /// Lowest policy version a worker acted with at its end.
     pub worker_policy_version: u64,
     /// Transition batches workers had to publish again (a missing ack).
@@ -270,7 +275,8 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
          training cost {cost_w:.1} in warmup and {cost_a:.1} after, {pen} transitions penalised \
          for an intervention of the rule at s' ({iv} interventions after warmup; warmup steps \
          are not interventions and carry no penalty).\n\n\
-         Decisions ({decided} env steps): {branches}.\n\n\
+         Decisions ({decided} env steps): {branches}; TS2C thresholds after warmup: eps1 {eps1:.4}, \
+         eps2 {eps2:.4} ({thresholds}).\n\n\
          Per-evaluation metrics: `metrics.csv` (plots: `test_reward.png`, `train_cost.png`, \
          `takeover_rate.png`; its `episode_takeover_rate` is the mean per-episode share over \
          the last 20 episodes, warmup included); resolved config: `config.toml`; \
@@ -293,6 +299,16 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
         cost_a = r.train_cost_after_warmup,
         pen = r.penalised_transitions,
         iv = r.decisions.interventions(),
+        eps1 = r.eps1,
+        eps2 = r.eps2,
+        thresholds = if cfg.calibration.takeover_rate > 0.0 {
+            format!(
+                "calibrated to intervene on {:.0}% of the last warmup states",
+                100.0 * cfg.calibration.takeover_rate
+            )
+        } else {
+            "as configured".to_string()
+        },
         decided = r.decisions.steps(),
         branches = r
             .decisions

@@ -124,6 +124,7 @@ impl<'a> WorkerRun<'a> {
         let n = self.worker.num_envs() as u64;
         self.counters.steps += n;
         self.counters.ensemble_updates = outcome.ensemble_updates;
+        (self.counters.eps1, self.counters.eps2) = outcome.thresholds.unwrap_or_default();
         self.counters.decisions.add(&outcome.decisions);
         if out.warmup {
             self.counters.cost_warmup += out.cost;

@@ -26,6 +26,8 @@ pub struct DecideOutcome {
     pub warmup: bool,
     /// Ensemble updates so far.
     pub ensemble_updates: u64,
+    /// The TS2C thresholds `(eps1, eps2)` the rule decides with (none for other rules).
+    pub thresholds: Option<(f64, f64)>,
 }
 
 /// Hands a decision to whoever asked, on the arbiter thread (e.g. a zenoh reply).
@@ -310,6 +312,7 @@ fn serve(mut arbiter: Arbiter, mut rx: mpsc::Receiver<Job>, run: &str, learning:
                     decisions,
                     warmup,
                     ensemble_updates: arbiter.counters().ensemble_updates,
+                    thresholds: arbiter.thresholds(),
                 });
                 reply(outcome);
             }

@@ -146,6 +146,8 @@ pub fn response(outcome: DecideOutcome) -> pb::DecideResponse {
         decisions: outcome.decisions.into_iter().map(decision).collect(),
         warmup: outcome.warmup,
         ensemble_updates: outcome.ensemble_updates,
+        eps1: outcome.thresholds.map_or(0.0, |t| t.0),
+        eps2: outcome.thresholds.map_or(0.0, |t| t.1),
     }
 }
 
@@ -232,6 +234,7 @@ pub fn outcome(resp: pb::DecideResponse, batch: usize, act_dim: usize) -> Result
         decisions,
         warmup: resp.warmup,
         ensemble_updates: resp.ensemble_updates,
+        thresholds: (resp.eps1 != 0.0 || resp.eps2 != 0.0).then_some((resp.eps1, resp.eps2)),
     })
 }
 
@@ -277,6 +280,7 @@ mod tests {
             decisions: decisions.clone(),
             warmup: false,
             ensemble_updates: 3,
+            thresholds: Some((0.75, 2.5)),
         });
         let reasons: Vec<&str> = wire.decisions.iter().map(|d| d.reason.as_str()).collect();
         assert_eq!(reasons, ["value_gap", "uncertainty", "student", "fallback"]);
@@ -286,5 +290,6 @@ mod tests {
             assert_eq!(a.fallback_drove(), b.fallback_drove());
         }
         assert_eq!(back.decisions[1].decision.branch, Branch::Uncertainty);
+        assert_eq!(back.thresholds, Some((0.75, 2.5)));
     }
 }

@@ -98,7 +98,4 @@ pub(crate) fn rate(
     Ok(n as f64 / start.elapsed().as_secs_f64())
 }
 
-/// The `p`-quantile (0..=1) of `sorted` values, by nearest rank.
-pub(crate) fn percentile(sorted: &[f64], p: f64) -> f64 {
-    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
-}
+pub(crate) use ts2c_server::roles::calibration::quantile as percentile;
