@@ -19,6 +19,7 @@ mod linalg;
 pub mod mlp;
 mod parallel;
 pub mod policy;
+pub mod ppo;
 pub mod real;
 pub mod replay;
 pub mod sac;
