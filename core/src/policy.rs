@@ -135,6 +135,26 @@ impl<T: Real> SquashedGaussian<T> {
         Self::from_net(net, config)
     }
 
+    /// The policy as a checkpoint, `policy.{l}.weight|bias` (the last layer's
+    /// rows are `[mean; log_std]`): what [`Self::load`] and a Python script read.
+    pub fn checkpoint(&self) -> crate::checkpoint::Checkpoint {
+        let mut ck = crate::checkpoint::Checkpoint::default();
+        ck.put_mlp("policy", &self.net);
+        ck.set_meta("format", "ts2c-policy-v1");
+        ck.set_meta("sizes", format!("{:?}", self.net.shape().sizes()));
+        ck.set_meta("log_std_min", self.config.log_std_min);
+        ck.set_meta("log_std_max", self.config.log_std_max);
+        ck
+    }
+
+    /// Writes [`Self::checkpoint`] to `path`.
+    ///
+    /// # Errors
+    /// [`Error::Io`] / [`Error::Format`] when the file cannot be written.
+    pub fn save(&self, path: &std::path::Path) -> Result<()> {
+        self.checkpoint().save(path)
+    }
+
     /// Action dimension.
     pub fn act_dim(&self) -> usize {
         self.act_dim

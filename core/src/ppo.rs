@@ -540,6 +540,38 @@ impl<T: Real> Ppo<T> {
     }
 }
 
+impl<T: Real> Ppo<T> {
+    /// Stores both nets, both optimisers, the observation statistics and the
+    /// sampling RNG under `prefix`, so a run resumes where it stopped.
+    pub fn save_into(&self, ck: &mut crate::checkpoint::Checkpoint, prefix: &str) {
+        ck.put_mlp(&format!("{prefix}.actor"), &self.actor.net);
+        ck.put_mlp(&format!("{prefix}.value"), &self.value);
+        ck.put_adam(&format!("{prefix}.actor_opt"), &self.actor_adam);
+        ck.put_adam(&format!("{prefix}.value_opt"), &self.value_adam);
+        let dim = self.obs_norm.mean.len();
+        ck.put(format!("{prefix}.obs_mean"), &[dim], &self.obs_norm.mean);
+        ck.put(format!("{prefix}.obs_var"), &[dim], &self.obs_norm.var);
+        ck.set_meta(format!("{prefix}.obs_count"), self.obs_norm.count);
+        ck.put_rng(&format!("{prefix}.rng"), &self.rng);
+    }
+
+    /// Restores what [`Ppo::save_into`] stored; the nets must have the same shapes.
+    ///
+    /// # Errors
+    /// [`Error::Format`] when an entry is missing or shaped for other nets.
+    pub fn restore_from(&mut self, ck: &crate::checkpoint::Checkpoint, prefix: &str) -> Result<()> {
+        ck.get_mlp_into(&format!("{prefix}.actor"), &mut self.actor.net)?;
+        ck.get_mlp_into(&format!("{prefix}.value"), &mut self.value)?;
+        ck.get_adam_into(&format!("{prefix}.actor_opt"), &mut self.actor_adam)?;
+        ck.get_adam_into(&format!("{prefix}.value_opt"), &mut self.value_adam)?;
+        ck.get_into(&format!("{prefix}.obs_mean"), &mut self.obs_norm.mean)?;
+        ck.get_into(&format!("{prefix}.obs_var"), &mut self.obs_norm.var)?;
+        self.obs_norm.count = ck.meta(&format!("{prefix}.obs_count"))?;
+        self.rng = ck.get_rng(&format!("{prefix}.rng"))?;
+        Ok(())
+    }
+}
+
 /// Where weight `(out o, in i)` of a layer sits in our `[in, out]` layout.
 fn weight_index(o: usize, i: usize, fan_out: usize) -> usize {
     i * fan_out + o

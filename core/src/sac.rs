@@ -679,12 +679,6 @@ impl<T: Real> Sac<T> {
 
     /// The policy alone as a checkpoint (what [`Sac::save_policy`] writes).
     pub fn policy_checkpoint(&self) -> crate::checkpoint::Checkpoint {
-        let mut ck = crate::checkpoint::Checkpoint::default();
-        ck.put_mlp("policy", &self.actor.net);
-        ck.set_meta("format", "ts2c-policy-v1");
-        ck.set_meta("sizes", format!("{:?}", self.actor.net.shape().sizes()));
-        ck.set_meta("log_std_min", self.actor.config.log_std_min);
-        ck.set_meta("log_std_max", self.actor.config.log_std_max);
-        ck
+        self.actor.checkpoint()
     }
 }

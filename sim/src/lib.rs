@@ -13,6 +13,7 @@ pub mod pendulum;
 pub mod pendulum_teacher;
 pub mod plot;
 pub mod train;
+pub mod train_ppo;
 
 pub use env::{BatchedEnv, BoxSpace, StepBatch};
 pub use error::{Error, Result};

@@ -10,6 +10,7 @@ mod eval;
 mod render;
 mod roles;
 mod teacher;
+mod teacher_train;
 mod train;
 
 /// Guarded policy optimisation with imperfect teachers.
@@ -38,7 +39,7 @@ enum Command {
     Learner(roles::LearnerArgs),
     /// Run one of a run's simulator workers as its own process.
     Worker(roles::WorkerArgs),
-    /// Run an external teacher that dials into an arbiter (`ts2c teacher serve`).
+    /// Run an external teacher that dials into an arbiter (`ts2c teacher serve`), or train one (`ts2c teacher train`).
     Teacher(teacher::TeacherArgs),
 }
 

@@ -1,4 +1,5 @@
-//! `ts2c teacher serve`: an external teacher process that dials into an arbiter.
+//! `ts2c teacher serve`: an external teacher process that dials into an arbiter;
+//! `ts2c teacher train` lives in `teacher_train.rs`.
 
 use std::path::PathBuf;
 
@@ -18,6 +19,8 @@ pub(crate) struct TeacherArgs {
 enum TeacherCommand {
     /// Answer the arbiter's states until interrupted, reconnecting with backoff.
     Serve(ServeArgs),
+    /// Train a teacher with PPO, keeping a scored policy checkpoint every `--save-every` steps.
+    Train(crate::teacher_train::TrainTeacherArgs),
 }
 
 #[derive(Args)]
@@ -41,7 +44,13 @@ struct ServeArgs {
 type ActFn = Box<dyn FnMut(&[f32], usize, usize) -> Vec<f32> + Send>;
 
 pub(crate) fn run(args: &TeacherArgs) -> anyhow::Result<()> {
-    let TeacherCommand::Serve(args) = &args.command;
+    match &args.command {
+        TeacherCommand::Serve(args) => serve(args),
+        TeacherCommand::Train(args) => crate::teacher_train::run(args),
+    }
+}
+
+fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     let mut act: ActFn = match (&args.policy, &args.teacher) {
         (Some(path), _) => {
             let policy: SquashedGaussian<f32> = SquashedGaussian::load(path)
