@@ -71,7 +71,7 @@ fn teacher_values(d: &[ArbiterDecision]) -> Vec<f64> {
 fn a_deterministic_teacher_and_a_lone_proposal_are_not_sampled_around() {
     let pendulum = || {
         Task::Pendulum
-            .hosted_teacher("pendulum-mediocre")
+            .hosted_teacher("pendulum-mediocre", false)
             .unwrap()
             .unwrap()
     };
@@ -87,10 +87,22 @@ fn a_deterministic_teacher_and_a_lone_proposal_are_not_sampled_around() {
 
 #[test]
 fn a_hosted_policy_teacher_and_the_students_samples_are_used() {
-    let deterministic = arbiter(ts2c(0), HostedTeacher::Policy(policy(4)))
-        .decide(&query())
-        .unwrap();
-    let mut sampled_arbiter = arbiter(ts2c(16), HostedTeacher::Policy(policy(4)));
+    let deterministic = arbiter(
+        ts2c(0),
+        HostedTeacher::Policy {
+            policy: policy(4),
+            stochastic: false,
+        },
+    )
+    .decide(&query())
+    .unwrap();
+    let mut sampled_arbiter = arbiter(
+        ts2c(16),
+        HostedTeacher::Policy {
+            policy: policy(4),
+            stochastic: false,
+        },
+    );
     let sampled = sampled_arbiter.decide(&query()).unwrap();
     assert_ne!(
         teacher_values(&deterministic),

@@ -65,7 +65,14 @@ fn warmup_transitions_train_the_ensemble_with_and_without_a_hosted_teacher() {
         &mut ChaCha8Rng::seed_from_u64(0),
     )
     .unwrap();
-    let mut hosted = Arbiter::new(config(), Some(HostedTeacher::Policy(policy))).unwrap();
+    let mut hosted = Arbiter::new(
+        config(),
+        Some(HostedTeacher::Policy {
+            policy,
+            stochastic: false,
+        }),
+    )
+    .unwrap();
     feed(&mut hosted, 10);
     assert_eq!(hosted.counters().ensemble_updates, 7);
 }

@@ -30,7 +30,9 @@ fn run(warmup: u64, rule: RuleConfig, steps: usize) -> Vec<OwnedTransition> {
             replay_capacity: 1000,
             ..ArbiterConfig::default()
         },
-        Task::Pendulum.hosted_teacher("pendulum-mediocre").unwrap(),
+        Task::Pendulum
+            .hosted_teacher("pendulum-mediocre", false)
+            .unwrap(),
     )
     .unwrap();
     let actor = SquashedGaussian::new(

@@ -69,7 +69,7 @@ fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         }
         (None, Some(name)) => {
             let Some(ts2c_server::roles::task::HostedTeacher::Pendulum(teacher)) =
-                ts2c_server::run::Task::Pendulum.hosted_teacher(name)?
+                ts2c_server::run::Task::Pendulum.hosted_teacher(name, false)?
             else {
                 anyhow::bail!("{name:?} cannot answer from observations");
             };

@@ -220,7 +220,7 @@ impl Arbiter {
             CalibrationStates::new(config.obs_dim, config.act_dim, config.calibration.states)
         });
         let k = config.rule.samples();
-        if k > 0 && !matches!(teacher, Some(HostedTeacher::Policy(_))) {
+        if k > 0 && !matches!(teacher, Some(HostedTeacher::Policy { .. })) {
             let stand_in = matches!(config.rule, RuleConfig::Importance { .. });
             tracing::info!(
                 samples = k,
@@ -383,7 +383,13 @@ impl Arbiter {
             ));
         };
         let mut out = vec![0.0; q.batch * self.config.act_dim];
-        policy.act(&q.obs, q.batch, &mut self.teacher_cache, &mut out);
+        policy.act(
+            &q.obs,
+            q.batch,
+            &mut self.teacher_cache,
+            &mut self.rng,
+            &mut out,
+        );
         Ok(out)
     }
 
@@ -507,9 +513,10 @@ impl Arbiter {
         self.store.sample(&mut self.rng, &mut self.batch)?;
         match &self.teacher {
             Some(policy) => {
-                let cache = &mut self.teacher_cache;
+                // Eq. 8: a' ~ pi_t(.|s'), to which the ensemble adds its noise.
+                let (cache, rng) = (&mut self.teacher_cache, &mut self.rng);
                 let mut ask =
-                    |obs: &[f32], n: usize, out: &mut [f32]| policy.act(obs, n, cache, out);
+                    |obs: &[f32], n: usize, out: &mut [f32]| policy.act(obs, n, cache, rng, out);
                 self.ensemble
                     .update(&self.batch, NextAction::Teacher(&mut ask))?;
             }

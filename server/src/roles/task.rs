@@ -56,27 +56,55 @@ impl Task {
         }
     }
 
-    /// Checks that `name` is one of the task's teachers.
+    /// Checks that `name` is one of the task's teachers: a built-in name, or
+    /// a policy checkpoint (`*.safetensors`) of the task's dimensions.
     ///
     /// # Errors
-    /// [`ServiceError::InvalidArgument`] listing the known names.
+    /// [`ServiceError::InvalidArgument`] listing the known names, or saying
+    /// why the policy file does not fit.
     pub fn check_teacher(self, name: &str) -> Result<()> {
-        if self.teacher_names().contains(&name) {
+        if self.teacher_policy(name)?.is_some() || self.teacher_names().contains(&name) {
             return Ok(());
         }
         Err(ServiceError::InvalidArgument(format!(
-            "unknown teacher {name:?} for {} (known: {})",
+            "unknown teacher {name:?} for {} (known: {}, or a policy file *.safetensors)",
             self.name(),
             self.teacher_names().join(", ")
         )))
     }
 
-    /// The teacher `name` as the arbiter hosts it, or `None` when it runs with the
-    /// environment instead (driving rule teachers read the scene, not the observation).
+    /// The teacher policy `name` names when it is a checkpoint (`*.safetensors`,
+    /// e.g. `teachers/driving-medium.safetensors`), loaded; `None` for a built-in name.
     ///
     /// # Errors
-    /// [`ServiceError::InvalidArgument`] for an unknown name.
-    pub fn hosted_teacher(self, name: &str) -> Result<Option<HostedTeacher>> {
+    /// [`ServiceError::InvalidArgument`] when the file does not load or is of other dimensions.
+    pub fn teacher_policy(self, name: &str) -> Result<Option<SquashedGaussian<f32>>> {
+        if !name.ends_with(".safetensors") {
+            return Ok(None);
+        }
+        let policy = SquashedGaussian::<f32>::load(std::path::Path::new(name))
+            .map_err(|e| ServiceError::InvalidArgument(format!("teacher {name}: {e}")))?;
+        let (od, ad) = self.dims();
+        if (policy.obs_dim(), policy.act_dim()) != (od, ad) {
+            return Err(ServiceError::InvalidArgument(format!(
+                "teacher {name} is obs {} / act {}, {self} needs obs {od} / act {ad}",
+                policy.obs_dim(),
+                policy.act_dim()
+            )));
+        }
+        Ok(Some(policy))
+    }
+
+    /// The teacher `name` as the arbiter hosts it, or `None` when it runs with the
+    /// environment instead (driving rule teachers read the scene, not the
+    /// observation). A policy teacher samples its actions when `stochastic`.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] for an unknown name or an unfit policy file.
+    pub fn hosted_teacher(self, name: &str, stochastic: bool) -> Result<Option<HostedTeacher>> {
+        if let Some(policy) = self.teacher_policy(name)? {
+            return Ok(Some(HostedTeacher::Policy { policy, stochastic }));
+        }
         self.check_teacher(name)?;
         match self {
             Self::Driving => Ok(None),
@@ -117,8 +145,14 @@ pub struct Score {
 
 /// A teacher the arbiter can run itself, from observations alone.
 pub enum HostedTeacher {
-    /// A policy checkpoint, driven deterministically (`tanh(mean)`).
-    Policy(SquashedGaussian<f32>),
+    /// A policy checkpoint: it samples its actions when `stochastic` (as the
+    /// PPO policy it was trained as acts), else acts with `tanh(mean)`.
+    Policy {
+        /// The policy.
+        policy: SquashedGaussian<f32>,
+        /// Sample actions instead of `tanh(mean)`.
+        stochastic: bool,
+    },
     /// The rule-based Pendulum controller.
     Pendulum(PendulumTeacher),
 }
@@ -127,7 +161,7 @@ impl HostedTeacher {
     /// Observation and action dimensions the teacher acts on.
     pub fn dims(&self) -> (usize, usize) {
         match self {
-            Self::Policy(p) => (p.obs_dim(), p.act_dim()),
+            Self::Policy { policy, .. } => (policy.obs_dim(), policy.act_dim()),
             Self::Pendulum(_) => Task::Pendulum.dims(),
         }
     }
@@ -145,18 +179,33 @@ impl HostedTeacher {
         out: &mut Vec<f32>,
     ) -> bool {
         match self {
-            Self::Policy(p) => {
-                p.sample_k(obs, batch, k, cache, rng, out);
+            Self::Policy { policy, .. } => {
+                policy.sample_k(obs, batch, k, cache, rng, out);
                 true
             }
             Self::Pendulum(_) => false,
         }
     }
 
-    /// Writes `[batch, act_dim]` actions for `[batch, obs_dim]` observations.
-    pub fn act(&self, obs: &[f32], batch: usize, cache: &mut PolicyCache<f32>, out: &mut [f32]) {
+    /// Writes `[batch, act_dim]` actions for `[batch, obs_dim]` observations
+    /// (a stochastic policy draws them from `rng`).
+    pub fn act(
+        &self,
+        obs: &[f32],
+        batch: usize,
+        cache: &mut PolicyCache<f32>,
+        rng: &mut impl rand::Rng,
+        out: &mut [f32],
+    ) {
         match self {
-            Self::Policy(p) => p.deterministic(obs, batch, cache, out),
+            Self::Policy {
+                policy,
+                stochastic: true,
+            } => {
+                policy.sample(obs, batch, cache, rng);
+                out.copy_from_slice(&cache.action()[..out.len()]);
+            }
+            Self::Policy { policy, .. } => policy.deterministic(obs, batch, cache, out),
             Self::Pendulum(t) => t.act(obs, batch, out),
         }
     }

@@ -16,22 +16,28 @@ use crate::roles::transition::OwnedTransition;
 pub enum WorkerEnv {
     /// Pendulum; its teacher runs in the arbiter (from observations).
     Pendulum(Pendulum),
-    /// Driving scenes, with one rule teacher per env reading its scene (boxed: the env is large).
+    /// Driving scenes, with one rule teacher per env reading its scene (boxed:
+    /// the env is large); none where the teacher is a policy the arbiter hosts.
     Driving(Box<DrivingEnv>, Vec<RuleTeacher>),
 }
 
 impl WorkerEnv {
-    /// `n` driving envs over `cfg` with the rule teacher `teacher`.
+    /// `n` driving envs over `cfg` with the rule teacher `teacher`, or with
+    /// no teacher of their own when `teacher` is a policy file (the arbiter hosts it).
     ///
     /// # Errors
     /// [`ServiceError::InvalidArgument`] for a bad config or unknown teacher.
     pub fn driving(n: usize, cfg: DrivingConfig, teacher: &str) -> Result<Self> {
         let env =
             DrivingEnv::new(n, cfg).map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
-        let teachers = (0..n)
-            .map(|_| RuleTeacher::named(teacher))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
+        let teachers = if teacher.ends_with(".safetensors") {
+            Vec::new()
+        } else {
+            (0..n)
+                .map(|_| RuleTeacher::named(teacher))
+                .collect::<Result<Vec<_>, _>>()
+                .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?
+        };
         Ok(Self::Driving(Box::new(env), teachers))
     }
 
@@ -53,6 +59,7 @@ impl WorkerEnv {
     fn teacher_actions(&mut self, out: &mut Vec<f32>) -> bool {
         match self {
             Self::Pendulum(_) => false,
+            Self::Driving(_, teachers) if teachers.is_empty() => false,
             Self::Driving(env, teachers) => {
                 out.resize(teachers.len() * 2, 0.0);
                 for (i, t) in teachers.iter_mut().enumerate() {
@@ -64,8 +71,10 @@ impl WorkerEnv {
     }
 
     fn episode_started(&mut self, i: usize) {
-        if let Self::Driving(_, teachers) = self {
-            teachers[i].reset();
+        if let Self::Driving(_, teachers) = self
+            && let Some(t) = teachers.get_mut(i)
+        {
+            t.reset();
         }
     }
 }

@@ -29,9 +29,14 @@ pub struct TrainConfig {
     pub runs_dir: PathBuf,
     /// Task. Default driving.
     pub task: Task,
-    /// Teacher: `rule-low|rule-medium|rule-high` (driving), `pendulum-rule|pendulum-mediocre` (pendulum).
+    /// Teacher: `rule-low|rule-medium|rule-high` (driving), `pendulum-rule|pendulum-mediocre` (pendulum),
+    /// or a policy checkpoint (`teachers/driving-medium.safetensors`) the arbiter hosts on either task.
     /// Default `rule-medium`.
     pub teacher: String,
+    /// A policy teacher samples its actions during training, as the PPO policy it was
+    /// trained as does; false: it acts with `tanh(mean)`. Evaluations are always
+    /// deterministic. Default true.
+    pub teacher_stochastic: bool,
     /// Intervention rule. Default TS2C (eps1 1.2, eps2 2.5: the paper's, replaced
     /// by the calibration unless `calibration.takeover_rate` is 0).
     pub rule: RuleConfig,
@@ -103,6 +108,7 @@ impl Default for TrainConfig {
             runs_dir: "runs".into(),
             task: Task::Driving,
             teacher: "rule-medium".into(),
+            teacher_stochastic: true,
             rule: RuleConfig::ts2c(),
             calibration: CalibrationConfig::paper_rate(),
             total_steps: 80_000,
@@ -213,14 +219,17 @@ impl TrainConfig {
         }
     }
 
-    /// The arbiter of this run (the pendulum teacher is hosted; driving teachers run in the workers).
+    /// The arbiter of this run (it hosts policy teachers and the pendulum
+    /// rule teachers; driving rule teachers run in the workers).
     ///
     /// # Errors
     /// [`ServiceError::InvalidArgument`] for a bad config.
     pub fn arbiter(&self) -> Result<Arbiter> {
         self.validate()?;
         let (obs_dim, act_dim) = self.task.dims();
-        let hosted = self.task.hosted_teacher(&self.teacher)?;
+        let hosted = self
+            .task
+            .hosted_teacher(&self.teacher, self.teacher_stochastic)?;
         let cfg = ArbiterConfig {
             run_id: self.name.clone(),
             obs_dim,

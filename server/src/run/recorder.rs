@@ -51,13 +51,19 @@ pub fn evaluate_student(cfg: &TrainConfig, policy: &pb::Policy, episodes: u64) -
     Ok(Score::from(&s))
 }
 
-/// Scores the run's teacher on the final evaluation's episodes.
+/// Scores the run's teacher (deterministically, a policy teacher too) on the
+/// final evaluation's episodes.
 ///
 /// # Errors
 /// [`ServiceError::InvalidArgument`] for an unknown teacher.
 pub fn evaluate_teacher(cfg: &TrainConfig) -> Result<Score> {
     let seeds = evaluate::test_seeds(cfg.task, cfg.final_eval_episodes);
-    let s = evaluate::evaluate(cfg.task, &Actor::Teacher(&cfg.teacher), seeds, None)?;
+    let policy = cfg.task.teacher_policy(&cfg.teacher)?;
+    let actor = match &policy {
+        Some(p) => Actor::Policy(p),
+        None => Actor::Teacher(&cfg.teacher),
+    };
+    let s = evaluate::evaluate(cfg.task, &actor, seeds, None)?;
     Ok(Score::from(&s))
 }
 
