@@ -52,6 +52,10 @@ pub struct PpoConfig {
     pub normalize_advantage: bool,
     /// Normalise observations by running mean and std. Default true.
     pub normalize_obs: bool,
+    /// Scale rewards by the running std of the discounted return, clipped to
+    /// +-10 (rl-zoo's `VecNormalize(norm_reward=True)`; not part of SB3's PPO
+    /// itself). Default false.
+    pub normalize_reward: bool,
     /// Adam for both nets. Default lr 3e-4.
     pub adam: AdamConfig,
     /// Log-std clamp of the actor.
@@ -74,6 +78,7 @@ impl Default for PpoConfig {
             batch_size: 64,
             normalize_advantage: true,
             normalize_obs: true,
+            normalize_reward: false,
             adam: AdamConfig {
                 lr: 3e-4,
                 ..AdamConfig::default()

@@ -9,7 +9,7 @@ use std::path::Path;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
-use ts2c_core::ppo::{ActOutput, Ppo, PpoConfig, PpoLoss, PpoMinibatch, gae};
+use ts2c_core::ppo::{ActOutput, Ppo, PpoConfig, PpoLoss, PpoMinibatch, RunningMeanStd, gae};
 use ts2c_core::{Checkpoint, SquashedGaussian};
 
 use crate::env::{BatchedEnv, StepBatch};
@@ -19,6 +19,8 @@ use crate::error::Result;
 const RECENT_EPISODES: usize = 20;
 /// Checkpoint prefix of the learner.
 const PREFIX: &str = "ppo";
+/// Normalised rewards are clipped to this magnitude (rl-zoo's `clip_reward`).
+const REWARD_CLIP: f64 = 10.0;
 
 /// What one rollout and its update did.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
@@ -43,6 +45,44 @@ pub struct PpoRun {
     episode: Vec<(f64, f64)>,
     recent: VecDeque<(f64, f64)>,
     shuffle: ChaCha8Rng,
+    reward_scale: RewardScale,
+}
+
+/// The running std of each env's discounted return, that rewards are divided
+/// by when `normalize_reward` is on.
+struct RewardScale {
+    rms: RunningMeanStd,
+    discounted: Vec<f64>,
+}
+
+impl RewardScale {
+    fn new(n: usize) -> Self {
+        Self {
+            rms: RunningMeanStd::new(1),
+            discounted: vec![0.0; n],
+        }
+    }
+
+    /// The scaled rewards of one step of every env; episodes that ended restart their return.
+    fn scale(&mut self, rewards: &[f32], ended: &[bool], gamma: f64) -> Vec<f64> {
+        for (d, &r) in self.discounted.iter_mut().zip(rewards) {
+            *d = *d * gamma + f64::from(r);
+        }
+        for d in &self.discounted {
+            self.rms.update(&[*d], 1);
+        }
+        let std = (self.rms.var[0] + 1e-8).sqrt();
+        let scaled = rewards
+            .iter()
+            .map(|&r| (f64::from(r) / std).clamp(-REWARD_CLIP, REWARD_CLIP))
+            .collect();
+        for (d, &e) in self.discounted.iter_mut().zip(ended) {
+            if e {
+                *d = 0.0;
+            }
+        }
+        scaled
+    }
 }
 
 /// One env's steps of a rollout, in time order.
@@ -83,6 +123,7 @@ impl PpoRun {
             episode: vec![(0.0, 0.0); n],
             recent: VecDeque::new(),
             shuffle: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_5eed ^ steps),
+            reward_scale: RewardScale::new(n),
         }
     }
 
@@ -141,6 +182,15 @@ impl PpoRun {
                 self.ppo.obs_norm.normalize(&mut next);
             }
             let next_values = self.ppo.values(&next, n);
+            let ended: Vec<bool> = (0..n)
+                .map(|i| self.out.terminated[i] || self.out.truncated[i])
+                .collect();
+            let rewards: Vec<f64> = if self.ppo.config.normalize_reward {
+                let gamma = self.ppo.config.gamma;
+                self.reward_scale.scale(&self.out.reward, &ended, gamma)
+            } else {
+                self.out.reward.iter().map(|&r| f64::from(r)).collect()
+            };
             for (i, t) in traces.iter_mut().enumerate() {
                 t.obs.extend_from_slice(&obs[i * od..(i + 1) * od]);
                 t.pre_tanh
@@ -148,14 +198,13 @@ impl PpoRun {
                 t.log_prob.push(act.log_prob[i]);
                 t.values.push(act.values[i]);
                 t.next_values.push(next_values[i]);
-                t.rewards.push(f64::from(self.out.reward[i]));
-                let ended = self.out.terminated[i] || self.out.truncated[i];
+                t.rewards.push(rewards[i]);
                 t.terminated.push(self.out.terminated[i]);
-                t.ended.push(ended);
+                t.ended.push(ended[i]);
                 let ep = &mut self.episode[i];
                 ep.0 += f64::from(self.out.reward[i]);
                 ep.1 += f64::from(self.out.cost[i]);
-                if ended {
+                if ended[i] {
                     self.recent.push_back(*ep);
                     if self.recent.len() > RECENT_EPISODES {
                         self.recent.pop_front();
@@ -221,6 +270,8 @@ impl PpoRun {
         let mut ck = Checkpoint::default();
         self.ppo.save_into(&mut ck, PREFIX);
         ck.set_meta("format", "ts2c-ppo-run-v1");
+        let r = &self.reward_scale.rms;
+        ck.put("reward_scale", &[3], &[r.mean[0], r.var[0], r.count]);
         ck.set_meta("steps", self.steps);
         ck.set_meta("seed", self.seed);
         Ok(ck.save(path)?)
@@ -238,7 +289,14 @@ impl PpoRun {
         let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
         let mut ppo = Ppo::new(od, ad, config, seed)?;
         ppo.restore_from(&ck, PREFIX)?;
-        Ok(Self::over(env, ppo, steps, seed))
+        let mut run = Self::over(env, ppo, steps, seed);
+        let r: Vec<f64> = ck.get("reward_scale", 3)?;
+        run.reward_scale.rms = RunningMeanStd {
+            mean: vec![r[0]],
+            var: vec![r[1]],
+            count: r[2],
+        };
+        Ok(run)
     }
 }
 

@@ -60,3 +60,57 @@ fn deploy_configs_parse_validate_and_match_their_names() {
         .collect();
     assert_eq!(seen, want);
 }
+
+/// The paper-scale profile: each file parses, validates, and carries the
+/// appendix's values (warmup 50k, horizon 2000, lr 1e-4, its thresholds).
+#[test]
+fn the_paper_profile_carries_the_appendix_values() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/configs/paper");
+    let mut seen = Vec::new();
+    for entry in std::fs::read_dir(&dir).expect("deploy/configs/paper") {
+        let path = entry.expect("entry").path();
+        let text = std::fs::read_to_string(&path).expect("read");
+        let cfg: TrainConfig =
+            toml::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        cfg.validate()
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert_eq!(
+            (cfg.horizon, cfg.total_steps),
+            (2000, 200_000),
+            "{}",
+            path.display()
+        );
+        assert_eq!(
+            (
+                cfg.sac.actor_lr,
+                cfg.sac.critic_lr,
+                cfg.sac.hidden.as_slice()
+            ),
+            (1e-4, 1e-4, &[256, 256][..])
+        );
+        match cfg.rule {
+            RuleConfig::Ts2c { eps1, eps2, .. } => {
+                assert_eq!((eps1, eps2, cfg.warmup_steps), (1.2, 2.5, 50_000));
+                assert_eq!(cfg.calibration.takeover_rate, 0.0, "the paper's thresholds");
+                assert_eq!(cfg.ensemble.adam.lr, 1e-4);
+            }
+            RuleConfig::Importance { eps, samples } => {
+                assert_eq!((eps, samples, cfg.warmup_steps), (2.8, 10, 50_000));
+            }
+            RuleConfig::None => {
+                assert_eq!((cfg.warmup_steps, cfg.learning_starts), (0, Some(10_000)));
+            }
+            ref other => panic!("{}: unexpected rule {other:?}", path.display()),
+        }
+        seen.push(path.file_name().unwrap().to_string_lossy().into_owned());
+    }
+    seen.sort();
+    assert_eq!(
+        seen,
+        [
+            "driving-importance.toml",
+            "driving-sac.toml",
+            "driving-ts2c.toml"
+        ]
+    );
+}

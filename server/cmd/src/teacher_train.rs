@@ -32,8 +32,9 @@ pub(crate) struct TrainTeacherArgs {
     /// Envs stepped together.
     #[arg(long, default_value_t = 8)]
     num_envs: usize,
-    /// PPO settings (TOML of `PpoConfig`; defaults are Stable-Baselines3's, with
-    /// `n_steps` 256 per env so 8 envs make rollouts of 2048).
+    /// PPO settings (TOML of `PpoConfig`); without: Stable-Baselines3's defaults
+    /// with `n_steps` 256 per env (8 envs make rollouts of 2048) and rewards
+    /// normalised (rl-zoo's `VecNormalize`).
     #[arg(long)]
     ppo: Option<PathBuf>,
     /// Seed of nets, noise and episodes.
@@ -68,6 +69,7 @@ fn ppo_config(path: Option<&Path>) -> anyhow::Result<PpoConfig> {
     let Some(path) = path else {
         return Ok(PpoConfig {
             n_steps: 256,
+            normalize_reward: true,
             ..PpoConfig::default()
         });
     };

@@ -59,6 +59,9 @@ pub struct TrainConfig {
     pub sac: SacConfig,
     /// The teacher Q-ensemble.
     pub ensemble: EnsembleConfig,
+    /// Keep training the ensemble after warmup, on every transition the run
+    /// stores (the student's too). Default false: the paper trains it in warmup only.
+    pub ensemble_after_warmup: bool,
     /// Transitions stored before the first student update. Default unset: when
     /// warmup ends (`warmup_steps`), as in Algorithm 1 of the paper, where the
     /// student learns only once the rule decides. Set it to learn from the
@@ -123,6 +126,7 @@ impl Default for TrainConfig {
                 ..SacConfig::default()
             },
             ensemble: EnsembleConfig::default(),
+            ensemble_after_warmup: false,
             learning_starts: None,
             max_ahead: 256,
             sync_every: 100,
@@ -239,9 +243,13 @@ impl TrainConfig {
             ensemble: self.ensemble.clone(),
             warmup_steps: self.warmup_steps,
             warmup_noise_std: self.warmup_noise_std,
-            replay_capacity: self
-                .replay_capacity
-                .min(self.warmup_steps.max(1) as usize * 2),
+            replay_capacity: if self.ensemble_after_warmup {
+                self.replay_capacity.min(self.total_steps.max(1) as usize)
+            } else {
+                self.replay_capacity
+                    .min(self.warmup_steps.max(1) as usize * 2)
+            },
+            train_after_warmup: self.ensemble_after_warmup,
             human_teacher: self.human_teacher,
             seed: self.seed,
             ..ArbiterConfig::default()
