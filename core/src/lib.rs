@@ -11,6 +11,7 @@
 
 pub mod adam;
 pub mod batch;
+pub mod bc;
 pub mod checkpoint;
 pub mod ensemble;
 pub mod error;

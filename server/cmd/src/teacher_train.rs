@@ -3,6 +3,8 @@
 //! several levels of skill can be picked from one run (the paper saves its
 //! PPO teachers along one training run). Stops and resumes: the run's state is
 //! saved with every checkpoint, and a run directory continues where it stopped.
+//! With `--algo bc` it clones a built-in teacher from `--steps` steps of its
+//! demonstrations instead (the paper's BC-trained teacher).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -10,11 +12,18 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use ts2c_core::bc::{Bc, BcConfig};
 use ts2c_core::ppo::PpoConfig;
+use ts2c_server::roles::worker::WorkerEnv;
 use ts2c_server::run::Task;
 use ts2c_server::run::evaluate::{Actor, evaluate};
 use ts2c_sim::BatchedEnv;
+use ts2c_sim::StepBatch;
 use ts2c_sim::driving::{DrivingConfig, DrivingEnv};
+use ts2c_sim::pendulum_teacher::PendulumTeacher;
 use ts2c_sim::train_ppo::PpoRun;
 
 /// Arguments of `ts2c teacher train`.
@@ -23,6 +32,16 @@ pub(crate) struct TrainTeacherArgs {
     /// Task: `driving` or `pendulum`.
     #[arg(long, default_value = "driving", value_parser = crate::cli::parse_task)]
     env: Task,
+    /// `ppo`, or `bc` (behaviour cloning of `--demonstrator`).
+    #[arg(long, default_value = "ppo")]
+    algo: String,
+    /// The built-in teacher whose demonstrations `bc` clones.
+    #[arg(long, default_value = "rule-medium")]
+    demonstrator: String,
+    /// Std of the noise on the demonstrator's executed actions (the labels stay
+    /// clean; DART, Laskey et al. 2017: the clone sees states off the teacher's path).
+    #[arg(long, default_value_t = 0.2)]
+    noise: f64,
     /// Environment steps in total (all envs).
     #[arg(long, default_value_t = 2_000_000)]
     steps: u64,
@@ -33,8 +52,7 @@ pub(crate) struct TrainTeacherArgs {
     #[arg(long, default_value_t = 8)]
     num_envs: usize,
     /// PPO settings (TOML of `PpoConfig`); without: Stable-Baselines3's defaults
-    /// with `n_steps` 256 per env (8 envs make rollouts of 2048) and rewards
-    /// normalised (rl-zoo's `VecNormalize`).
+    /// with `n_steps` 256 per env (8 envs make rollouts of 2048).
     #[arg(long)]
     ppo: Option<PathBuf>,
     /// Seed of nets, noise and episodes.
@@ -50,9 +68,26 @@ pub(crate) struct TrainTeacherArgs {
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 struct TeacherRunConfig {
     env: String,
+    #[serde(default = "ppo_name")]
+    algo: String,
     num_envs: usize,
     seed: u64,
     ppo: PpoConfig,
+    #[serde(default)]
+    bc: Option<BcRun>,
+}
+
+fn ppo_name() -> String {
+    "ppo".into()
+}
+
+/// What a BC run clones and how.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+struct BcRun {
+    demonstrator: String,
+    noise: f64,
+    steps: u64,
+    bc: BcConfig,
 }
 
 /// The header of `scores.csv`.
@@ -69,7 +104,6 @@ fn ppo_config(path: Option<&Path>) -> anyhow::Result<PpoConfig> {
     let Some(path) = path else {
         return Ok(PpoConfig {
             n_steps: 256,
-            normalize_reward: true,
             ..PpoConfig::default()
         });
     };
@@ -107,13 +141,29 @@ pub(crate) fn run(args: &TrainTeacherArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let ppo = ppo_config(args.ppo.as_deref())?;
+    let bc = (args.algo == "bc").then(|| BcRun {
+        demonstrator: args.demonstrator.clone(),
+        noise: args.noise,
+        steps: args.steps,
+        bc: BcConfig::default(),
+    });
+    anyhow::ensure!(
+        args.algo == "ppo" || bc.is_some(),
+        "--algo {:?}: ppo or bc",
+        args.algo
+    );
     let cfg = TeacherRunConfig {
         env: args.env.to_string(),
+        algo: args.algo.clone(),
         num_envs: args.num_envs,
         seed: args.seed,
         ppo: ppo.clone(),
+        bc,
     };
     pin_config(&args.out, &cfg)?;
+    if let Some(bc) = &cfg.bc {
+        return train_bc(args, bc);
+    }
     let mut env = env_for(args.env, args.num_envs)?;
     let state = args.out.join("run.safetensors");
     let mut run = if state.exists() {
@@ -183,4 +233,119 @@ fn open_scores(path: &Path) -> anyhow::Result<std::fs::File> {
     let mut f = std::fs::File::create(path)?;
     writeln!(f, "{SCORES_HEADER}")?;
     Ok(f)
+}
+
+/// Drives `steps` steps of `n` training envs with the built-in `teacher`
+/// (driving rule teachers read the scene; Pendulum's act on observations),
+/// executing its actions plus `N(0, noise^2)` and recording the clean ones.
+/// Returns the observations and the teacher's actions in `[-1, 1]`.
+fn demonstrations(
+    task: Task,
+    teacher: &str,
+    n: usize,
+    steps: u64,
+    noise: f64,
+    seed: u64,
+) -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
+    let (od, ad) = task.dims();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xdeb0);
+    let jitter = Normal::new(0.0, noise.max(0.0))?;
+    let mut envs = match task {
+        Task::Driving => WorkerEnv::driving(n, DrivingConfig::training(), teacher)?,
+        Task::Pendulum => WorkerEnv::Pendulum(ts2c_sim::Pendulum::new(n)?),
+    };
+    let pendulum = match task {
+        Task::Pendulum => Some(PendulumTeacher::named(teacher)?),
+        Task::Driving => None,
+    };
+    let space = envs.env().action_space().clone();
+    let mut obs = vec![0.0; n * od];
+    envs.env().reset(seed, &mut obs);
+    let (mut all_obs, mut all_act) = (Vec::new(), Vec::new());
+    let mut label = vec![0.0; n * ad];
+    let (mut executed, mut scaled) = (vec![0.0; n * ad], vec![0.0; n * ad]);
+    let mut out = StepBatch::default();
+    let mut taken = 0;
+    while taken < steps {
+        if !envs.teacher_actions(&mut label)
+            && let Some(p) = &pendulum
+        {
+            p.act(&obs, n, &mut label);
+        }
+        for (e, l) in executed.iter_mut().zip(&label) {
+            *e = (l + jitter.sample(&mut rng) as f32).clamp(-1.0, 1.0);
+        }
+        all_obs.extend_from_slice(&obs);
+        all_act.extend_from_slice(&label);
+        space.from_unit(&executed, &mut scaled);
+        envs.env().step(&scaled, &mut out)?;
+        for i in 0..n {
+            if out.terminated[i] || out.truncated[i] {
+                envs.episode_started(i);
+            }
+        }
+        obs.copy_from_slice(&out.obs);
+        taken += n as u64;
+    }
+    Ok((all_obs, all_act))
+}
+
+/// Clones the demonstrator from `bc.steps` steps of its demonstrations,
+/// shuffled minibatches for `bc.bc.epochs` passes, and scores the clone.
+fn train_bc(args: &TrainTeacherArgs, bc: &BcRun) -> anyhow::Result<()> {
+    let start = Instant::now();
+    let (od, ad) = args.env.dims();
+    let (obs, actions) = demonstrations(
+        args.env,
+        &bc.demonstrator,
+        args.num_envs,
+        bc.steps,
+        bc.noise,
+        args.seed,
+    )?;
+    let rows = actions.len() / ad;
+    let mut learner: Bc<f32> = Bc::new(od, ad, bc.bc.clone(), args.seed)?;
+    let mut order: Vec<usize> = (0..rows).collect();
+    let mut shuffle = ChaCha8Rng::seed_from_u64(args.seed ^ 0xbc);
+    let (mut mb_obs, mut mb_act) = (Vec::new(), Vec::new());
+    let mut nll = 0.0;
+    for _ in 0..bc.bc.epochs {
+        rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut shuffle);
+        for chunk in order.chunks(bc.bc.batch_size) {
+            mb_obs.clear();
+            mb_act.clear();
+            for &r in chunk {
+                mb_obs.extend_from_slice(&obs[r * od..(r + 1) * od]);
+                mb_act.extend_from_slice(&actions[r * ad..(r + 1) * ad]);
+            }
+            nll = learner.step(&mb_obs, &mb_act, chunk.len())?;
+        }
+    }
+    let policy = &learner.actor;
+    policy.save(&args.out.join(format!("policy-{:09}.safetensors", bc.steps)))?;
+    let s = evaluate(
+        args.env,
+        &Actor::Policy(policy),
+        args.env.test_seeds(),
+        None,
+    )?;
+    let mut scores = open_scores(&args.out.join("scores.csv"))?;
+    writeln!(
+        scores,
+        "{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.1}",
+        bc.steps,
+        s.mean_reward,
+        s.success_rate,
+        s.mean_cost,
+        s.crash_rate,
+        s.out_of_road_rate,
+        -nll,
+        0.0,
+        start.elapsed().as_secs_f64()
+    )?;
+    eprintln!(
+        "[ts2c teacher] bc of {} on {rows} demonstrated steps: final nll {nll:.3}; test reward {:.1} success {:.2} cost {:.2}",
+        bc.demonstrator, s.mean_reward, s.success_rate, s.mean_cost
+    );
+    Ok(())
 }

@@ -41,7 +41,8 @@ impl WorkerEnv {
         Ok(Self::Driving(Box::new(env), teachers))
     }
 
-    fn env(&mut self) -> &mut dyn BatchedEnv {
+    /// The envs, as a batch.
+    pub fn env(&mut self) -> &mut dyn BatchedEnv {
         match self {
             Self::Pendulum(e) => e,
             Self::Driving(e, _) => e.as_mut(),
@@ -55,8 +56,9 @@ impl WorkerEnv {
         }
     }
 
-    /// Teacher actions for every env, when the teacher runs with the envs.
-    fn teacher_actions(&mut self, out: &mut Vec<f32>) -> bool {
+    /// Teacher actions for every env, when the teacher runs with the envs
+    /// (false, and nothing written, otherwise).
+    pub fn teacher_actions(&mut self, out: &mut Vec<f32>) -> bool {
         match self {
             Self::Pendulum(_) => false,
             Self::Driving(_, teachers) if teachers.is_empty() => false,
@@ -70,7 +72,8 @@ impl WorkerEnv {
         }
     }
 
-    fn episode_started(&mut self, i: usize) {
+    /// Env `i` began a new episode: its rule teacher starts afresh.
+    pub fn episode_started(&mut self, i: usize) {
         if let Self::Driving(_, teachers) = self
             && let Some(t) = teachers.get_mut(i)
         {
