@@ -32,7 +32,8 @@ pub(crate) struct TrainTeacherArgs {
     /// Task: `driving` or `pendulum`.
     #[arg(long, default_value = "driving", value_parser = crate::cli::parse_task)]
     env: Task,
-    /// `ppo`, or `bc` (behaviour cloning of `--demonstrator`).
+    /// `ppo`, `sac` (plain SAC for `--steps`, one checkpoint at the end), or
+    /// `bc` (behaviour cloning of `--demonstrator`).
     #[arg(long, default_value = "ppo")]
     algo: String,
     /// The built-in teacher whose demonstrations `bc` clones.
@@ -148,8 +149,8 @@ pub(crate) fn run(args: &TrainTeacherArgs) -> anyhow::Result<()> {
         bc: BcConfig::default(),
     });
     anyhow::ensure!(
-        args.algo == "ppo" || bc.is_some(),
-        "--algo {:?}: ppo or bc",
+        ["ppo", "sac", "bc"].contains(&args.algo.as_str()),
+        "--algo {:?}: ppo, sac or bc",
         args.algo
     );
     let cfg = TeacherRunConfig {
@@ -163,6 +164,9 @@ pub(crate) fn run(args: &TrainTeacherArgs) -> anyhow::Result<()> {
     pin_config(&args.out, &cfg)?;
     if let Some(bc) = &cfg.bc {
         return train_bc(args, bc);
+    }
+    if args.algo == "sac" {
+        return train_sac_teacher(args);
     }
     let mut env = env_for(args.env, args.num_envs)?;
     let state = args.out.join("run.safetensors");
@@ -346,6 +350,50 @@ fn train_bc(args: &TrainTeacherArgs, bc: &BcRun) -> anyhow::Result<()> {
     eprintln!(
         "[ts2c teacher] bc of {} on {rows} demonstrated steps: final nll {nll:.3}; test reward {:.1} success {:.2} cost {:.2}",
         bc.demonstrator, s.mean_reward, s.success_rate, s.mean_cost
+    );
+    Ok(())
+}
+
+/// Plain SAC for `--steps` steps (the learning core's loop, `ts2c_sim::train`,
+/// Pendulum's settings: lr 1e-3), one checkpoint at the end, scored.
+fn train_sac_teacher(args: &TrainTeacherArgs) -> anyhow::Result<()> {
+    let start = Instant::now();
+    let cfg = ts2c_sim::train::SacRunConfig {
+        sac: ts2c_core::SacConfig {
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            alpha_lr: 1e-3,
+            intervention_penalty: 0.0,
+            ..ts2c_core::SacConfig::default()
+        },
+        total_steps: usize::try_from(args.steps)?,
+        eval_episodes: 1,
+        seed: args.seed,
+        ..ts2c_sim::train::SacRunConfig::default()
+    };
+    let mut env = env_for(args.env, args.num_envs)?;
+    let mut eval_env = env_for(args.env, 1)?;
+    let (report, sac) = ts2c_sim::train::train_sac(env.as_mut(), eval_env.as_mut(), &cfg)?;
+    let policy = &sac.actor;
+    policy.save(&args.out.join(format!("policy-{:09}.safetensors", args.steps)))?;
+    let s = evaluate(args.env, &Actor::Policy(policy), args.env.test_seeds(), None)?;
+    let mut scores = open_scores(&args.out.join("scores.csv"))?;
+    writeln!(
+        scores,
+        "{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.1}",
+        args.steps,
+        s.mean_reward,
+        s.success_rate,
+        s.mean_cost,
+        s.crash_rate,
+        s.out_of_road_rate,
+        report.last_train_return,
+        0.0,
+        start.elapsed().as_secs_f64()
+    )?;
+    eprintln!(
+        "[ts2c teacher] sac for {} steps: test reward {:.1} success {:.2} cost {:.2}",
+        args.steps, s.mean_reward, s.success_rate, s.mean_cost
     );
     Ok(())
 }
