@@ -375,8 +375,17 @@ fn train_sac_teacher(args: &TrainTeacherArgs) -> anyhow::Result<()> {
     let mut eval_env = env_for(args.env, 1)?;
     let (report, sac) = ts2c_sim::train::train_sac(env.as_mut(), eval_env.as_mut(), &cfg)?;
     let policy = &sac.actor;
-    policy.save(&args.out.join(format!("policy-{:09}.safetensors", args.steps)))?;
-    let s = evaluate(args.env, &Actor::Policy(policy), args.env.test_seeds(), None)?;
+    policy.save(
+        &args
+            .out
+            .join(format!("policy-{:09}.safetensors", args.steps)),
+    )?;
+    let s = evaluate(
+        args.env,
+        &Actor::Policy(policy),
+        args.env.test_seeds(),
+        None,
+    )?;
     let mut scores = open_scores(&args.out.join("scores.csv"))?;
     writeln!(
         scores,
