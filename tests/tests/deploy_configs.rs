@@ -7,7 +7,11 @@ use ts2c_server::run::{Task, TrainConfig};
 
 #[test]
 fn deploy_configs_parse_validate_and_match_their_names() {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/configs");
+    // The documented commands run from the repository root, where the learned
+    // teachers the configs name (`teachers/*.safetensors`) are.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    std::env::set_current_dir(&root).expect("repository root");
+    let dir = root.join("deploy/configs");
     let mut seen = Vec::new();
     for entry in std::fs::read_dir(&dir).expect("deploy/configs") {
         let path = entry.expect("entry").path();
@@ -25,6 +29,12 @@ fn deploy_configs_parse_validate_and_match_their_names() {
         cfg.validate()
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let (task, method) = stem.split_once('-').expect("<task>-<method>.toml");
+        if method == "importance" {
+            assert!(
+                cfg.teacher.ends_with(".safetensors"),
+                "{stem}: Importance Advising samples a learned teacher's policy"
+            );
+        }
         assert_eq!(cfg.name, stem, "{stem}: run name");
         assert_eq!(
             cfg.task,
@@ -46,7 +56,7 @@ fn deploy_configs_parse_validate_and_match_their_names() {
         let want = match method {
             "ts2c" => ("ts2c", true, true),
             "ts2c-action" => ("action", true, true),
-            "importance" => ("importance", true, true),
+            "importance" => ("importance", true, false),
             "sac" => ("none", false, false),
             other => panic!("unknown method {other}"),
         };

@@ -272,9 +272,9 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
          Task {task}, teacher `{teacher}`, rule {rule:?}, {steps} env steps ({warmup} warmup), \
          {updates} student updates, {wall:.0} s wall ({sps:.1} env steps/s after warmup).\n\n\
          Training: takeover rate after warmup {to:.3} (takeovers over steps, all workers), \
-         training cost {cost_w:.1} in warmup and {cost_a:.1} after, {pen} transitions penalised \
-         for an intervention of the rule at s' ({iv} interventions after warmup; warmup steps \
-         are not interventions and carry no penalty).\n\n\
+         training cost {cost_w:.1} in warmup and {cost_a:.1} after, {pen} transitions marked \
+         takeover(s') for an intervention of the rule at s' and penalised by lambda = {lambda} \
+         ({iv} interventions after warmup; warmup steps are not interventions and carry no penalty).\n\n\
          Decisions ({decided} env steps): {branches}; TS2C thresholds after warmup: eps1 {eps1:.4}, \
          eps2 {eps2:.4} ({thresholds}).\n\n\
          Per-evaluation metrics: `metrics.csv` (plots: `test_reward.png`, `train_cost.png`, \
@@ -298,6 +298,7 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
         cost_w = r.train_cost_warmup,
         cost_a = r.train_cost_after_warmup,
         pen = r.penalised_transitions,
+        lambda = cfg.sac.intervention_penalty,
         iv = r.decisions.interventions(),
         eps1 = r.eps1,
         eps2 = r.eps2,
