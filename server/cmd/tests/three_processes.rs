@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use ts2c_tests::RoleProcess;
 
 /// A small Pendulum run: warmup 300 steps, then TS2C with thresholds
-/// calibrated to 5% of the warmup states (the default).
+/// calibrated to 5% of the warmup states.
 fn write_config(dir: &Path, name: &str, total_steps: u64) -> std::path::PathBuf {
     let path = dir.join(format!("{name}.toml"));
     let text = format!(
@@ -32,6 +32,11 @@ grpc = ""
 
 [rule]
 kind = "ts2c"
+
+# So small an ensemble sees no gap of the paper's 1.2 after 300 steps; calibrated
+# to 5% of the warmup states the rule intervenes, across processes.
+[calibration]
+takeover_rate = 0.05
 
 [sac]
 hidden = [32, 32]

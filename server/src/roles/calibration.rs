@@ -18,7 +18,7 @@ use crate::error::{Result, ServiceError};
 pub struct CalibrationConfig {
     /// Share of the last warmup states the TS2C rule should intervene on with
     /// the calibrated thresholds; 0 keeps `rule.eps1` and `rule.eps2` as
-    /// configured. Default 0.05 in runs (the paper's "below 5%"), 0 for a bare arbiter.
+    /// configured. Default 0 (off); 0.05 is the paper's "below 5%".
     pub takeover_rate: f64,
     /// Share of that rate left to the uncertainty branch (eps2); the rest goes
     /// to the value gap (eps1). Default 0.2.

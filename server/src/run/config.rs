@@ -37,11 +37,13 @@ pub struct TrainConfig {
     /// trained as does; false: it acts with `tanh(mean)`. Evaluations are always
     /// deterministic. Default true.
     pub teacher_stochastic: bool,
-    /// Intervention rule. Default TS2C (eps1 1.2, eps2 2.5: the paper's, replaced
-    /// by the calibration unless `calibration.takeover_rate` is 0).
+    /// Intervention rule. Default TS2C with the paper's eps1 1.2 and eps2 2.5.
     pub rule: RuleConfig,
-    /// TS2C's thresholds calibrated at the end of warmup to intervene on 5% of
-    /// the last warmup states (the paper's rate).
+    /// TS2C's thresholds calibrated at the end of warmup to intervene on
+    /// `takeover_rate` of the last warmup states. Default off: calibrated to 5%
+    /// on driving, the uncertainty branch then took over 35% of the steps after
+    /// warmup and the student scored 315.9, against 10% and 425.8 with the
+    /// paper's thresholds (docs/benchmarks.md, "paper fidelity").
     pub calibration: CalibrationConfig,
     /// Environment steps in total, over all workers. Default 80,000.
     pub total_steps: u64,
@@ -113,7 +115,7 @@ impl Default for TrainConfig {
             teacher: "rule-medium".into(),
             teacher_stochastic: true,
             rule: RuleConfig::ts2c(),
-            calibration: CalibrationConfig::paper_rate(),
+            calibration: CalibrationConfig::default(),
             total_steps: 80_000,
             workers: 1,
             num_envs: 4,
