@@ -15,6 +15,7 @@ use clap::Args;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+use ts2c_core::SquashedGaussian;
 use ts2c_core::bc::{Bc, BcConfig};
 use ts2c_core::ppo::PpoConfig;
 use ts2c_server::roles::worker::WorkerEnv;
@@ -22,6 +23,7 @@ use ts2c_server::run::Task;
 use ts2c_server::run::evaluate::{Actor, evaluate};
 use ts2c_sim::BatchedEnv;
 use ts2c_sim::StepBatch;
+use ts2c_sim::driving::EvalSummary;
 use ts2c_sim::driving::{DrivingConfig, DrivingEnv};
 use ts2c_sim::pendulum_teacher::PendulumTeacher;
 use ts2c_sim::train_ppo::PpoRun;
@@ -186,28 +188,13 @@ pub(crate) fn run(args: &TrainTeacherArgs) -> anyhow::Result<()> {
         let stats = run.rollout_and_update(env.as_mut())?;
         if stats.steps >= next_save || stats.steps >= args.steps {
             next_save = (stats.steps / args.save_every + 1) * args.save_every;
-            let policy = run.policy()?;
-            let name = format!("policy-{:09}.safetensors", stats.steps);
-            policy.save(&args.out.join(&name))?;
-            let s = evaluate(
-                args.env,
-                &Actor::Policy(&policy),
-                args.env.test_seeds(),
-                None,
-            )?;
-            let line = format!(
-                "{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.1}",
-                stats.steps,
-                s.mean_reward,
-                s.success_rate,
-                s.mean_cost,
-                s.crash_rate,
-                s.out_of_road_rate,
-                stats.train_return,
-                stats.train_cost,
-                start.elapsed().as_secs_f64()
-            );
-            writeln!(scores, "{line}").and_then(|()| scores.flush())?;
+            let row = TrainedRow {
+                steps: stats.steps,
+                train_return: stats.train_return,
+                train_cost: stats.train_cost,
+                wall_s: start.elapsed().as_secs_f64(),
+            };
+            let s = keep_and_score(args, &run.policy()?, &row, &mut scores)?;
             // The resume state last: a stop between the two repeats a score row, never loses one.
             run.save(&state)?;
             eprintln!(
@@ -222,6 +209,51 @@ pub(crate) fn run(args: &TrainTeacherArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// What a `scores.csv` row records besides the test score.
+struct TrainedRow {
+    steps: u64,
+    /// Mean training return (BC: the final minibatch log-likelihood).
+    train_return: f64,
+    train_cost: f64,
+    wall_s: f64,
+}
+
+/// Saves `policy` as `policy-<steps>.safetensors`, scores it on the task's
+/// test seeds and appends the row to `scores` (flushed).
+fn keep_and_score(
+    args: &TrainTeacherArgs,
+    policy: &SquashedGaussian<f32>,
+    row: &TrainedRow,
+    scores: &mut std::fs::File,
+) -> anyhow::Result<EvalSummary> {
+    policy.save(
+        &args
+            .out
+            .join(format!("policy-{:09}.safetensors", row.steps)),
+    )?;
+    let s = evaluate(
+        args.env,
+        &Actor::Policy(policy),
+        args.env.test_seeds(),
+        None,
+    )?;
+    writeln!(
+        scores,
+        "{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.1}",
+        row.steps,
+        s.mean_reward,
+        s.success_rate,
+        s.mean_cost,
+        s.crash_rate,
+        s.out_of_road_rate,
+        row.train_return,
+        row.train_cost,
+        row.wall_s
+    )
+    .and_then(|()| scores.flush())?;
+    Ok(s)
 }
 
 fn open_scores(path: &Path) -> anyhow::Result<std::fs::File> {
@@ -325,28 +357,14 @@ fn train_bc(args: &TrainTeacherArgs, bc: &BcRun) -> anyhow::Result<()> {
             nll = learner.step(&mb_obs, &mb_act, chunk.len())?;
         }
     }
-    let policy = &learner.actor;
-    policy.save(&args.out.join(format!("policy-{:09}.safetensors", bc.steps)))?;
-    let s = evaluate(
-        args.env,
-        &Actor::Policy(policy),
-        args.env.test_seeds(),
-        None,
-    )?;
+    let row = TrainedRow {
+        steps: bc.steps,
+        train_return: -nll,
+        train_cost: 0.0,
+        wall_s: start.elapsed().as_secs_f64(),
+    };
     let mut scores = open_scores(&args.out.join("scores.csv"))?;
-    writeln!(
-        scores,
-        "{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.1}",
-        bc.steps,
-        s.mean_reward,
-        s.success_rate,
-        s.mean_cost,
-        s.crash_rate,
-        s.out_of_road_rate,
-        -nll,
-        0.0,
-        start.elapsed().as_secs_f64()
-    )?;
+    let s = keep_and_score(args, &learner.actor, &row, &mut scores)?;
     eprintln!(
         "[ts2c teacher] bc of {} on {rows} demonstrated steps: final nll {nll:.3}; test reward {:.1} success {:.2} cost {:.2}",
         bc.demonstrator, s.mean_reward, s.success_rate, s.mean_cost
@@ -374,32 +392,14 @@ fn train_sac_teacher(args: &TrainTeacherArgs) -> anyhow::Result<()> {
     let mut env = env_for(args.env, args.num_envs)?;
     let mut eval_env = env_for(args.env, 1)?;
     let (report, sac) = ts2c_sim::train::train_sac(env.as_mut(), eval_env.as_mut(), &cfg)?;
-    let policy = &sac.actor;
-    policy.save(
-        &args
-            .out
-            .join(format!("policy-{:09}.safetensors", args.steps)),
-    )?;
-    let s = evaluate(
-        args.env,
-        &Actor::Policy(policy),
-        args.env.test_seeds(),
-        None,
-    )?;
+    let row = TrainedRow {
+        steps: args.steps,
+        train_return: report.last_train_return,
+        train_cost: 0.0,
+        wall_s: start.elapsed().as_secs_f64(),
+    };
     let mut scores = open_scores(&args.out.join("scores.csv"))?;
-    writeln!(
-        scores,
-        "{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.1}",
-        args.steps,
-        s.mean_reward,
-        s.success_rate,
-        s.mean_cost,
-        s.crash_rate,
-        s.out_of_road_rate,
-        report.last_train_return,
-        0.0,
-        start.elapsed().as_secs_f64()
-    )?;
+    let s = keep_and_score(args, &sac.actor, &row, &mut scores)?;
     eprintln!(
         "[ts2c teacher] sac for {} steps: test reward {:.1} success {:.2} cost {:.2}",
         args.steps, s.mean_reward, s.success_rate, s.mean_cost

@@ -245,3 +245,76 @@ fn readme_configuration_reference_matches_the_defaults() {
         );
     }
 }
+
+#[test]
+fn teacher_train_keeps_scored_checkpoints_resumes_and_refuses_another_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("ppo");
+    let out_s = out.display().to_string();
+    let train = |steps: &str, seed: &str| {
+        ts2c(&[
+            "teacher",
+            "train",
+            "--env",
+            "pendulum",
+            "--steps",
+            steps,
+            "--save-every",
+            "256",
+            "--num-envs",
+            "2",
+            "--seed",
+            seed,
+            "--out",
+            &out_s,
+        ])
+    };
+    let first = train("512", "0");
+    assert!(first.status.success(), "{first:?}");
+    let rows = |dir: &std::path::Path| {
+        std::fs::read_to_string(dir.join("scores.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').next().unwrap().to_string())
+            .collect::<Vec<_>>()
+    };
+    // Rollouts of 2 envs x 256 steps: a checkpoint after each.
+    assert_eq!(rows(&out), ["512"]);
+    assert!(out.join("policy-000000512.safetensors").exists());
+    let policy =
+        ts2c_core::SquashedGaussian::<f32>::load(&out.join("policy-000000512.safetensors"));
+    assert_eq!(policy.unwrap().obs_dim(), 3, "a plain policy checkpoint");
+    let resumed = train("1024", "0");
+    assert!(
+        String::from_utf8_lossy(&resumed.stderr).contains("resuming at step 512"),
+        "{resumed:?}"
+    );
+    assert_eq!(rows(&out), ["512", "1024"]);
+    let other = train("2048", "7");
+    assert!(!other.status.success());
+    assert!(
+        String::from_utf8_lossy(&other.stderr).contains("another config"),
+        "{other:?}"
+    );
+
+    let bc = dir.path().join("bc");
+    let cloned = ts2c(&[
+        "teacher",
+        "train",
+        "--env",
+        "pendulum",
+        "--algo",
+        "bc",
+        "--demonstrator",
+        "pendulum-mediocre",
+        "--steps",
+        "400",
+        "--num-envs",
+        "2",
+        "--out",
+        &bc.display().to_string(),
+    ]);
+    assert!(cloned.status.success(), "{cloned:?}");
+    assert_eq!(rows(&bc), ["400"]);
+}
