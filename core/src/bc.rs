@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::adam::{Adam, AdamConfig};
 use crate::error::{Error, Result};
 use crate::mlp::MlpCache;
-use crate::policy::{PolicyConfig, SquashedGaussian};
+use crate::policy::{HALF_LOG_2PI, PolicyConfig, SquashedGaussian};
 use crate::real::Real;
 
 /// BC hyper-parameters.
@@ -45,8 +45,6 @@ impl Default for BcConfig {
 
 /// How far inside `(-1, 1)` a demonstrated action is pulled before `atanh`.
 const BOUND: f64 = 1e-6;
-/// `log(2 pi) / 2`.
-const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_8;
 
 /// A policy being cloned, with its optimiser.
 #[derive(Clone, Debug)]

@@ -28,6 +28,10 @@ impl Default for PolicyConfig {
     }
 }
 
+/// `log(2 pi) / 2`, the constant of a Gaussian's log-density (PPO's and BC's
+/// log-likelihoods of given pre-tanh samples).
+pub(crate) const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_8;
+
 /// A tanh-squashed diagonal Gaussian policy over `[-1, 1]^act_dim`.
 ///
 /// One MLP outputs `[mean (act_dim), log_std (act_dim)]` per row; this is

@@ -19,7 +19,7 @@ use rand_distr::StandardNormal;
 use crate::adam::{Adam, AdamConfig};
 use crate::error::{Error, Result};
 use crate::mlp::{Mlp, MlpCache, MlpShape};
-use crate::policy::{PolicyConfig, SquashedGaussian};
+use crate::policy::{HALF_LOG_2PI, PolicyConfig, SquashedGaussian};
 use crate::real::Real;
 
 /// PPO hyper-parameters; defaults are Stable-Baselines3's.
@@ -260,9 +260,6 @@ pub struct Ppo<T> {
     value_grads: Vec<T>,
     rng: ChaCha8Rng,
 }
-
-/// `log(2 pi) / 2`.
-const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_8;
 
 impl<T: Real> Ppo<T> {
     /// A PPO learner for `obs_dim` / `act_dim`, its nets initialised from `seed`.

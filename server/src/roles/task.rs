@@ -79,7 +79,7 @@ impl Task {
     /// # Errors
     /// [`ServiceError::InvalidArgument`] when the file does not load or is of other dimensions.
     pub fn teacher_policy(self, name: &str) -> Result<Option<SquashedGaussian<f32>>> {
-        if !name.ends_with(".safetensors") {
+        if !is_policy_file(name) {
             return Ok(None);
         }
         let policy = SquashedGaussian::<f32>::load(std::path::Path::new(name))
@@ -130,6 +130,12 @@ impl std::str::FromStr for Task {
             .find(|t| t.name() == s)
             .ok_or_else(|| ServiceError::InvalidArgument(format!("unknown task {s:?}")))
     }
+}
+
+/// Whether the teacher `name` names a policy checkpoint (`*.safetensors`),
+/// hosted by the arbiter, rather than a built-in teacher.
+pub fn is_policy_file(name: &str) -> bool {
+    name.ends_with(".safetensors")
 }
 
 /// Test-time scores of a policy or teacher on a task's held-out episodes.

@@ -30,7 +30,7 @@ impl WorkerEnv {
     pub fn driving(n: usize, cfg: DrivingConfig, teacher: &str) -> Result<Self> {
         let env =
             DrivingEnv::new(n, cfg).map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
-        let teachers = if teacher.ends_with(".safetensors") {
+        let teachers = if crate::roles::task::is_policy_file(teacher) {
             Vec::new()
         } else {
             (0..n)
