@@ -30,6 +30,13 @@ pub struct Batch<T> {
     pub terminated: Vec<T>,
     /// 1 where the teacher took over at `s'`, `[size]`: the intervention penalty's indicator.
     pub takeover_next: Vec<T>,
+    /// The student's proposals `a_s` at `s`, `[size, act_dim]` (EGPO's conservative term).
+    pub student_action: Vec<T>,
+    /// 1 where the teacher took over at `s`, `[size]`.
+    pub takeover: Vec<T>,
+    /// 1 where a takeover began at `s` (taken over at `s`, not the step before),
+    /// `[size]`: EGPO's intervention cost.
+    pub takeover_start: Vec<T>,
 }
 
 impl<T: Real> Batch<T> {
@@ -47,6 +54,9 @@ impl<T: Real> Batch<T> {
             next_obs: vec![T::zero(); size * obs_dim],
             terminated: vec![T::zero(); size],
             takeover_next: vec![T::zero(); size],
+            student_action: vec![T::zero(); size * act_dim],
+            takeover: vec![T::zero(); size],
+            takeover_start: vec![T::zero(); size],
         }
     }
 
@@ -55,7 +65,7 @@ impl<T: Real> Batch<T> {
     /// # Errors
     /// [`Error::Shape`] naming the first column that does not.
     pub fn validate(&self) -> Result<()> {
-        let cols: [(&str, usize, usize); 8] = [
+        let cols: [(&str, usize, usize); 11] = [
             ("obs", self.obs.len(), self.size * self.obs_dim),
             ("action", self.action.len(), self.size * self.act_dim),
             (
@@ -68,6 +78,13 @@ impl<T: Real> Batch<T> {
             ("next_obs", self.next_obs.len(), self.size * self.obs_dim),
             ("terminated", self.terminated.len(), self.size),
             ("takeover_next", self.takeover_next.len(), self.size),
+            (
+                "student_action",
+                self.student_action.len(),
+                self.size * self.act_dim,
+            ),
+            ("takeover", self.takeover.len(), self.size),
+            ("takeover_start", self.takeover_start.len(), self.size),
         ];
         for (name, got, want) in cols {
             if got != want {

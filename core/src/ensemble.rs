@@ -441,6 +441,9 @@ mod tests {
             next_obs: vec![0.1, 0.3],
             terminated: vec![0.0, 1.0],
             takeover_next: vec![0.0, 0.0],
+            student_action: vec![0.0, 0.0],
+            takeover: vec![0.0, 0.0],
+            takeover_start: vec![0.0, 0.0],
         }
     }
 

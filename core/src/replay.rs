@@ -50,6 +50,9 @@ pub struct Transition<'a, T> {
     pub takeover: bool,
     /// The teacher took over at `s'`: the intervention penalty's indicator.
     pub takeover_next: bool,
+    /// A takeover began at `s` (taken over at `s`, not at the step before in the
+    /// same episode): EGPO counts these as its intervention cost.
+    pub takeover_start: bool,
 }
 
 /// Fixed-capacity ring of transitions in column layout.
@@ -69,7 +72,7 @@ pub struct ReplayStore<T> {
     next_teacher_action: Vec<T>,
     reward: Vec<T>,
     cost: Vec<T>,
-    /// Bit 0 terminated, 1 truncated, 2 takeover, 3 takeover_next.
+    /// Bit 0 terminated, 1 truncated, 2 takeover, 3 takeover_next, 4 takeover_start.
     flags: Vec<u8>,
 }
 
@@ -77,6 +80,7 @@ const TERMINATED: u8 = 1;
 const TRUNCATED: u8 = 2;
 const TAKEOVER: u8 = 4;
 const TAKEOVER_NEXT: u8 = 8;
+const TAKEOVER_START: u8 = 16;
 
 impl<T: Real> ReplayStore<T> {
     /// An empty store; all memory is allocated here, none later.
@@ -185,6 +189,7 @@ impl<T: Real> ReplayStore<T> {
             (t.truncated, TRUNCATED),
             (t.takeover, TAKEOVER),
             (t.takeover_next, TAKEOVER_NEXT),
+            (t.takeover_start, TAKEOVER_START),
         ]
         .iter()
         .filter(|(on, _)| *on)
@@ -224,6 +229,7 @@ impl<T: Real> ReplayStore<T> {
             truncated: f & TRUNCATED != 0,
             takeover: f & TAKEOVER != 0,
             takeover_next: f & TAKEOVER_NEXT != 0,
+            takeover_start: f & TAKEOVER_START != 0,
         }
     }
 
@@ -251,19 +257,16 @@ impl<T: Real> ReplayStore<T> {
                 .copy_from_slice(&self.behavior_action[s * ad..(s + 1) * ad]);
             batch.next_teacher_action[r * ad..(r + 1) * ad]
                 .copy_from_slice(&self.next_teacher_action[s * ad..(s + 1) * ad]);
+            batch.student_action[r * ad..(r + 1) * ad]
+                .copy_from_slice(&self.student_action[s * ad..(s + 1) * ad]);
             batch.reward[r] = self.reward[s];
             batch.cost[r] = self.cost[s];
             let f = self.flags[s];
-            batch.terminated[r] = if f & TERMINATED != 0 {
-                T::one()
-            } else {
-                T::zero()
-            };
-            batch.takeover_next[r] = if f & TAKEOVER_NEXT != 0 {
-                T::one()
-            } else {
-                T::zero()
-            };
+            let flag = |bit: u8| if f & bit != 0 { T::one() } else { T::zero() };
+            batch.terminated[r] = flag(TERMINATED);
+            batch.takeover_next[r] = flag(TAKEOVER_NEXT);
+            batch.takeover[r] = flag(TAKEOVER);
+            batch.takeover_start[r] = flag(TAKEOVER_START);
         }
         Ok(())
     }

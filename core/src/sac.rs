@@ -4,13 +4,16 @@
 //! alpha, then both critics, then the actor against the *updated* critics, then
 //! Polyak averaging of both targets. The critic target is the paper's
 //! `y' = r - lambda * T(s') + gamma (1 - d) [min Qtarget(s', a') - alpha log pi(a'|s')]`
-//! (Xue et al., ICLR 2023, Eq. 10); lambda = 0 gives plain SAC.
+//! (Xue et al., ICLR 2023, Eq. 10); lambda = 0 gives plain SAC. With
+//! [`SacConfig::egpo`] set it is EGPO's student instead (see [`crate::egpo`]):
+//! a conservative term on takeover steps and cost critics under a PID multiplier.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::adam::{Adam, AdamConfig};
 use crate::batch::{Batch, concat_rows};
+use crate::egpo::{EgpoConfig, PidLagrangian};
 use crate::error::{Error, Result};
 use crate::mlp::{Mlp, MlpCache, MlpShape};
 use crate::policy::{PolicyCache, PolicyConfig, SquashedGaussian};
@@ -46,6 +49,9 @@ pub struct SacConfig {
     pub intervention_penalty: f64,
     /// Policy clamp bounds.
     pub policy: PolicyConfig,
+    /// EGPO's conservative term, cost critics and PID multiplier; unset: SAC
+    /// (with the TS2C penalty when `intervention_penalty` is not 0). Default unset.
+    pub egpo: Option<EgpoConfig>,
 }
 
 impl Default for SacConfig {
@@ -64,6 +70,7 @@ impl Default for SacConfig {
             target_entropy: None,
             intervention_penalty: 1.0,
             policy: PolicyConfig::default(),
+            egpo: None,
         }
     }
 }
@@ -96,6 +103,9 @@ impl SacConfig {
         if !self.intervention_penalty.is_finite() {
             return bad("intervention_penalty must be finite");
         }
+        if let Some(egpo) = &self.egpo {
+            egpo.validate()?;
+        }
         Ok(())
     }
 
@@ -119,6 +129,13 @@ pub struct SacStats {
     pub entropy: f64,
     /// Mean of both critics on the batch's (s, a) before the step.
     pub mean_q: f64,
+    /// EGPO: `mean(T(s) (Q(s, a_b) - Q(s, a_s)))` over both critics, the gap its
+    /// conservative term widens (0 without EGPO).
+    pub conservative_gap: f64,
+    /// EGPO: `0.5 (mse(Qc1, yc) + mse(Qc2, yc))` of the cost critics (0 without EGPO).
+    pub cost_critic_loss: f64,
+    /// EGPO: the Lagrangian multiplier the actor loss used (0 without EGPO).
+    pub lambda: f64,
 }
 
 /// The per-sample soft Bellman target with the intervention penalty
@@ -195,6 +212,8 @@ pub struct Critic<T> {
     grads: Vec<T>,
     d_q: Vec<T>,
     d_action: Vec<T>,
+    pair_obs: Vec<T>,
+    pair_act: Vec<T>,
 }
 
 impl<T: Real> Critic<T> {
@@ -209,6 +228,8 @@ impl<T: Real> Critic<T> {
             grads: vec![T::zero(); n],
             d_q: Vec::new(),
             d_action: Vec::new(),
+            pair_obs: Vec::new(),
+            pair_act: Vec::new(),
         }
     }
 
@@ -258,6 +279,49 @@ impl<T: Real> Critic<T> {
         (mse(&q, y), mean_q)
     }
 
+    /// EGPO's critic loss `0.5 mse(Q(s, a_b), y) - beta mean(T (Q(s, a_b) - Q(s, a_s)))`
+    /// and its gradient, in one pass over `[(s, a_b); (s, a_s)]`; returns
+    /// `(mse, mean Q(s, a_b), mean(T (Q(s, a_b) - Q(s, a_s))))`.
+    fn conservative_loss_and_grads(&mut self, batch: &Batch<T>, y: &[T], beta: T) -> [f64; 3] {
+        let (od, ad, b) = (batch.obs_dim, batch.act_dim, batch.size);
+        let mut obs = std::mem::take(&mut self.pair_obs);
+        let mut act = std::mem::take(&mut self.pair_act);
+        obs.clear();
+        obs.extend_from_slice(&batch.obs);
+        obs.extend_from_slice(&batch.obs);
+        act.clear();
+        act.extend_from_slice(&batch.action);
+        act.extend_from_slice(&batch.student_action);
+        let q = self.q(&obs, &act, od, ad, 2 * b).to_vec();
+        self.pair_obs = obs;
+        self.pair_act = act;
+        let n = T::of(b as f64);
+        let (q_b, q_s) = q.split_at(b);
+        self.d_q.clear();
+        self.d_q.extend(
+            q_b.iter()
+                .zip(y)
+                .zip(&batch.takeover)
+                .map(|((q, y), t)| (*q - *y) / n - beta * *t / n),
+        );
+        self.d_q
+            .extend(batch.takeover.iter().map(|t| beta * *t / n));
+        let d_q = std::mem::take(&mut self.d_q);
+        self.net
+            .backward(&mut self.cache, &d_q, Some(&mut self.grads), None);
+        self.d_q = d_q;
+        let mean = |v: &mut dyn Iterator<Item = f64>| v.sum::<f64>() / b as f64;
+        let mean_q = mean(&mut q_b.iter().map(|v| v.to_f64_lossy()));
+        let gap = mean(
+            &mut q_b
+                .iter()
+                .zip(q_s)
+                .zip(&batch.takeover)
+                .map(|((qb, qs), t)| (*t * (*qb - *qs)).to_f64_lossy()),
+        );
+        [mse(q_b, y), mean_q, gap]
+    }
+
     /// `dQ/da` for rows where `select` is set, scaled by `scale` (zero elsewhere).
     fn action_grad(&mut self, select: &[bool], scale: T, obs_dim: usize, act_dim: usize) {
         self.d_q.clear();
@@ -294,6 +358,8 @@ pub struct Sac<T> {
     pub updates: u64,
     /// Noise source of the reparameterised samples.
     pub rng: ChaCha8Rng,
+    /// EGPO's cost critics and multiplier, when [`SacConfig::egpo`] is set.
+    pub egpo: Option<EgpoTerms<T>>,
     obs_dim: usize,
     act_dim: usize,
     actor_grads: Vec<T>,
@@ -302,6 +368,32 @@ pub struct Sac<T> {
     y: Vec<T>,
     noise_pi: Vec<T>,
     noise_next: Vec<T>,
+}
+
+/// EGPO's part of the student: twin cost critics on the intervention cost
+/// (`yc = c + gamma (1 - d) min Qc_target(s', a')`, no entropy term, as EGPO's
+/// code) and the PID-controlled multiplier of their value in the actor loss.
+#[derive(Clone, Debug)]
+pub struct EgpoTerms<T> {
+    /// The settings.
+    pub config: EgpoConfig,
+    /// Twin cost critics with their targets.
+    pub cost_critics: [Critic<T>; 2],
+    /// The multiplier and its controller state.
+    pub pid: PidLagrangian,
+    y: Vec<T>,
+}
+
+impl<T: Real> EgpoTerms<T> {
+    fn new(config: EgpoConfig, shape: &MlpShape, sac: &SacConfig, rng: &mut ChaCha8Rng) -> Self {
+        Self {
+            config,
+            cost_critics: [(); 2]
+                .map(|_| Critic::new(Mlp::new(shape.clone(), rng), sac.adam(sac.critic_lr))),
+            pid: PidLagrangian::default(),
+            y: Vec::new(),
+        }
+    }
 }
 
 /// Values the critic half of an update computed, kept for tests and stats.
@@ -313,6 +405,8 @@ pub struct CriticStep {
     pub loss: f64,
     /// Mean of both critics' Q(s, a).
     pub mean_q: f64,
+    /// EGPO: mean of both critics' `mean(T (Q(s, a_b) - Q(s, a_s)))` (0 without EGPO).
+    pub conservative_gap: f64,
 }
 
 impl<T: Real> Sac<T> {
@@ -332,17 +426,23 @@ impl<T: Real> Sac<T> {
                 config.adam(config.critic_lr),
             )
         });
-        Ok(Self::from_parts(
+        let egpo = config
+            .egpo
+            .clone()
+            .map(|e| EgpoTerms::new(e, &critic_shape, &config, &mut rng));
+        let mut sac = Self::from_parts(
             actor,
             critics,
             T::of(config.initial_alpha.ln()),
             config,
             rng,
-        ))
+        );
+        sac.egpo = egpo;
+        Ok(sac)
     }
 
-    /// Assembles a student from given nets (checkpoint restore, reference tests).
-    /// The targets start as copies of the critics.
+    /// Assembles a student from given nets (checkpoint restore, reference tests),
+    /// without EGPO's terms. The targets start as copies of the critics.
     pub fn from_parts(
         actor: SquashedGaussian<T>,
         critics: [Critic<T>; 2],
@@ -362,6 +462,7 @@ impl<T: Real> Sac<T> {
             log_alpha,
             updates: 0,
             rng,
+            egpo: None,
             obs_dim,
             act_dim,
             pi: PolicyCache::default(),
@@ -445,13 +546,14 @@ impl<T: Real> Sac<T> {
             self.alpha_opt.step(&mut p, &[d_log_alpha]);
             self.log_alpha = p[0];
         }
-        // 3-4. Target and critic step.
+        // 3-4. Target and critic step (EGPO: and the cost critics').
         let critic = self.critic_loss_and_grads(batch, alpha);
         let [c1, c2] = &mut self.critics;
         crate::parallel::join(
             || c1.opt.step(c1.net.params_mut(), &c1.grads),
             || c2.opt.step(c2.net.params_mut(), &c2.grads),
         );
+        let cost_critic_loss = self.cost_critic_step(batch);
         // 5. Actor against the updated critics.
         let actor_loss_value = self.actor_loss_and_grads(batch, alpha);
         let (actor, opt, grads) = (&mut self.actor, &mut self.actor_opt, &self.actor_grads);
@@ -465,6 +567,11 @@ impl<T: Real> Sac<T> {
                 polyak_update(c2.target.params_mut(), c2.net.params(), tau);
             },
         );
+        if let Some(e) = &mut self.egpo {
+            for c in &mut e.cost_critics {
+                polyak_update(c.target.params_mut(), c.net.params(), tau);
+            }
+        }
         self.updates += 1;
         let entropy = -self
             .pi
@@ -480,6 +587,9 @@ impl<T: Real> Sac<T> {
             alpha: alpha.to_f64_lossy(),
             entropy,
             mean_q: critic.mean_q,
+            conservative_gap: critic.conservative_gap,
+            cost_critic_loss,
+            lambda: self.egpo.as_ref().map_or(0.0, |e| e.pid.lambda),
         })
     }
 
@@ -532,15 +642,63 @@ impl<T: Real> Sac<T> {
             ));
         }
         let y = &self.y;
-        let ((mse1, mq1), (mse2, mq2)) = crate::parallel::join(
-            || c1.loss_and_grads(batch, y),
-            || c2.loss_and_grads(batch, y),
-        );
+        let [[mse1, mq1, gap1], [mse2, mq2, gap2]] =
+            match self.egpo.as_ref().map(|e| T::of(e.config.cql_beta)) {
+                Some(beta) => crate::parallel::join(
+                    || c1.conservative_loss_and_grads(batch, y, beta),
+                    || c2.conservative_loss_and_grads(batch, y, beta),
+                )
+                .into(),
+                None => {
+                    let ((mse1, mq1), (mse2, mq2)) = crate::parallel::join(
+                        || c1.loss_and_grads(batch, y),
+                        || c2.loss_and_grads(batch, y),
+                    );
+                    [[mse1, mq1, 0.0], [mse2, mq2, 0.0]]
+                }
+            };
         CriticStep {
             y: y.iter().map(|v| v.to_f64_lossy()).collect(),
             loss: 0.5 * (mse1 + mse2),
             mean_q: 0.5 * (mq1 + mq2),
+            conservative_gap: 0.5 * (gap1 + gap2),
         }
+    }
+
+    /// EGPO: one step of both cost critics toward
+    /// `yc = takeover_start + gamma (1 - d) min Qc_target(s', a')`, with the
+    /// sample at `s'` in the next-state cache; returns their loss (0 without EGPO).
+    fn cost_critic_step(&mut self, batch: &Batch<T>) -> f64 {
+        let Some(e) = &mut self.egpo else {
+            return 0.0;
+        };
+        let (od, ad, b) = (self.obs_dim, self.act_dim, batch.size);
+        let next_action = self.next.action();
+        let [c1, c2] = &mut e.cost_critics;
+        crate::parallel::join(
+            || {
+                c1.target_q(&batch.next_obs, next_action, od, ad, b);
+            },
+            || {
+                c2.target_q(&batch.next_obs, next_action, od, ad, b);
+            },
+        );
+        let gamma = T::of(self.config.gamma);
+        let (q1, q2) = (c1.target_cache.output(), c2.target_cache.output());
+        e.y.clear();
+        e.y.extend((0..b).map(|i| {
+            batch.takeover_start[i] + (T::one() - batch.terminated[i]) * gamma * q1[i].min(q2[i])
+        }));
+        let y = &e.y;
+        let ((mse1, _), (mse2, _)) = crate::parallel::join(
+            || c1.loss_and_grads(batch, y),
+            || c2.loss_and_grads(batch, y),
+        );
+        crate::parallel::join(
+            || c1.opt.step(c1.net.params_mut(), &c1.grads),
+            || c2.opt.step(c2.net.params_mut(), &c2.grads),
+        );
+        0.5 * (mse1 + mse2)
     }
 
     /// Actor loss for the sample at `s` in the policy cache, with the current
@@ -557,27 +715,44 @@ impl<T: Real> Sac<T> {
                 c2.q(&batch.obs, a_pi, od, ad, b);
             },
         );
-        let (q1, q2) = (c1.cache.output(), c2.cache.output());
-        // torch.min picks the first critic on ties.
-        let pick1: Vec<bool> = q1.iter().zip(q2).map(|(a, b)| a <= b).collect();
-        let pick2: Vec<bool> = pick1.iter().map(|p| !p).collect();
-        let min_q: Vec<T> = q1.iter().zip(q2).map(|(a, b)| a.min(*b)).collect();
-        let loss = actor_loss(self.pi.log_prob(), &min_q, alpha);
-        let scale = -T::one() / T::of(b as f64);
-        crate::parallel::join(
-            || c1.action_grad(&pick1, scale, od, ad),
-            || c2.action_grad(&pick2, scale, od, ad),
-        );
-        let d_action: Vec<T> = c1
-            .d_action
-            .iter()
-            .zip(&c2.d_action)
-            .map(|(x, y)| *x + *y)
-            .collect();
-        let d_log_prob = vec![alpha / T::of(b as f64); b];
+        // EGPO: (alpha log pi - min Q + lambda min Qc) / (1 + lambda); SAC: lambda = 0.
+        let (lambda, norm) = match &self.egpo {
+            Some(e) if e.config.normalize_actor => (e.pid.lambda, 1.0 / (1.0 + e.pid.lambda)),
+            Some(e) => (e.pid.lambda, 1.0),
+            None => (0.0, 1.0),
+        };
+        let (min_q, mut d_action) =
+            min_critic_action_grad([c1, c2], -T::of(norm) / T::of(b as f64), (od, ad));
+        let mut loss = actor_loss(self.pi.log_prob(), &min_q, alpha) * norm;
+        if let Some(e) = &mut self.egpo {
+            let [k1, k2] = &mut e.cost_critics;
+            crate::parallel::join(
+                || {
+                    k1.q(&batch.obs, a_pi, od, ad, b);
+                },
+                || {
+                    k2.q(&batch.obs, a_pi, od, ad, b);
+                },
+            );
+            let (min_qc, d_cost) =
+                min_critic_action_grad([k1, k2], T::of(lambda * norm) / T::of(b as f64), (od, ad));
+            let mean_qc = min_qc.iter().map(|v| v.to_f64_lossy()).sum::<f64>() / b as f64;
+            loss += lambda * norm * mean_qc;
+            for (d, c) in d_action.iter_mut().zip(&d_cost) {
+                *d = *d + *c;
+            }
+        }
+        let d_log_prob = vec![alpha * T::of(norm) / T::of(b as f64); b];
         self.actor
             .backward(&mut self.pi, &d_action, &d_log_prob, &mut self.actor_grads);
         loss
+    }
+
+    /// EGPO: records a finished training episode's takeover count and moves the
+    /// multiplier; `None` without EGPO.
+    pub fn observe_episode_takeovers(&mut self, takeovers: f64) -> Option<f64> {
+        let e = self.egpo.as_mut()?;
+        Some(e.pid.observe_episode(&e.config, takeovers))
     }
 
     /// Gradient of the last actor loss in the actor's parameters.
@@ -612,6 +787,30 @@ impl<T: Real> Sac<T> {
     }
 }
 
+/// `min(Q1, Q2)` of the twins' last forward pass (torch.min picks the first
+/// critic on ties) and `scale * d min(Q1, Q2) / da` per row.
+fn min_critic_action_grad<T: Real>(
+    [c1, c2]: [&mut Critic<T>; 2],
+    scale: T,
+    (od, ad): (usize, usize),
+) -> (Vec<T>, Vec<T>) {
+    let (q1, q2) = (c1.cache.output(), c2.cache.output());
+    let pick1: Vec<bool> = q1.iter().zip(q2).map(|(a, b)| a <= b).collect();
+    let pick2: Vec<bool> = pick1.iter().map(|p| !p).collect();
+    let min_q: Vec<T> = q1.iter().zip(q2).map(|(a, b)| a.min(*b)).collect();
+    crate::parallel::join(
+        || c1.action_grad(&pick1, scale, od, ad),
+        || c2.action_grad(&pick2, scale, od, ad),
+    );
+    let d_action = c1
+        .d_action
+        .iter()
+        .zip(&c2.d_action)
+        .map(|(x, y)| *x + *y)
+        .collect();
+    (min_q, d_action)
+}
+
 /// Fills `buf` with `n` standard-normal draws.
 pub(crate) fn fill_standard_normal<T: Real>(rng: &mut impl rand::Rng, buf: &mut Vec<T>, n: usize) {
     buf.clear();
@@ -631,6 +830,16 @@ impl<T: Real> Sac<T> {
         }
         ck.put(format!("{prefix}.log_alpha"), &[1], &[self.log_alpha]);
         ck.put_adam(&format!("{prefix}.alpha_opt"), &self.alpha_opt);
+        if let Some(e) = &self.egpo {
+            for (i, c) in e.cost_critics.iter().enumerate() {
+                ck.put_mlp(&format!("{prefix}.cost_critic{i}"), &c.net);
+                ck.put_mlp(&format!("{prefix}.cost_critic{i}_target"), &c.target);
+                ck.put_adam(&format!("{prefix}.cost_critic{i}_opt"), &c.opt);
+            }
+            if let Ok(pid) = serde_json::to_string(&e.pid) {
+                ck.set_meta(format!("{prefix}.pid"), pid);
+            }
+        }
         ck.set_meta(format!("{prefix}.updates"), self.updates);
         ck.set_meta(format!("{prefix}.obs_dim"), self.obs_dim);
         ck.set_meta(format!("{prefix}.act_dim"), self.act_dim);
@@ -663,6 +872,16 @@ impl<T: Real> Sac<T> {
         ck.get_into(&format!("{prefix}.log_alpha"), &mut la)?;
         self.log_alpha = la[0];
         ck.get_adam_into(&format!("{prefix}.alpha_opt"), &mut self.alpha_opt)?;
+        if let Some(e) = &mut self.egpo {
+            for (i, c) in e.cost_critics.iter_mut().enumerate() {
+                ck.get_mlp_into(&format!("{prefix}.cost_critic{i}"), &mut c.net)?;
+                ck.get_mlp_into(&format!("{prefix}.cost_critic{i}_target"), &mut c.target)?;
+                ck.get_adam_into(&format!("{prefix}.cost_critic{i}_opt"), &mut c.opt)?;
+            }
+            let pid: String = ck.meta(&format!("{prefix}.pid"))?;
+            e.pid = serde_json::from_str(&pid)
+                .map_err(|err| Error::Format(format!("{prefix}.pid: {err}")))?;
+        }
         self.updates = ck.meta(&format!("{prefix}.updates"))?;
         self.rng = ck.get_rng(&format!("{prefix}.rng"))?;
         Ok(())

@@ -4,7 +4,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use ts2c_core::{Batch, ReplayStore, Transition};
 
-/// Pushes transition number `i` (obs = [i, -i], reward = i, takeover_next on odd i).
+/// Pushes transition number `i` (obs = [i, -i], reward = i, takeover_next on odd i,
+/// takeover on even i, a takeover start every sixth, student action i / 100).
 fn push(store: &mut ReplayStore<f32>, i: usize) {
     let x = i as f32;
     store
@@ -12,7 +13,7 @@ fn push(store: &mut ReplayStore<f32>, i: usize) {
             obs: &[x, -x],
             next_obs: &[x + 1.0, -x - 1.0],
             behavior_action: &[x * 0.01],
-            student_action: &[0.1],
+            student_action: &[x * 0.01 + 0.5],
             teacher_action: &[0.2],
             next_teacher_action: &[x * 0.02],
             reward: x,
@@ -21,6 +22,7 @@ fn push(store: &mut ReplayStore<f32>, i: usize) {
             truncated: i.is_multiple_of(7),
             takeover: i.is_multiple_of(2),
             takeover_next: !i.is_multiple_of(2),
+            takeover_start: i.is_multiple_of(6),
         })
         .unwrap();
 }
@@ -77,6 +79,10 @@ fn sampling_is_uniform_chi_square() {
                 batch.terminated[r],
                 if i.is_multiple_of(5) { 1.0 } else { 0.0 }
             );
+            let flag = |on: bool| if on { 1.0 } else { 0.0 };
+            assert_eq!(batch.takeover[r], flag(i.is_multiple_of(2)));
+            assert_eq!(batch.takeover_start[r], flag(i.is_multiple_of(6)));
+            assert_eq!(batch.student_action[r], i as f32 * 0.01 + 0.5);
             counts[i - 17] += 1;
         }
     }
@@ -105,6 +111,7 @@ fn rejects_bad_transitions_and_stays_clean() {
         truncated: false,
         takeover: false,
         takeover_next: false,
+        takeover_start: false,
     };
     assert!(
         store

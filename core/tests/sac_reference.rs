@@ -130,6 +130,9 @@ fn setup(lambda: f64) -> (Value, Sac<f64>, Batch<f64>) {
         next_obs: flat(&b["next_obs"]),
         terminated: flat(&b["done"]),
         takeover_next: flat(&b["takeover_next"]),
+        student_action: vec![0.0; 10],
+        takeover: vec![0.0; 5],
+        takeover_start: vec![0.0; 5],
     };
     (r, sac, batch)
 }

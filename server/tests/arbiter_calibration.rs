@@ -67,6 +67,7 @@ fn train(arbiter: &mut Arbiter) {
                 truncated: false,
                 takeover: true,
                 takeover_next: false,
+                takeover_start: false,
             })
             .unwrap();
     }

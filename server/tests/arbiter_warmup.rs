@@ -41,6 +41,7 @@ fn feed(arbiter: &mut Arbiter, n: usize) {
                 truncated: false,
                 takeover: true,
                 takeover_next: true,
+                takeover_start: false,
             })
             .unwrap();
     }

@@ -181,6 +181,7 @@ pub fn train_sac(
                 truncated: out.truncated[i],
                 takeover: false,
                 takeover_next: false,
+                takeover_start: false,
             })?;
             ep_return[i] += f64::from(out.reward[i]);
             if out.terminated[i] || out.truncated[i] {

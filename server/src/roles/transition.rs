@@ -39,7 +39,9 @@ pub struct OwnedTransition {
 }
 
 impl OwnedTransition {
-    /// The borrowed form the replay store takes (`next_teacher_action` falls back to `teacher_action`).
+    /// The borrowed form the replay store takes (`next_teacher_action` falls back
+    /// to `teacher_action`; `takeover_start` is false here: only the learner, which
+    /// sees each episode in order, knows whether the step before was taken over).
     pub fn as_transition(&self) -> Transition<'_, f32> {
         let next_teacher = if self.next_teacher_action.is_empty() {
             &self.teacher_action
@@ -59,6 +61,7 @@ impl OwnedTransition {
             truncated: self.truncated,
             takeover: self.takeover,
             takeover_next: self.takeover_next,
+            takeover_start: false,
         }
     }
 }
