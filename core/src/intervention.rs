@@ -30,7 +30,18 @@ pub enum RuleConfig {
         #[serde(default)]
         samples: usize,
     },
-    /// EGPO-like action-based rule.
+    /// EGPO (Peng et al., CoRL 2021): the teacher takes over when the
+    /// student's action is unlikely under the teacher's own policy, its density
+    /// below `1 - free_level` (EGPO's released code). The density is that of the
+    /// Gaussian the teacher samples from, before its tanh squash, at
+    /// `atanh(a_s)`; the teacher must be a policy (its mean and std are needed).
+    Egpo {
+        /// Default 0.95 (EGPO's training script).
+        #[serde(default = "defaults::free_level")]
+        free_level: f64,
+    },
+    /// The paper's ablation "action-based rule inside TS2C": the student's action
+    /// is unlikely under a Gaussian around the teacher's action.
     Action {
         /// Takeover when the teacher's density of the student's action is below `1 - free_level`. Default 0.95.
         #[serde(default = "defaults::free_level")]
@@ -84,6 +95,19 @@ impl RuleConfig {
             eps2: defaults::eps2(),
             samples: 0,
         }
+    }
+
+    /// EGPO's rule with its free level.
+    pub fn egpo() -> Self {
+        Self::Egpo {
+            free_level: defaults::free_level(),
+        }
+    }
+
+    /// Whether the rule judges the teacher's policy distribution
+    /// ([`DecisionQuery::teacher_gaussian`] must be given).
+    pub fn needs_teacher_gaussian(&self) -> bool {
+        matches!(self, Self::Egpo { .. })
     }
 
     /// The action rule with EGPO's free level.
@@ -162,6 +186,14 @@ impl RuleConfig {
                     teacher_std,
                 })
             }
+            Self::Egpo { free_level } => {
+                if !(0.0..1.0).contains(&free_level) {
+                    return Err(Error::InvalidConfig(
+                        "egpo rule: free_level in [0, 1)".into(),
+                    ));
+                }
+                Box::new(EgpoRule { free_level })
+            }
             Self::Importance { eps, samples } => {
                 finite(eps, "eps")?;
                 if samples < 2 {
@@ -198,8 +230,18 @@ pub struct DecisionQuery<'a, T> {
     pub student_samples: Option<&'a [T]>,
     /// K samples from the teacher's policy per state, when the rule uses them.
     pub teacher_samples: Option<&'a [T]>,
-    /// The teacher's per-dimension std, for stochastic teachers (action rule).
-    pub teacher_std: Option<&'a [T]>,
+    /// The teacher's policy distribution at each state, when the teacher is a policy.
+    pub teacher_gaussian: Option<TeacherGaussian<'a, T>>,
+}
+
+/// A stochastic teacher's policy at a batch of states: the Gaussian it samples
+/// from before its tanh squash, `[batch, act_dim]` each.
+#[derive(Clone, Copy, Debug)]
+pub struct TeacherGaussian<'a, T> {
+    /// Means.
+    pub mean: &'a [T],
+    /// Standard deviations.
+    pub std: &'a [T],
 }
 
 /// Which test decided a state.
@@ -212,7 +254,7 @@ pub enum Branch {
     ValueGap,
     /// TS2C: the ensemble variance of the student's value exceeded eps2.
     Uncertainty,
-    /// Action rule: the student's action is unlikely under the teacher.
+    /// Action and EGPO rules: the student's action is unlikely under the teacher.
     ActionUnlikely,
     /// Importance Advising: the range of Q over teacher actions exceeded eps.
     ValueRange,
@@ -288,8 +330,9 @@ fn check_query<T: Real>(q: &DecisionQuery<'_, T>, obs_dim: usize, act_dim: usize
     expect("obs", q.obs.len(), q.batch * obs_dim)?;
     expect("student_action", q.student_action.len(), q.batch * act_dim)?;
     expect("teacher_action", q.teacher_action.len(), q.batch * act_dim)?;
-    if let Some(std) = q.teacher_std {
-        expect("teacher_std", std.len(), q.batch * act_dim)?;
+    if let Some(g) = q.teacher_gaussian {
+        expect("teacher mean", g.mean.len(), q.batch * act_dim)?;
+        expect("teacher std", g.std.len(), q.batch * act_dim)?;
     }
     Ok(())
 }
@@ -468,8 +511,8 @@ impl<T: Real> InterventionRule<T> for ActionRule {
             for j in 0..ad {
                 let i = b * ad + j;
                 let std = q
-                    .teacher_std
-                    .map_or(self.teacher_std, |s| s[i].to_f64_lossy());
+                    .teacher_gaussian
+                    .map_or(self.teacher_std, |g| g.std[i].to_f64_lossy());
                 let z = (q.student_action[i] - q.teacher_action[i]).to_f64_lossy() / std;
                 density *= (-0.5 * z * z).exp() / (std * norm);
             }
@@ -482,6 +525,60 @@ impl<T: Real> InterventionRule<T> for ActionRule {
                     Branch::Student
                 },
             );
+            d.action_density = Some(density);
+            out.push(d);
+        }
+        Ok(())
+    }
+}
+
+/// EGPO: takeover when `prod_j N(atanh(a_s,j); mean_t,j, std_t,j) < 1 - free_level`.
+struct EgpoRule {
+    free_level: f64,
+}
+
+/// Largest `|a|` whose `atanh` is taken: a saturated action stays finite.
+const ATANH_LIMIT: f64 = 1.0 - 1e-6;
+
+impl<T: Real> InterventionRule<T> for EgpoRule {
+    fn name(&self) -> &'static str {
+        "egpo"
+    }
+
+    fn decide(
+        &mut self,
+        ens: &mut QEnsemble<T>,
+        q: &DecisionQuery<'_, T>,
+        out: &mut Vec<Decision>,
+    ) -> Result<()> {
+        let ad = ens.act_dim();
+        check_query(q, ens.obs_dim(), ad)?;
+        let Some(g) = q.teacher_gaussian else {
+            return Err(Error::InvalidConfig(
+                "the egpo rule needs the teacher's policy distribution: a policy teacher".into(),
+            ));
+        };
+        out.clear();
+        let norm = (2.0 * std::f64::consts::PI).sqrt();
+        for b in 0..q.batch {
+            let mut density = 1.0;
+            for j in 0..ad {
+                let i = b * ad + j;
+                let u = q.student_action[i]
+                    .to_f64_lossy()
+                    .clamp(-ATANH_LIMIT, ATANH_LIMIT)
+                    .atanh();
+                let std = g.std[i].to_f64_lossy();
+                let z = (u - g.mean[i].to_f64_lossy()) / std;
+                density *= (-0.5 * z * z).exp() / (std * norm);
+            }
+            let takeover = density < 1.0 - self.free_level;
+            let branch = if takeover {
+                Branch::ActionUnlikely
+            } else {
+                Branch::Student
+            };
+            let mut d = Decision::plain(takeover, branch);
             d.action_density = Some(density);
             out.push(d);
         }

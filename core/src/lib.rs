@@ -32,7 +32,9 @@ pub use checkpoint::Checkpoint;
 pub use egpo::{EgpoConfig, PidLagrangian};
 pub use ensemble::{EnsembleConfig, EnsembleValues, NextAction, QEnsemble};
 pub use error::{Error, Result};
-pub use intervention::{Branch, Decision, DecisionQuery, InterventionRule, RuleConfig};
+pub use intervention::{
+    Branch, Decision, DecisionQuery, InterventionRule, RuleConfig, TeacherGaussian,
+};
 pub use mlp::{Mlp, MlpCache, MlpShape};
 pub use policy::{PolicyCache, PolicyConfig, SquashedGaussian};
 pub use real::Real;

@@ -253,6 +253,31 @@ impl<T: Real> SquashedGaussian<T> {
         out.extend_from_slice(cache.action());
     }
 
+    /// The Gaussian the policy samples from before its squash, for `batch` rows:
+    /// means and stds (log std clamped as in sampling), `[batch, act_dim]` each.
+    pub fn gaussian(
+        &self,
+        obs: &[T],
+        batch: usize,
+        cache: &mut PolicyCache<T>,
+        mean: &mut Vec<T>,
+        std: &mut Vec<T>,
+    ) {
+        let _flush = crate::parallel::FlushDenormals::new();
+        let a_dim = self.act_dim;
+        let (lo, hi) = (
+            T::of(self.config.log_std_min),
+            T::of(self.config.log_std_max),
+        );
+        let out = self.net.forward(obs, batch, &mut cache.net);
+        mean.clear();
+        std.clear();
+        for row in out.chunks_exact(2 * a_dim).take(batch) {
+            mean.extend_from_slice(&row[..a_dim]);
+            std.extend(row[a_dim..].iter().map(|r| r.max(lo).min(hi).exp()));
+        }
+    }
+
     /// Deterministic action `tanh(mean)` for `batch` rows, written to `out`.
     pub fn deterministic(
         &self,

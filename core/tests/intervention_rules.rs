@@ -1,6 +1,6 @@
 //! Every branch of every intervention rule, on ensembles whose Q-values are set by hand.
 
-use ts2c_core::{Branch, DecisionQuery, EnsembleConfig, QEnsemble, RuleConfig};
+use ts2c_core::{Branch, DecisionQuery, EnsembleConfig, QEnsemble, RuleConfig, TeacherGaussian};
 
 /// An ensemble over obs 1, act 1 whose member i computes `Q_i(s, a) = slope_i (a + 10) + offset_i`
 /// (one hidden ReLU unit that is always active for a in [-1, 1]).
@@ -26,7 +26,7 @@ fn query<'a>(obs: &'a [f64], student: &'a [f64], teacher: &'a [f64]) -> Decision
         teacher_action: teacher,
         student_samples: None,
         teacher_samples: None,
-        teacher_std: None,
+        teacher_gaussian: None,
     }
 }
 
@@ -103,11 +103,46 @@ fn action_rule_branches() {
     assert_eq!(out[1].branch, Branch::ActionUnlikely, "5 std away");
     assert!(out[1].takeover);
     // A wide stochastic teacher tolerates the same gap.
-    let std = [2.0, 2.0];
+    let (mean, std) = ([0.0, 0.0], [2.0, 2.0]);
     let mut q = query(&[0.0, 0.0], &[0.3, 0.3], &[0.3, -0.7]);
-    q.teacher_std = Some(&std);
+    q.teacher_gaussian = Some(TeacherGaussian {
+        mean: &mean,
+        std: &std,
+    });
     rule.decide(&mut ens, &q, &mut out).unwrap();
     assert_eq!(out[1].branch, Branch::Student);
+}
+
+#[test]
+fn egpo_rule_judges_the_student_under_the_teachers_own_gaussian() {
+    let mut rule = RuleConfig::egpo().build::<f64>().unwrap();
+    let mut ens = linear_ensemble(&[1.0], &[0.0]);
+    let mut out = Vec::new();
+    // Student actions tanh(0.1) and tanh(1.5); the teacher's Gaussian N(0, 0.5^2)
+    // before its squash; the teacher's sampled action plays no part.
+    let student = [0.1f64.tanh(), 1.5f64.tanh()];
+    let mut q = query(&[0.0, 0.0], &student, &[0.9, 0.9]);
+    assert!(
+        rule.decide(&mut ens, &q, &mut out).is_err(),
+        "the teacher's distribution is required"
+    );
+    let (mean, std) = ([0.0, 0.0], [0.5, 0.5]);
+    q.teacher_gaussian = Some(TeacherGaussian {
+        mean: &mean,
+        std: &std,
+    });
+    rule.decide(&mut ens, &q, &mut out).unwrap();
+    let pdf =
+        |u: f64| (-0.5 * (u / 0.5).powi(2)).exp() / (0.5 * (2.0 * std::f64::consts::PI).sqrt());
+    assert!((out[0].action_density.unwrap() - pdf(0.1)).abs() < 1e-9);
+    assert!((out[1].action_density.unwrap() - pdf(1.5)).abs() < 1e-9);
+    assert_eq!(out[0].branch, Branch::Student, "density 0.78 >= 0.05");
+    assert_eq!(
+        out[1].branch,
+        Branch::ActionUnlikely,
+        "density 0.009 < 0.05"
+    );
+    assert!(out[1].takeover && !out[0].takeover);
 }
 
 #[test]

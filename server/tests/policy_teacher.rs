@@ -91,3 +91,41 @@ fn a_policy_of_other_dimensions_or_a_missing_file_is_refused() {
         .to_string();
     assert!(missing.contains("nowhere/teacher.safetensors"), "{missing}");
 }
+
+#[test]
+fn the_egpo_rule_needs_a_policy_teacher_and_judges_its_gaussian() {
+    use ts2c_core::RuleConfig;
+    let rule_teacher = TrainConfig {
+        rule: RuleConfig::egpo(),
+        teacher: "rule-medium".into(),
+        ..TrainConfig::default()
+    };
+    let err = rule_teacher.validate().unwrap_err().to_string();
+    assert!(err.contains("policy file"), "{err}");
+    // A hosted policy: the arbiter decides with the policy's own Gaussian; a
+    // query that brings its own teacher action is refused.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("teacher.safetensors");
+    let teacher = policy(Task::Driving.dims().0, 2);
+    teacher.save(&path).unwrap();
+    let cfg = TrainConfig {
+        rule: RuleConfig::egpo(),
+        teacher: path.display().to_string(),
+        warmup_steps: 0,
+        num_envs: 2,
+        ..TrainConfig::default()
+    };
+    cfg.validate().unwrap();
+    let mut arbiter = cfg.arbiter().unwrap();
+    let mut worker = cfg.worker(0, policy(Task::Driving.dims().0, 2), 0).unwrap();
+    let mut q = worker.propose();
+    let decisions = arbiter.decide(&q).unwrap();
+    assert!(
+        decisions
+            .iter()
+            .all(|d| d.decision.action_density.is_some())
+    );
+    q.teacher_action = Some(vec![0.0; q.batch * 2]);
+    let err = arbiter.decide(&q).unwrap_err().to_string();
+    assert!(err.contains("leave teacher_action empty"), "{err}");
+}

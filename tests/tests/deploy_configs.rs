@@ -47,26 +47,38 @@ fn deploy_configs_parse_validate_and_match_their_names() {
         let kind = match cfg.rule {
             RuleConfig::Ts2c { .. } => "ts2c",
             RuleConfig::Action { .. } => "action",
+            RuleConfig::Egpo { .. } => "egpo",
             RuleConfig::Importance { .. } => "importance",
             RuleConfig::None => "none",
             RuleConfig::Always => "always",
         };
         let penalised = cfg.sac.intervention_penalty > 0.0;
-        let guarded = (kind, cfg.warmup_steps > 0, penalised);
+        let guarded = (
+            kind,
+            cfg.warmup_steps > 0,
+            penalised,
+            cfg.sac.egpo.is_some(),
+        );
         let want = match method {
-            "ts2c" => ("ts2c", true, true),
-            "ts2c-action" => ("action", true, true),
-            "importance" => ("importance", true, false),
-            "sac" => ("none", false, false),
+            "ts2c" => ("ts2c", true, true, false),
+            "ts2c-action" => ("action", true, true, false),
+            "importance" => ("importance", true, false, false),
+            "egpo" => ("egpo", false, false, true),
+            "sac" => ("none", false, false, false),
             other => panic!("unknown method {other}"),
         };
-        assert_eq!(guarded, want, "{stem}: (rule, warmup, penalty)");
+        assert_eq!(
+            guarded, want,
+            "{stem}: (rule, warmup, penalty, egpo student)"
+        );
         seen.push(stem);
     }
     seen.sort();
     let want: Vec<String> = ["driving", "pendulum"]
         .iter()
-        .flat_map(|t| ["importance", "sac", "ts2c", "ts2c-action"].map(|m| format!("{t}-{m}")))
+        .flat_map(|t| {
+            ["egpo", "importance", "sac", "ts2c", "ts2c-action"].map(|m| format!("{t}-{m}"))
+        })
         .collect();
     assert_eq!(seen, want);
 }
@@ -110,6 +122,17 @@ fn the_paper_profile_carries_the_appendix_values() {
             RuleConfig::None => {
                 assert_eq!((cfg.warmup_steps, cfg.learning_starts), (0, Some(10_000)));
             }
+            RuleConfig::Egpo { free_level } => {
+                assert_eq!(
+                    (free_level, cfg.warmup_steps, cfg.learning_starts),
+                    (0.95, 0, Some(10_000))
+                );
+                let e = cfg.sac.egpo.as_ref().expect("EGPO's student");
+                assert_eq!(
+                    (e.cql_beta, e.kp, e.ki, e.kd, e.cost_limit),
+                    (3.0, 5.0, 0.01, 0.1, 20.0)
+                );
+            }
             ref other => panic!("{}: unexpected rule {other:?}", path.display()),
         }
         seen.push(path.file_name().unwrap().to_string_lossy().into_owned());
@@ -118,6 +141,7 @@ fn the_paper_profile_carries_the_appendix_values() {
     assert_eq!(
         seen,
         [
+            "driving-egpo.toml",
             "driving-importance.toml",
             "driving-sac.toml",
             "driving-ts2c.toml"

@@ -2,7 +2,7 @@
 //! TS2C; transitions, takeover flags, the penalty and policy updates all flow,
 //! and the run directory is complete.
 
-use ts2c_core::{Checkpoint, EnsembleConfig, RuleConfig, SacConfig, SquashedGaussian};
+use ts2c_core::{Checkpoint, EgpoConfig, EnsembleConfig, RuleConfig, SacConfig, SquashedGaussian};
 use ts2c_server::run::{Progress, Task, TrainConfig, train};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -120,4 +120,76 @@ async fn embedded_pendulum_run_flows_end_to_end() {
     let ck = Checkpoint::load(&dir.join("checkpoints").join("policy.safetensors")).unwrap();
     let policy: SquashedGaussian<f32> = SquashedGaussian::from_checkpoint(&ck).unwrap();
     assert_eq!((policy.obs_dim(), policy.act_dim()), (3, 1));
+}
+
+/// EGPO end to end: no warmup, the teacher's own policy (the shipped weak
+/// Pendulum teacher) judges the student's actions from the first step, the
+/// learner counts takeover starts per episode and reports its multiplier.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn embedded_egpo_run_guards_from_the_first_step_and_counts_takeover_starts() {
+    let runs = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        name: "pendulum-egpo-ci".into(),
+        runs_dir: runs.path().to_path_buf(),
+        task: Task::Pendulum,
+        teacher: concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../teachers/pendulum-low.safetensors"
+        )
+        .into(),
+        rule: RuleConfig::egpo(),
+        total_steps: 1200,
+        num_envs: 2,
+        warmup_steps: 0,
+        sac: SacConfig {
+            hidden: vec![32, 32],
+            batch_size: 64,
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            alpha_lr: 1e-3,
+            intervention_penalty: 0.0,
+            egpo: Some(EgpoConfig::default()),
+            ..SacConfig::default()
+        },
+        ensemble: EnsembleConfig {
+            members: 2,
+            hidden: vec![8],
+            batch_size: 16,
+            ..EnsembleConfig::default()
+        },
+        learning_starts: Some(200),
+        max_ahead: 64,
+        sync_every: 50,
+        eval_every: 600,
+        eval_episodes: 1,
+        final_eval_episodes: 2,
+        grpc: String::new(),
+        ..TrainConfig::default()
+    };
+    let report = train(&cfg, false, std::future::pending(), |_| {})
+        .await
+        .expect("run");
+    let d = report.decisions;
+    assert_eq!((d.warmup, d.steps()), (0, 1200), "{d:?}");
+    assert!(
+        d.action_unlikely > 0 && d.student > 0,
+        "the likelihood switch decides both ways: {d:?}"
+    );
+    assert_eq!(
+        report.episodes, 6,
+        "two envs, 600 steps each, 200-step episodes"
+    );
+    assert!(
+        report.takeover_starts > 0 && report.takeover_starts <= d.action_unlikely,
+        "a takeover begins at most once per takeover step: {} starts, {d:?}",
+        report.takeover_starts
+    );
+    assert!(report.egpo_lambda.is_finite() && report.egpo_lambda >= 0.0);
+    assert_eq!(
+        report.ensemble_updates, 0,
+        "no warmup: EGPO has no value ensemble"
+    );
+    let report_md =
+        std::fs::read_to_string(runs.path().join("pendulum-egpo-ci").join("report.md")).unwrap();
+    assert!(report_md.contains("EGPO: "), "{report_md}");
 }

@@ -16,7 +16,7 @@ use rand_distr::StandardNormal;
 use ts2c_core::intervention::gaussian_samples;
 use ts2c_core::{
     Batch, Checkpoint, Decision, DecisionQuery, EnsembleConfig, InterventionRule, NextAction,
-    PolicyCache, QEnsemble, ReplayStore, RuleConfig, Transition,
+    PolicyCache, QEnsemble, ReplayStore, RuleConfig, TeacherGaussian, Transition,
 };
 
 use crate::error::{Result, ServiceError};
@@ -212,6 +212,16 @@ impl Arbiter {
             config.seed,
         )?;
         let rule = config.rule.build()?;
+        if config.rule.needs_teacher_gaussian()
+            && !matches!(teacher, Some(HostedTeacher::Policy { .. }))
+        {
+            return Err(ServiceError::InvalidArgument(
+                "the egpo rule judges the student's action under the teacher's own policy \
+                 distribution: the teacher must be a policy file (for example \
+                 teacher = \"teachers/driving-medium.safetensors\")"
+                    .into(),
+            ));
+        }
         config.calibration.validate()?;
         let calibrates = matches!(config.rule, RuleConfig::Ts2c { .. })
             && config.calibration.takeover_rate > 0.0
@@ -421,6 +431,7 @@ impl Arbiter {
     /// behaviour action is `a_t` on takeover, else `a_s`.
     fn rule_decisions(&mut self, q: &DecideQuery, teacher: &[f32]) -> Result<Vec<ArbiterDecision>> {
         let samples = self.samples(q, teacher);
+        let gaussian = self.teacher_gaussian(q)?;
         let query = DecisionQuery {
             batch: q.batch,
             obs: &q.obs,
@@ -428,7 +439,9 @@ impl Arbiter {
             teacher_action: teacher,
             student_samples: samples.as_ref().map(|(s, _)| &**s),
             teacher_samples: samples.as_ref().map(|(_, t)| &**t),
-            teacher_std: None,
+            teacher_gaussian: gaussian
+                .as_ref()
+                .map(|(mean, std)| TeacherGaussian { mean, std }),
         };
         self.rule
             .decide(&mut self.ensemble, &query, &mut self.decisions)?;
@@ -445,6 +458,35 @@ impl Arbiter {
                 fallback: q.fallback,
             })
             .collect())
+    }
+
+    /// The hosted policy teacher's pre-squash Gaussian at the query's states,
+    /// when the rule judges it (EGPO).
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when the query brings its own teacher
+    /// action: the distribution judged would not be that teacher's.
+    fn teacher_gaussian(&mut self, q: &DecideQuery) -> Result<Option<(Vec<f32>, Vec<f32>)>> {
+        if !self.config.rule.needs_teacher_gaussian() {
+            return Ok(None);
+        }
+        if q.teacher_action.is_some() {
+            return Err(ServiceError::InvalidArgument(
+                "the egpo rule judges the hosted teacher's policy; leave teacher_action empty"
+                    .into(),
+            ));
+        }
+        let (mut mean, mut std) = (Vec::new(), Vec::new());
+        let hosted = self.teacher.as_ref().is_some_and(|t| {
+            t.gaussian(
+                &q.obs,
+                q.batch,
+                &mut self.teacher_cache,
+                &mut mean,
+                &mut std,
+            )
+        });
+        Ok(hosted.then_some((mean, std)))
     }
 
     /// The student's and the teacher's samples of a K-sample rule (the

@@ -194,7 +194,7 @@ impl CalibrationStates {
             teacher_action: &self.teacher[..n * ad],
             student_samples: None,
             teacher_samples: None,
-            teacher_std: None,
+            teacher_gaussian: None,
         };
         rule.decide(ensemble, &query, &mut decisions)?;
         let values = |f: fn(&Decision) -> Option<f64>| {

@@ -6,6 +6,9 @@
 //! reconnect) and is dropped. The learner owes `ratio` updates per stored
 //! transition after `learning_starts`; a service holds a worker's
 //! acknowledgement while it is more than `max_ahead` steps ahead of training.
+//! Each (worker, env) stream arrives in episode order, so the learner also
+//! marks where takeovers begin and counts them per episode: EGPO's cost and
+//! the input of its PID multiplier.
 
 use std::collections::HashMap;
 
@@ -13,7 +16,7 @@ use std::path::Path;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use ts2c_core::{Batch, Checkpoint, ReplayStore, Sac, SacConfig, SacStats};
+use ts2c_core::{Batch, Checkpoint, ReplayStore, Sac, SacConfig, SacStats, Transition};
 
 use crate::error::{Result, ServiceError};
 use crate::roles::checkpoint::{self, RoleCheckpoint};
@@ -78,6 +81,21 @@ pub struct LearnerCounters {
     pub policy_version: u64,
     /// Stored transitions with `takeover(s')` set: the ones the penalty applies to.
     pub takeover_next: u64,
+    /// Stored transitions where a takeover began (EGPO's intervention cost).
+    #[serde(default)]
+    pub takeover_starts: u64,
+    /// Training episodes that ended in the stored transitions.
+    #[serde(default)]
+    pub episodes: u64,
+}
+
+/// Where one (worker, env) stream stands in its current episode.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+struct EpisodeSoFar {
+    /// The last stored step was taken over.
+    taken_over: bool,
+    /// Takeovers begun in this episode so far.
+    takeover_starts: u64,
 }
 
 /// What one push stored.
@@ -95,6 +113,7 @@ pub struct Learner {
     sac: Sac<f32>,
     store: ReplayStore<f32>,
     last_seq: HashMap<(String, u32), u64>,
+    episodes: HashMap<(String, u32), EpisodeSoFar>,
     batch: Batch<f32>,
     rng: ChaCha8Rng,
     counters: LearnerCounters,
@@ -126,6 +145,7 @@ impl Learner {
             store,
             config,
             last_seq: HashMap::new(),
+            episodes: HashMap::new(),
             counters: LearnerCounters::default(),
             last_stats: SacStats::default(),
         })
@@ -175,11 +195,37 @@ impl Learner {
                 self.counters.duplicates += 1;
                 continue;
             }
+            let episode = self.episodes.get(&key).copied().unwrap_or_default();
+            let takeover_start = t.takeover && !episode.taken_over;
             self.store
-                .push(&t.as_transition())
+                .push(&Transition {
+                    takeover_start,
+                    ..t.as_transition()
+                })
                 .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
+            let episode = EpisodeSoFar {
+                taken_over: t.takeover,
+                takeover_starts: episode.takeover_starts + u64::from(takeover_start),
+            };
+            if t.terminated || t.truncated {
+                self.episodes.remove(&key);
+                self.counters.episodes += 1;
+                if let Some(lambda) = self
+                    .sac
+                    .observe_episode_takeovers(episode.takeover_starts as f64)
+                {
+                    tracing::debug!(
+                        takeovers = episode.takeover_starts,
+                        lambda,
+                        "egpo multiplier"
+                    );
+                }
+            } else {
+                self.episodes.insert(key.clone(), episode);
+            }
             self.last_seq.insert(key, t.seq);
             self.counters.takeover_next += u64::from(t.takeover_next);
+            self.counters.takeover_starts += u64::from(takeover_start);
             self.counters.accepted += 1;
             pushed.stored.push(t);
         }
@@ -254,11 +300,14 @@ impl Learner {
 }
 
 /// What a learner checkpoint holds besides the nets: its counters and, per
-/// (worker, env), the last stored seq (so re-sent transitions stay duplicates).
+/// (worker, env), the last stored seq (so re-sent transitions stay duplicates)
+/// and the episode in progress.
 #[derive(serde::Serialize, serde::Deserialize)]
 struct LearnerState {
     counters: LearnerCounters,
     last_seq: Vec<(String, u32, u64)>,
+    #[serde(default)]
+    episodes: Vec<(String, u32, EpisodeSoFar)>,
 }
 
 impl RoleCheckpoint for Learner {
@@ -273,6 +322,11 @@ impl RoleCheckpoint for Learner {
             counters: self.counters,
             last_seq: self
                 .last_seq
+                .iter()
+                .map(|((w, e), s)| (w.clone(), *e, *s))
+                .collect(),
+            episodes: self
+                .episodes
                 .iter()
                 .map(|((w, e), s)| (w.clone(), *e, *s))
                 .collect(),
@@ -302,6 +356,11 @@ impl RoleCheckpoint for Learner {
         };
         self.last_seq = state
             .last_seq
+            .into_iter()
+            .map(|(w, e, s)| ((w, e), s))
+            .collect();
+        self.episodes = state
+            .episodes
             .into_iter()
             .map(|(w, e, s)| ((w, e), s))
             .collect();

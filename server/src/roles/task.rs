@@ -193,6 +193,25 @@ impl HostedTeacher {
         }
     }
 
+    /// The policy's pre-squash Gaussian at each state into `mean` and `std`;
+    /// false (nothing written) for the rule-based controller, which has none.
+    pub fn gaussian(
+        &self,
+        obs: &[f32],
+        batch: usize,
+        cache: &mut PolicyCache<f32>,
+        mean: &mut Vec<f32>,
+        std: &mut Vec<f32>,
+    ) -> bool {
+        match self {
+            Self::Policy { policy, .. } => {
+                policy.gaussian(obs, batch, cache, mean, std);
+                true
+            }
+            Self::Pendulum(_) => false,
+        }
+    }
+
     /// Writes `[batch, act_dim]` actions for `[batch, obs_dim]` observations
     /// (a stochastic policy draws them from `rng`).
     pub fn act(

@@ -14,6 +14,7 @@ use crate::roles::arbiter::{Arbiter, ArbiterConfig};
 use crate::roles::calibration::CalibrationConfig;
 use crate::roles::learner::{Learner, LearnerConfig};
 pub use crate::roles::task::Task;
+use crate::roles::task::is_policy_file;
 use crate::roles::worker::{Worker, WorkerEnv};
 use crate::service::ExternalTeacherConfig;
 
@@ -214,6 +215,13 @@ impl TrainConfig {
             return bad("teacher_deadline_ms must be at least 1".into());
         }
         self.calibration.validate()?;
+        if self.rule.needs_teacher_gaussian() && !is_policy_file(&self.teacher) {
+            return bad(format!(
+                "rule {:?} judges the teacher's own policy distribution: the teacher must be a \
+                 policy file (e.g. teachers/driving-medium.safetensors), not {:?}",
+                self.rule, self.teacher
+            ));
+        }
         self.task.check_teacher(&self.teacher)
     }
 

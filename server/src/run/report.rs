@@ -42,6 +42,12 @@ pub struct RunReport {
     pub penalised_transitions: u64,
     /// Final policy version.
     pub policy_version: u64,
+    /// Stored transitions where a takeover began (EGPO's intervention cost).
+    pub takeover_starts: u64,
+    /// Training episodes that ended in the stored transitions.
+    pub episodes: u64,
+    /// EGPO's Lagrangian multiplier at the end (0 for other methods).
+    pub egpo_lambda: f64,
     /// Teacher Q-ensemble updates (all in warmup unless configured otherwise).
     pub ensemble_updates: u64,
     /// The TS2C value-gap threshold the rule decided with after warmup
@@ -276,7 +282,7 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
          takeover(s') for an intervention of the rule at s' and penalised by lambda = {lambda} \
          ({iv} interventions after warmup; warmup steps are not interventions and carry no penalty).\n\n\
          Decisions ({decided} env steps): {branches}; TS2C thresholds after warmup: eps1 {eps1:.4}, \
-         eps2 {eps2:.4} ({thresholds}).\n\n\
+         eps2 {eps2:.4} ({thresholds}).{egpo}\n\n\
          Per-evaluation metrics: `metrics.csv` (plots: `test_reward.png`, `train_cost.png`, \
          `takeover_rate.png`; its `episode_takeover_rate` is the mean per-episode share over \
          the last 20 episodes, warmup included); resolved config: `config.toml`; \
@@ -309,6 +315,20 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
             )
         } else {
             "as configured".to_string()
+        },
+        egpo = match &cfg.sac.egpo {
+            Some(e) => format!(
+                " EGPO: {starts} takeovers begun over {episodes} training episodes \
+                 ({per:.1} per episode; the PID multiplier holds the mean of the last {recent} to \
+                 {limit}), final multiplier {lambda:.4}.",
+                starts = r.takeover_starts,
+                episodes = r.episodes,
+                per = r.takeover_starts as f64 / r.episodes.max(1) as f64,
+                recent = e.recent_episodes,
+                limit = e.cost_limit,
+                lambda = r.egpo_lambda,
+            ),
+            None => String::new(),
         },
         decided = r.decisions.steps(),
         branches = r

@@ -42,6 +42,9 @@ pub fn learner_stats(s: &LearnerStatus, finished: bool) -> pb::LearnerStats {
         updates_owed: s.updates_owed,
         finished,
         undecodable: ts2c_proto::codec::undecodable_messages(),
+        takeover_starts: c.takeover_starts,
+        episodes: c.episodes,
+        egpo_lambda: s.last.lambda,
     }
 }
 
