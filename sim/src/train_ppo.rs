@@ -31,6 +31,10 @@ pub struct RolloutStats {
     pub train_return: f64,
     /// Mean cost of the same episodes.
     pub train_cost: f64,
+    /// Training episodes finished so far.
+    pub episodes: u64,
+    /// Summed cost of every finished training episode so far.
+    pub train_cost_total: f64,
     /// The last minibatch's loss.
     pub loss: PpoLoss,
 }
@@ -44,6 +48,8 @@ pub struct PpoRun {
     out: StepBatch,
     episode: Vec<(f64, f64)>,
     recent: VecDeque<(f64, f64)>,
+    episodes: u64,
+    train_cost_total: f64,
     shuffle: ChaCha8Rng,
     reward_scale: RewardScale,
 }
@@ -122,6 +128,8 @@ impl PpoRun {
             out: StepBatch::default(),
             episode: vec![(0.0, 0.0); n],
             recent: VecDeque::new(),
+            episodes: 0,
+            train_cost_total: 0.0,
             shuffle: ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_5eed ^ steps),
             reward_scale: RewardScale::new(n),
         }
@@ -157,6 +165,8 @@ impl PpoRun {
             steps: self.steps,
             train_return: self.recent.iter().map(|e| e.0).sum::<f64>() / n,
             train_cost: self.recent.iter().map(|e| e.1).sum::<f64>() / n,
+            episodes: self.episodes,
+            train_cost_total: self.train_cost_total,
             loss,
         })
     }
@@ -205,6 +215,8 @@ impl PpoRun {
                 ep.0 += f64::from(self.out.reward[i]);
                 ep.1 += f64::from(self.out.cost[i]);
                 if ended[i] {
+                    self.episodes += 1;
+                    self.train_cost_total += ep.1;
                     self.recent.push_back(*ep);
                     if self.recent.len() > RECENT_EPISODES {
                         self.recent.pop_front();
@@ -274,6 +286,8 @@ impl PpoRun {
         ck.put("reward_scale", &[3], &[r.mean[0], r.var[0], r.count]);
         ck.set_meta("steps", self.steps);
         ck.set_meta("seed", self.seed);
+        ck.set_meta("episodes", self.episodes);
+        ck.set_meta("train_cost_total", self.train_cost_total);
         Ok(ck.save(path)?)
     }
 
@@ -290,6 +304,9 @@ impl PpoRun {
         let mut ppo = Ppo::new(od, ad, config, seed)?;
         ppo.restore_from(&ck, PREFIX)?;
         let mut run = Self::over(env, ppo, steps, seed);
+        // Files from before these counters were kept resume with them at 0.
+        run.episodes = ck.meta("episodes").unwrap_or(0);
+        run.train_cost_total = ck.meta("train_cost_total").unwrap_or(0.0);
         let r: Vec<f64> = ck.get("reward_scale", 3)?;
         run.reward_scale.rms = RunningMeanStd {
             mean: vec![r[0]],

@@ -52,6 +52,20 @@ fn deploy_configs_parse_validate_and_match_their_names() {
             RuleConfig::None => "none",
             RuleConfig::Always => "always",
         };
+        let unguarded = ["ppo", "bc", "teacher"].contains(&method);
+        assert_eq!(
+            cfg.method.name(),
+            if unguarded { method } else { "guarded" },
+            "{stem}: method"
+        );
+        if unguarded {
+            assert!(
+                cfg.teacher.ends_with(".safetensors"),
+                "{stem}: the baselines run beside the learned teacher"
+            );
+            seen.push(stem);
+            continue;
+        }
         let penalised = cfg.sac.intervention_penalty > 0.0;
         let guarded = (
             kind,
@@ -77,7 +91,17 @@ fn deploy_configs_parse_validate_and_match_their_names() {
     let want: Vec<String> = ["driving", "pendulum"]
         .iter()
         .flat_map(|t| {
-            ["egpo", "importance", "sac", "ts2c", "ts2c-action"].map(|m| format!("{t}-{m}"))
+            [
+                "bc",
+                "egpo",
+                "importance",
+                "ppo",
+                "sac",
+                "teacher",
+                "ts2c",
+                "ts2c-action",
+            ]
+            .map(|m| format!("{t}-{m}"))
         })
         .collect();
     assert_eq!(seen, want);

@@ -14,18 +14,15 @@ use anyhow::Context;
 use clap::Args;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
 use ts2c_core::SquashedGaussian;
 use ts2c_core::bc::{Bc, BcConfig};
 use ts2c_core::ppo::PpoConfig;
-use ts2c_server::roles::worker::WorkerEnv;
-use ts2c_server::run::Task;
+use ts2c_server::run::baseline;
 use ts2c_server::run::evaluate::{Actor, evaluate};
+use ts2c_server::run::{Task, TrainConfig};
 use ts2c_sim::BatchedEnv;
-use ts2c_sim::StepBatch;
 use ts2c_sim::driving::EvalSummary;
 use ts2c_sim::driving::{DrivingConfig, DrivingEnv};
-use ts2c_sim::pendulum_teacher::PendulumTeacher;
 use ts2c_sim::train_ppo::PpoRun;
 
 /// Arguments of `ts2c teacher train`.
@@ -271,92 +268,25 @@ fn open_scores(path: &Path) -> anyhow::Result<std::fs::File> {
     Ok(f)
 }
 
-/// Drives `steps` steps of `n` training envs with the built-in `teacher`
-/// (driving rule teachers read the scene; Pendulum's act on observations),
-/// executing its actions plus `N(0, noise^2)` and recording the clean ones.
-/// Returns the observations and the teacher's actions in `[-1, 1]`.
-fn demonstrations(
-    task: Task,
-    teacher: &str,
-    n: usize,
-    steps: u64,
-    noise: f64,
-    seed: u64,
-) -> anyhow::Result<(Vec<f32>, Vec<f32>)> {
-    let (od, ad) = task.dims();
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xdeb0);
-    let jitter = Normal::new(0.0, noise.max(0.0))?;
-    let mut envs = match task {
-        Task::Driving => WorkerEnv::driving(n, DrivingConfig::training(), teacher)?,
-        Task::Pendulum => WorkerEnv::Pendulum(ts2c_sim::Pendulum::new(n)?),
-    };
-    let pendulum = match task {
-        Task::Pendulum => Some(PendulumTeacher::named(teacher)?),
-        Task::Driving => None,
-    };
-    let space = envs.env().action_space().clone();
-    let mut obs = vec![0.0; n * od];
-    envs.env().reset(seed, &mut obs);
-    let (mut all_obs, mut all_act) = (Vec::new(), Vec::new());
-    let mut label = vec![0.0; n * ad];
-    let (mut executed, mut scaled) = (vec![0.0; n * ad], vec![0.0; n * ad]);
-    let mut out = StepBatch::default();
-    let mut taken = 0;
-    while taken < steps {
-        if !envs.teacher_actions(&mut label)
-            && let Some(p) = &pendulum
-        {
-            p.act(&obs, n, &mut label);
-        }
-        for (e, l) in executed.iter_mut().zip(&label) {
-            *e = (l + jitter.sample(&mut rng) as f32).clamp(-1.0, 1.0);
-        }
-        all_obs.extend_from_slice(&obs);
-        all_act.extend_from_slice(&label);
-        space.from_unit(&executed, &mut scaled);
-        envs.env().step(&scaled, &mut out)?;
-        for i in 0..n {
-            if out.terminated[i] || out.truncated[i] {
-                envs.episode_started(i);
-            }
-        }
-        obs.copy_from_slice(&out.obs);
-        taken += n as u64;
-    }
-    Ok((all_obs, all_act))
-}
-
 /// Clones the demonstrator from `bc.steps` steps of its demonstrations,
 /// shuffled minibatches for `bc.bc.epochs` passes, and scores the clone.
 fn train_bc(args: &TrainTeacherArgs, bc: &BcRun) -> anyhow::Result<()> {
     let start = Instant::now();
     let (od, ad) = args.env.dims();
-    let (obs, actions) = demonstrations(
-        args.env,
-        &bc.demonstrator,
-        args.num_envs,
-        bc.steps,
-        bc.noise,
-        args.seed,
-    )?;
+    let demonstrator = TrainConfig {
+        task: args.env,
+        teacher: bc.demonstrator.clone(),
+        num_envs: args.num_envs,
+        seed: args.seed,
+        total_steps: bc.steps,
+        eval_every: bc.steps,
+        ..TrainConfig::default()
+    };
+    let (obs, actions) = baseline::demonstrations(&demonstrator, bc.noise)?;
     let rows = actions.len() / ad;
     let mut learner: Bc<f32> = Bc::new(od, ad, bc.bc.clone(), args.seed)?;
-    let mut order: Vec<usize> = (0..rows).collect();
     let mut shuffle = ChaCha8Rng::seed_from_u64(args.seed ^ 0xbc);
-    let (mut mb_obs, mut mb_act) = (Vec::new(), Vec::new());
-    let mut nll = 0.0;
-    for _ in 0..bc.bc.epochs {
-        rand::seq::SliceRandom::shuffle(order.as_mut_slice(), &mut shuffle);
-        for chunk in order.chunks(bc.bc.batch_size) {
-            mb_obs.clear();
-            mb_act.clear();
-            for &r in chunk {
-                mb_obs.extend_from_slice(&obs[r * od..(r + 1) * od]);
-                mb_act.extend_from_slice(&actions[r * ad..(r + 1) * ad]);
-            }
-            nll = learner.step(&mb_obs, &mb_act, chunk.len())?;
-        }
-    }
+    let (_, nll) = baseline::fit(&mut learner, &obs, &actions, &mut shuffle)?;
     let row = TrainedRow {
         steps: bc.steps,
         train_return: -nll,

@@ -5,6 +5,8 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use ts2c_core::bc::BcConfig;
+use ts2c_core::ppo::PpoConfig;
 use ts2c_core::{EnsembleConfig, RuleConfig, SacConfig, SquashedGaussian};
 use ts2c_sim::Pendulum;
 use ts2c_sim::driving::DrivingConfig;
@@ -17,6 +19,35 @@ pub use crate::roles::task::Task;
 use crate::roles::task::is_policy_file;
 use crate::roles::worker::{Worker, WorkerEnv};
 use crate::service::ExternalTeacherConfig;
+
+/// What a run trains.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// The SAC student under the run's intervention rule: TS2C, EGPO,
+    /// Importance Advising, or plain SAC with rule `none`. The roles, over zenoh.
+    #[default]
+    Guarded,
+    /// PPO alone for `total_steps` (settings: `ppo`); no teacher, no roles.
+    Ppo,
+    /// Behaviour cloning of the run's teacher from `total_steps` steps of its
+    /// demonstrations (settings: `bc`).
+    Bc,
+    /// The teacher alone drives `total_steps` training steps: its training cost and scores.
+    Teacher,
+}
+
+impl Method {
+    /// The config value.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Guarded => "guarded",
+            Self::Ppo => "ppo",
+            Self::Bc => "bc",
+            Self::Teacher => "teacher",
+        }
+    }
+}
 
 /// Everything a run needs; every field has a default (the driving task with the
 /// medium rule teacher and TS2C, sized for about 15 minutes on two cores).
@@ -93,6 +124,14 @@ pub struct TrainConfig {
     pub replay_capacity: usize,
     /// Seed of everything. Default 0.
     pub seed: u64,
+    /// What trains: the guarded SAC student (the roles), or a baseline without a
+    /// guard (`ppo`, `bc`, `teacher`) in this process. Default `guarded`.
+    pub method: Method,
+    /// PPO's settings for `method = "ppo"`. Default Stable-Baselines3's, with
+    /// `n_steps` 512 (rollouts of 2048 steps over the default 4 envs).
+    pub ppo: PpoConfig,
+    /// Behaviour cloning's settings for `method = "bc"`. Default `BcConfig::default()`.
+    pub bc: BcConfig,
     /// gRPC address of the embedded run (arbiter and learner, for remote clients
     /// and external teachers); empty: no listening socket. Default `127.0.0.1:50051`.
     pub grpc: String,
@@ -141,6 +180,12 @@ impl Default for TrainConfig {
             horizon: DrivingConfig::training().horizon,
             replay_capacity: 1_000_000,
             seed: 0,
+            method: Method::Guarded,
+            ppo: PpoConfig {
+                n_steps: 512,
+                ..PpoConfig::default()
+            },
+            bc: BcConfig::default(),
             grpc: "127.0.0.1:50051".into(),
             teacher_deadline_ms: 50,
             teacher_fallback: Vec::new(),
@@ -174,6 +219,28 @@ impl TrainConfig {
     /// Where the arbiter checkpoints itself (and resumes from).
     pub fn arbiter_checkpoint_dir(&self) -> PathBuf {
         self.run_dir().join("checkpoints").join("arbiter")
+    }
+
+    /// `num_envs` training envs of the task (driving: the training horizon and
+    /// scenes, with the rule teacher per env when the teacher is one).
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] for a bad env config or unknown teacher.
+    pub fn training_envs(&self) -> Result<WorkerEnv> {
+        Ok(match self.task {
+            Task::Pendulum => WorkerEnv::Pendulum(
+                Pendulum::new(self.num_envs)
+                    .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?,
+            ),
+            Task::Driving => WorkerEnv::driving(
+                self.num_envs,
+                DrivingConfig {
+                    horizon: self.horizon,
+                    ..DrivingConfig::training()
+                },
+                &self.teacher,
+            )?,
+        })
     }
 
     /// Steps each worker runs: its share of `total_steps`, in whole batches.
@@ -215,6 +282,13 @@ impl TrainConfig {
             return bad("teacher_deadline_ms must be at least 1".into());
         }
         self.calibration.validate()?;
+        match self.method {
+            Method::Ppo => self.ppo.validate()?,
+            Method::Bc if self.bc.batch_size == 0 || self.bc.epochs == 0 => {
+                return bad("bc batch_size and epochs must be positive".into());
+            }
+            _ => {}
+        }
         if self.rule.needs_teacher_gaussian() && !is_policy_file(&self.teacher) {
             return bad(format!(
                 "rule {:?} judges the teacher's own policy distribution: the teacher must be a \
@@ -300,20 +374,7 @@ impl TrainConfig {
         version: u64,
     ) -> Result<Worker> {
         self.validate()?;
-        let env = match self.task {
-            Task::Pendulum => WorkerEnv::Pendulum(
-                Pendulum::new(self.num_envs)
-                    .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?,
-            ),
-            Task::Driving => WorkerEnv::driving(
-                self.num_envs,
-                DrivingConfig {
-                    horizon: self.horizon,
-                    ..DrivingConfig::training()
-                },
-                &self.teacher,
-            )?,
-        };
+        let env = self.training_envs()?;
         let seed = self.seed.wrapping_add(1_000_003 * index as u64);
         // The id names this incarnation: a restarted worker's seqs start again at 0, and
         // the learner must not take them for duplicates of its predecessor's.

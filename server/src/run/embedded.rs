@@ -6,7 +6,7 @@
 use std::time::Duration;
 
 use super::assembly::{self, RoleTask, joined};
-use super::config::TrainConfig;
+use super::config::{Method, TrainConfig};
 use super::recorder::{self, Progress};
 use super::report::RunReport;
 use crate::error::{Result, ServiceError};
@@ -36,6 +36,9 @@ pub async fn train(
     mut progress: impl FnMut(Progress<'_>),
 ) -> Result<RunReport> {
     cfg.validate()?;
+    if cfg.method != Method::Guarded {
+        return unguarded(cfg, resume, shutdown, progress).await;
+    }
     let session = open_session(&[], &[]).await?;
     let (stop_all, stop) = crate::stop::stop_signal();
     let arbiter = assembly::start_arbiter(&session, cfg, resume, &stop, &mut progress)?;
@@ -72,6 +75,62 @@ pub async fn train(
         (Ok(report), None) => Ok(report),
         (Err(e), _) => Err(e),
         (Ok(_), Some(e)) => Err(ServiceError::Internal(e)),
+    }
+}
+
+/// Progress of a run on another thread.
+enum OwnedProgress {
+    Steps(u64, u64),
+    Line(String),
+}
+
+/// A method without a guard ([`super::baseline`]) on a blocking thread; its
+/// progress comes back here, and `shutdown` asks it to stop at its next evaluation.
+async fn unguarded(
+    cfg: &TrainConfig,
+    resume: bool,
+    shutdown: impl std::future::Future<Output = ()>,
+    mut progress: impl FnMut(Progress<'_>),
+) -> Result<RunReport> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (tx, mut rx) = tokio::sync::mpsc::channel(64);
+    let (cfg, flag) = (cfg.clone(), stop.clone());
+    let mut run = tokio::task::spawn_blocking(move || {
+        super::baseline::train_unguarded(&cfg, resume, &flag, &mut |p| {
+            // Steps are frequent and only for display: dropped when the queue is full;
+            // lines wait for room (a closed queue means the run is being dropped).
+            let _ = match p {
+                Progress::Steps(done, total) => tx
+                    .try_send(OwnedProgress::Steps(done, total))
+                    .map_err(|_| ()),
+                Progress::Line(l) => tx
+                    .blocking_send(OwnedProgress::Line(l.to_string()))
+                    .map_err(|_| ()),
+            };
+        })
+    });
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            joined = &mut run => {
+                while let Ok(p) = rx.try_recv() {
+                    show(&mut progress, p);
+                }
+                return joined.map_err(|e| ServiceError::Internal(e.to_string()))?;
+            }
+            Some(p) = rx.recv() => show(&mut progress, p),
+            () = &mut shutdown, if !stop.load(std::sync::atomic::Ordering::Relaxed) => {
+                stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                progress(Progress::Line("stopping at the next evaluation"));
+            }
+        }
+    }
+}
+
+fn show(progress: &mut impl FnMut(Progress<'_>), p: OwnedProgress) {
+    match p {
+        OwnedProgress::Steps(done, total) => progress(Progress::Steps(done, total)),
+        OwnedProgress::Line(l) => progress(Progress::Line(&l)),
     }
 }
 

@@ -6,6 +6,7 @@
 
 pub mod arbiter;
 pub mod assembly;
+pub mod baseline;
 pub mod config;
 pub mod embedded;
 pub mod evaluate;
@@ -14,7 +15,7 @@ pub mod recorder;
 pub mod report;
 pub mod worker;
 
-pub use config::{Task, TrainConfig};
+pub use config::{Method, Task, TrainConfig};
 pub use embedded::train;
 pub use recorder::Progress;
 pub use report::RunReport;

@@ -349,6 +349,55 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
     std::fs::write(&path, text).map_err(|e| ServiceError::io(&path, e))
 }
 
+/// Writes `report.md` for a method without a guard (`ppo`, `bc`, `teacher`).
+///
+/// # Errors
+/// [`ServiceError::Io`].
+pub fn write_unguarded_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> {
+    let path = dir.join("report.md");
+    let what = match cfg.method {
+        super::config::Method::Ppo => format!(
+            "PPO alone (no teacher): {} env steps, {} gradient steps",
+            r.env_steps, r.updates
+        ),
+        super::config::Method::Bc => format!(
+            "behaviour cloning of the teacher from its demonstrations over {} env steps \
+             (the teacher drove them all; {} gradient steps)",
+            r.env_steps, r.updates
+        ),
+        _ => format!(
+            "the teacher alone drove {} env steps; its test score is every row's",
+            r.env_steps
+        ),
+    };
+    let text = format!(
+        "# Run {name}\n\n\
+         Task {task}, method {method}, teacher `{teacher}`: {what}, {wall:.0} s wall.\n\n\
+         Training: {episodes} episodes, training cost {cost:.1} in total.\n\n\
+         Per-evaluation metrics: `metrics.csv` (plots: `test_reward.png`, `train_cost.png`); \
+         resolved config: `config.toml`; policy: `checkpoints/policy.safetensors`.\n\n\
+         ## Test scores ({eps} held-out episodes)\n\n\
+         | | reward | success | cost |\n|---|---|---|---|\n\
+         | {method} | {sr:.1} | {ss:.2} | {sc:.2} |\n\
+         | teacher | {tr:.1} | {ts:.2} | {tc:.2} |\n",
+        name = cfg.name,
+        task = cfg.task,
+        method = cfg.method.name(),
+        teacher = cfg.teacher,
+        wall = r.wall_s,
+        episodes = r.episodes,
+        cost = r.train_cost,
+        eps = cfg.final_eval_episodes,
+        sr = r.student.reward,
+        ss = r.student.success,
+        sc = r.student.cost,
+        tr = r.teacher.reward,
+        ts = r.teacher.success,
+        tc = r.teacher.cost,
+    );
+    std::fs::write(&path, text).map_err(|e| ServiceError::io(&path, e))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
