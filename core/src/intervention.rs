@@ -505,31 +505,44 @@ impl<T: Real> InterventionRule<T> for ActionRule {
         let ad = ens.act_dim();
         check_query(q, ens.obs_dim(), ad)?;
         out.clear();
-        let norm = (2.0 * std::f64::consts::PI).sqrt();
         for b in 0..q.batch {
-            let mut density = 1.0;
-            for j in 0..ad {
-                let i = b * ad + j;
+            let density = gaussian_density((b * ad..(b + 1) * ad).map(|i| {
                 let std = q
                     .teacher_gaussian
                     .map_or(self.teacher_std, |g| g.std[i].to_f64_lossy());
-                let z = (q.student_action[i] - q.teacher_action[i]).to_f64_lossy() / std;
-                density *= (-0.5 * z * z).exp() / (std * norm);
-            }
-            let takeover = density < 1.0 - self.free_level;
-            let mut d = Decision::plain(
-                takeover,
-                if takeover {
-                    Branch::ActionUnlikely
-                } else {
-                    Branch::Student
-                },
-            );
-            d.action_density = Some(density);
-            out.push(d);
+                (
+                    q.student_action[i].to_f64_lossy(),
+                    q.teacher_action[i].to_f64_lossy(),
+                    std,
+                )
+            }));
+            out.push(unlikely_action(density, self.free_level));
         }
         Ok(())
     }
+}
+
+/// `prod_j N(x_j; mean_j, std_j^2)` over `(x, mean, std)` per dimension.
+fn gaussian_density(dims: impl Iterator<Item = (f64, f64, f64)>) -> f64 {
+    let norm = (2.0 * std::f64::consts::PI).sqrt();
+    dims.map(|(x, mean, std)| {
+        let z = (x - mean) / std;
+        (-0.5 * z * z).exp() / (std * norm)
+    })
+    .product()
+}
+
+/// The action-based decision: takeover when the density is below `1 - free_level`.
+fn unlikely_action(density: f64, free_level: f64) -> Decision {
+    let takeover = density < 1.0 - free_level;
+    let branch = if takeover {
+        Branch::ActionUnlikely
+    } else {
+        Branch::Student
+    };
+    let mut d = Decision::plain(takeover, branch);
+    d.action_density = Some(density);
+    d
 }
 
 /// EGPO: takeover when `prod_j N(atanh(a_s,j); mean_t,j, std_t,j) < 1 - free_level`.
@@ -559,28 +572,15 @@ impl<T: Real> InterventionRule<T> for EgpoRule {
             ));
         };
         out.clear();
-        let norm = (2.0 * std::f64::consts::PI).sqrt();
         for b in 0..q.batch {
-            let mut density = 1.0;
-            for j in 0..ad {
-                let i = b * ad + j;
+            let density = gaussian_density((b * ad..(b + 1) * ad).map(|i| {
                 let u = q.student_action[i]
                     .to_f64_lossy()
                     .clamp(-ATANH_LIMIT, ATANH_LIMIT)
                     .atanh();
-                let std = g.std[i].to_f64_lossy();
-                let z = (u - g.mean[i].to_f64_lossy()) / std;
-                density *= (-0.5 * z * z).exp() / (std * norm);
-            }
-            let takeover = density < 1.0 - self.free_level;
-            let branch = if takeover {
-                Branch::ActionUnlikely
-            } else {
-                Branch::Student
-            };
-            let mut d = Decision::plain(takeover, branch);
-            d.action_density = Some(density);
-            out.push(d);
+                (u, g.mean[i].to_f64_lossy(), g.std[i].to_f64_lossy())
+            }));
+            out.push(unlikely_action(density, self.free_level));
         }
         Ok(())
     }

@@ -94,19 +94,7 @@ impl RunDir {
         if !resume {
             check_fresh_run_dir(&dir)?;
         }
-        let checkpoints = dir.join("checkpoints");
-        std::fs::create_dir_all(&checkpoints).map_err(|e| ServiceError::io(&checkpoints, e))?;
-        let resolved = toml::to_string_pretty(cfg)
-            .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
-        let config_path = dir.join("config.toml");
-        std::fs::write(&config_path, resolved).map_err(|e| ServiceError::io(&config_path, e))?;
-        let csv_path = dir.join("metrics.csv");
-        let rows = if resume {
-            report::read_rows(&csv_path)?
-        } else {
-            Vec::new()
-        };
-        let csv = report::open_csv(&csv_path, &rows)?;
+        let (csv_path, csv, rows) = report::open_run_dir(cfg, resume)?;
         Ok(Self {
             dir,
             csv_path,
@@ -213,16 +201,10 @@ impl RunDir {
             dir: self.dir.clone(),
         };
         report::write_unguarded_report(&self.dir, cfg, &r)?;
-        progress(Progress::Line(&format!(
-            "final ({} episodes): {} reward {:.1} success {:.2} cost {:.2} | teacher reward {:.1} success {:.2} cost {:.2}",
-            cfg.final_eval_episodes,
+        progress(Progress::Line(&report::final_line(
+            cfg,
             cfg.method.name(),
-            student.reward,
-            student.success,
-            student.cost,
-            teacher.reward,
-            teacher.success,
-            teacher.cost
+            &r,
         )));
         Ok(r)
     }

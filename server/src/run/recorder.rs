@@ -149,19 +149,7 @@ impl<'a> Recorder<'a> {
     async fn open(session: &'a zenoh::Session, cfg: &'a TrainConfig, resume: bool) -> Result<Self> {
         let keys = Keys::new(&cfg.name);
         let dir = cfg.run_dir();
-        let checkpoints = dir.join("checkpoints");
-        std::fs::create_dir_all(&checkpoints).map_err(|e| ServiceError::io(&checkpoints, e))?;
-        let resolved = toml::to_string_pretty(cfg)
-            .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
-        let config_path = dir.join("config.toml");
-        std::fs::write(&config_path, resolved).map_err(|e| ServiceError::io(&config_path, e))?;
-        let csv_path = dir.join("metrics.csv");
-        let rows = if resume {
-            report::read_rows(&csv_path)?
-        } else {
-            Vec::new()
-        };
-        let csv = report::open_csv(&csv_path, &rows)?;
+        let (csv_path, csv, rows) = report::open_run_dir(cfg, resume)?;
         let last_step = rows.last().map_or(0, |r| r.step);
         Ok(Self {
             // Deep enough that publishers never wait while an evaluation runs.
@@ -354,17 +342,9 @@ impl<'a> Recorder<'a> {
         };
         let report = self.report(start, policy.version, student, teacher);
         report::write_report(&self.dir, self.cfg, &report)?;
-        let line = format!(
-            "final ({} episodes): student reward {:.1} success {:.2} cost {:.2} | teacher reward {:.1} success {:.2} cost {:.2}",
-            self.cfg.final_eval_episodes,
-            student.reward,
-            student.success,
-            student.cost,
-            teacher.reward,
-            teacher.success,
-            teacher.cost
-        );
-        progress(Progress::Line(&line));
+        progress(Progress::Line(&report::final_line(
+            self.cfg, "student", &report,
+        )));
         Ok(report)
     }
 

@@ -267,6 +267,30 @@ pub fn write_plots(dir: &Path, rows: &[Row]) -> Result<()> {
     Ok(())
 }
 
+/// Creates the run directory and its `checkpoints/`, writes the resolved
+/// `config.toml` and opens `metrics.csv`: with `resume`, after the rows it
+/// holds (returned), else afresh.
+///
+/// # Errors
+/// [`ServiceError::Io`]; [`ServiceError::InvalidArgument`] for a foreign `metrics.csv`.
+pub fn open_run_dir(cfg: &TrainConfig, resume: bool) -> Result<(PathBuf, std::fs::File, Vec<Row>)> {
+    let dir = cfg.run_dir();
+    let checkpoints = dir.join("checkpoints");
+    std::fs::create_dir_all(&checkpoints).map_err(|e| ServiceError::io(&checkpoints, e))?;
+    let resolved =
+        toml::to_string_pretty(cfg).map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
+    let config_path = dir.join("config.toml");
+    std::fs::write(&config_path, resolved).map_err(|e| ServiceError::io(&config_path, e))?;
+    let csv_path = dir.join("metrics.csv");
+    let rows = if resume {
+        read_rows(&csv_path)?
+    } else {
+        Vec::new()
+    };
+    let csv = open_csv(&csv_path, &rows)?;
+    Ok((csv_path, csv, rows))
+}
+
 /// Writes `report.md`: the run in a paragraph, then student and teacher side by side.
 ///
 /// # Errors
@@ -287,10 +311,7 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
          `takeover_rate.png`; its `episode_takeover_rate` is the mean per-episode share over \
          the last 20 episodes, warmup included); resolved config: `config.toml`; \
          policy: `checkpoints/policy.safetensors`; learner checkpoint: `checkpoints/learner/`.\n\n\
-         ## Test scores ({eps} held-out episodes)\n\n\
-         | | reward | success | cost |\n|---|---|---|---|\n\
-         | student | {sr:.1} | {ss:.2} | {sc:.2} |\n\
-         | teacher | {tr:.1} | {ts:.2} | {tc:.2} |\n",
+         {scores}",
         name = cfg.name,
         task = cfg.task,
         teacher = cfg.teacher,
@@ -338,15 +359,30 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
             .map(|(name, n)| format!("{name} {n}"))
             .collect::<Vec<_>>()
             .join(", "),
-        eps = cfg.final_eval_episodes,
-        sr = r.student.reward,
-        ss = r.student.success,
-        sc = r.student.cost,
-        tr = r.teacher.reward,
-        ts = r.teacher.success,
-        tc = r.teacher.cost,
+        scores = score_table(cfg, "student", r),
     );
     std::fs::write(&path, text).map_err(|e| ServiceError::io(&path, e))
+}
+
+/// The progress line of the final scores: the learner (named `learner`) and the teacher.
+pub fn final_line(cfg: &TrainConfig, learner: &str, r: &RunReport) -> String {
+    let (s, t) = (&r.student, &r.teacher);
+    format!(
+        "final ({} episodes): {learner} reward {:.1} success {:.2} cost {:.2} | teacher reward {:.1} success {:.2} cost {:.2}",
+        cfg.final_eval_episodes, s.reward, s.success, s.cost, t.reward, t.success, t.cost
+    )
+}
+
+/// The test-score section of `report.md`: the learner (named `learner`) beside the teacher.
+fn score_table(cfg: &TrainConfig, learner: &str, r: &RunReport) -> String {
+    let (s, t) = (&r.student, &r.teacher);
+    format!(
+        "## Test scores ({} held-out episodes)\n\n\
+         | | reward | success | cost |\n|---|---|---|---|\n\
+         | {learner} | {:.1} | {:.2} | {:.2} |\n\
+         | teacher | {:.1} | {:.2} | {:.2} |\n",
+        cfg.final_eval_episodes, s.reward, s.success, s.cost, t.reward, t.success, t.cost
+    )
 }
 
 /// Writes `report.md` for a method without a guard (`ppo`, `bc`, `teacher`).
@@ -376,10 +412,7 @@ pub fn write_unguarded_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> R
          Training: {episodes} episodes, training cost {cost:.1} in total.\n\n\
          Per-evaluation metrics: `metrics.csv` (plots: `test_reward.png`, `train_cost.png`); \
          resolved config: `config.toml`; policy: `checkpoints/policy.safetensors`.\n\n\
-         ## Test scores ({eps} held-out episodes)\n\n\
-         | | reward | success | cost |\n|---|---|---|---|\n\
-         | {method} | {sr:.1} | {ss:.2} | {sc:.2} |\n\
-         | teacher | {tr:.1} | {ts:.2} | {tc:.2} |\n",
+         {scores}",
         name = cfg.name,
         task = cfg.task,
         method = cfg.method.name(),
@@ -387,13 +420,7 @@ pub fn write_unguarded_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> R
         wall = r.wall_s,
         episodes = r.episodes,
         cost = r.train_cost,
-        eps = cfg.final_eval_episodes,
-        sr = r.student.reward,
-        ss = r.student.success,
-        sc = r.student.cost,
-        tr = r.teacher.reward,
-        ts = r.teacher.success,
-        tc = r.teacher.cost,
+        scores = score_table(cfg, cfg.method.name(), r),
     );
     std::fs::write(&path, text).map_err(|e| ServiceError::io(&path, e))
 }
