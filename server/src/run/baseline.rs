@@ -230,7 +230,14 @@ fn train_ppo(
 ) -> Result<()> {
     let mut envs = cfg.training_envs()?;
     let state = run.dir.join("checkpoints").join("ppo.safetensors");
-    let mut ppo = if state.exists() && !run.rows.is_empty() {
+    if !run.rows.is_empty() && !state.exists() {
+        return Err(ServiceError::InvalidArgument(format!(
+            "{} holds rows but no {}: nothing to resume from",
+            run.dir.display(),
+            state.display()
+        )));
+    }
+    let mut ppo = if !run.rows.is_empty() {
         let ppo = PpoRun::load(envs.env(), cfg.ppo.clone(), &state)
             .map_err(|e| failed(&format!("resuming {}", state.display()), e))?;
         progress(Progress::Line(&format!(
