@@ -20,6 +20,15 @@ use crate::roles::task::is_policy_file;
 use crate::roles::worker::{Worker, WorkerEnv};
 use crate::service::ExternalTeacherConfig;
 
+/// The default run's value-gap threshold. The paper picks eps1 and eps2 so
+/// that the intervention rate stays below 5% (Xue et al., ICLR 2023, appendix,
+/// "Hyper-parameters"); with its 1.2 / 2.5 the default driving run intervened on
+/// 10.0% of the steps after warmup, with 1.8 / 5.0 on 6.1%, with 3.6 / 5.0 on 3.2%
+/// (docs/benchmarks.md, "the 5% rule").
+pub const DEFAULT_EPS1: f64 = 3.6;
+/// The default run's variance threshold; see [`DEFAULT_EPS1`].
+pub const DEFAULT_EPS2: f64 = 5.0;
+
 /// What a run trains.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -69,7 +78,9 @@ pub struct TrainConfig {
     /// trained as does; false: it acts with `tanh(mean)`. Evaluations are always
     /// deterministic. Default true.
     pub teacher_stochastic: bool,
-    /// Intervention rule. Default TS2C with the paper's eps1 1.2 and eps2 2.5.
+    /// Intervention rule. Default TS2C with eps1 [`DEFAULT_EPS1`] and eps2
+    /// [`DEFAULT_EPS2`], chosen as the paper chooses its 1.2 and 2.5: so that the
+    /// rate of intervention after warmup stays below 5% (measured on this default run).
     pub rule: RuleConfig,
     /// TS2C's thresholds calibrated at the end of warmup to intervene on
     /// `takeover_rate` of the last warmup states. Default off: calibrated to 5%
@@ -154,7 +165,11 @@ impl Default for TrainConfig {
             task: Task::Driving,
             teacher: "rule-medium".into(),
             teacher_stochastic: true,
-            rule: RuleConfig::ts2c(),
+            rule: RuleConfig::Ts2c {
+                eps1: DEFAULT_EPS1,
+                eps2: DEFAULT_EPS2,
+                samples: 0,
+            },
             calibration: CalibrationConfig::default(),
             total_steps: 80_000,
             workers: 1,
