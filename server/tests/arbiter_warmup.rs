@@ -122,6 +122,28 @@ fn warmup_counts_the_runs_env_steps_not_outside_decisions() {
 }
 
 #[test]
+fn the_warmups_transitions_train_the_ensemble_however_late_they_arrive() {
+    // Under load the warmup's decisions can all be made before its transitions
+    // are stored and fed here: they still train the ensemble, later ones do not.
+    let mut arbiter = Arbiter::new(
+        ArbiterConfig {
+            warmup_steps: 10,
+            ..config()
+        },
+        None,
+    )
+    .unwrap();
+    arbiter.decide(&query(10, true)).unwrap();
+    assert!(!arbiter.in_warmup());
+    feed(&mut arbiter, 15);
+    assert_eq!(
+        arbiter.counters().ensemble_updates,
+        7,
+        "transitions 4 to 10 (a batch of 4 first), none of the 5 after warmup's 10"
+    );
+}
+
+#[test]
 fn a_recorded_programmatic_teacher_action_gets_the_target_noise_a_humans_does_not() {
     let ensemble_after = |noise: f64, human: bool| {
         let mut cfg = config();

@@ -536,7 +536,10 @@ impl Arbiter {
     }
 
     /// Feeds one transition to the ensemble's store and, while the ensemble
-    /// trains, runs one update (once a batch is available). The target's next
+    /// trains, runs one update (once a batch is available). It trains on the
+    /// first `warmup_steps` transitions fed, the warmup's (Algorithm 1), however
+    /// late they arrive after the decisions (the warmup may be decided before its
+    /// transitions are stored), and on every one with `train_after_warmup`. The target's next
     /// action is the hosted teacher's at `s'`, or the recorded teacher action
     /// when no teacher is hosted, plus the target noise (a human's recorded
     /// action is used as given).
@@ -548,7 +551,8 @@ impl Arbiter {
             .push(t)
             .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
         self.counters.transitions += 1;
-        let training = self.in_warmup() || self.config.train_after_warmup;
+        let training =
+            self.counters.transitions <= self.config.warmup_steps || self.config.train_after_warmup;
         if !training || self.store.len() < self.config.ensemble.batch_size {
             return Ok(());
         }
