@@ -128,3 +128,23 @@ async fn a_ppo_run_resumes_from_its_last_evaluation() {
         .collect();
     assert_eq!(steps, [400, 800, 1200], "no row lost or repeated");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_signal_stops_ppo_at_its_next_evaluation_and_resume_finishes_it() {
+    let runs = tempfile::tempdir().unwrap();
+    let cfg = config(runs.path(), Method::Ppo);
+    let err = train(&cfg, false, std::future::ready(()), |_| {})
+        .await
+        .expect_err("stopped");
+    assert!(err.to_string().contains("--resume"), "{err}");
+    assert_eq!(
+        rows(&cfg.run_dir()).len(),
+        1,
+        "stopped at the first evaluation"
+    );
+    let report = train(&cfg, true, std::future::pending(), |_| {})
+        .await
+        .expect("resumed");
+    assert_eq!(report.env_steps, 1200);
+    assert_eq!(rows(&cfg.run_dir()).len(), 3);
+}

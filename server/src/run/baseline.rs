@@ -11,7 +11,7 @@
 //! - `teacher`: the teacher alone drives `total_steps` training steps (its
 //!   training reward and cost), its test score is every row's.
 //!
-//! PPO and BC stop at the next evaluation when `stop` is set.
+//! Each stops at its next evaluation when `stop` is set.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -64,7 +64,7 @@ pub fn train_unguarded(
     match cfg.method {
         Method::Ppo => train_ppo(cfg, &mut run, stop, progress)?,
         Method::Bc => train_bc(cfg, &mut run, stop, progress)?,
-        Method::Teacher => drive_teacher(cfg, &mut run, progress)?,
+        Method::Teacher => drive_teacher(cfg, &mut run, stop, progress)?,
         Method::Guarded => {
             return Err(ServiceError::InvalidArgument(
                 "the guarded method runs the roles: `ts2c_server::run::train`".into(),
@@ -548,6 +548,7 @@ pub fn fit(
 fn drive_teacher(
     cfg: &TrainConfig,
     run: &mut RunDir,
+    stop: &AtomicBool,
     progress: &mut impl FnMut(Progress<'_>),
 ) -> Result<()> {
     let test = evaluate_teacher(&TrainConfig {
@@ -559,8 +560,15 @@ fn drive_teacher(
         0.0,
         |at, progress| {
             run.teacher_row(at, test, progress)?;
-            Ok(true)
+            Ok(!stop.load(Ordering::Relaxed))
         },
         progress,
-    )
+    )?;
+    if run.last_step() < cfg.total_steps {
+        return Err(ServiceError::Unavailable(format!(
+            "interrupted at step {}",
+            run.last_step()
+        )));
+    }
+    Ok(())
 }
