@@ -29,6 +29,20 @@ pub(crate) struct RoleArgs {
     connect: Vec<String>,
 }
 
+impl RoleArgs {
+    /// The run config; the roles run the guarded method only (PPO, BC and the
+    /// teacher alone run in one process, `ts2c train`).
+    fn load(&self) -> anyhow::Result<ts2c_server::run::TrainConfig> {
+        let cfg = self.config.load()?;
+        anyhow::ensure!(
+            cfg.method == ts2c_server::run::Method::Guarded,
+            "method {:?} has no roles: run it with `ts2c train --config ...`",
+            cfg.method.name()
+        );
+        Ok(cfg)
+    }
+}
+
 /// Arguments of `ts2c arbiter`.
 #[derive(Args)]
 pub(crate) struct ArbiterArgs {
@@ -103,7 +117,7 @@ async fn serve_grpc(
 }
 
 pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
-    let cfg = args.role.config.load()?;
+    let cfg = args.role.load()?;
     cli::runtime()?.block_on(async {
         let session = session(&args.role).await?;
         let (stop_all, stop) = stop_signal();
@@ -139,7 +153,7 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
 }
 
 pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
-    let cfg = args.role.config.load()?;
+    let cfg = args.role.load()?;
     cli::runtime()?.block_on(async {
         let session = session(&args.role).await?;
         let (stop_all, stop) = stop_signal();
@@ -182,7 +196,7 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
 }
 
 pub(crate) fn worker(args: &WorkerArgs) -> anyhow::Result<()> {
-    let cfg = args.role.config.load()?;
+    let cfg = args.role.load()?;
     anyhow::ensure!(
         args.index < cfg.workers,
         "--index {} but the run has workers = {}",

@@ -318,3 +318,20 @@ fn teacher_train_keeps_scored_checkpoints_resumes_and_refuses_another_config() {
     assert!(cloned.status.success(), "{cloned:?}");
     assert_eq!(rows(&bc), ["400"]);
 }
+
+#[test]
+fn a_role_process_refuses_a_method_without_roles() {
+    let out = ts2c(&[
+        "learner",
+        "--set",
+        "method=\"ppo\"",
+        "--listen",
+        "tcp/127.0.0.1:0",
+    ]);
+    assert!(!out.status.success(), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("has no roles") && err.contains("ts2c train"),
+        "{err}"
+    );
+}
