@@ -611,25 +611,15 @@ impl<T: Real> Sac<T> {
     /// The critic target `y'` from the sample at `s'` already in the next-state
     /// cache, and both critics' loss gradients (no optimiser step).
     fn critic_loss_and_grads(&mut self, batch: &Batch<T>, alpha: T) -> CriticStep {
-        let (od, ad, b) = (self.obs_dim, self.act_dim, batch.size);
-        let next_action = self.next.action();
-        let [c1, c2] = &mut self.critics;
-        crate::parallel::join(
-            || {
-                c1.target_q(&batch.next_obs, next_action, od, ad, b);
-            },
-            || {
-                c2.target_q(&batch.next_obs, next_action, od, ad, b);
-            },
-        );
+        let dims = (self.obs_dim, self.act_dim);
+        let b = batch.size;
+        let min_next = min_target_q(&mut self.critics, batch, self.next.action(), dims);
         let (gamma, lambda) = (
             T::of(self.config.gamma),
             T::of(self.config.intervention_penalty),
         );
         self.y.clear();
-        let (q1, q2) = (c1.target_cache.output(), c2.target_cache.output());
-        for i in 0..b {
-            let min_q = q1[i].min(q2[i]);
+        for (i, &min_q) in min_next.iter().enumerate().take(b) {
             self.y.push(soft_q_target(
                 batch.reward[i],
                 batch.takeover_next[i],
@@ -642,6 +632,7 @@ impl<T: Real> Sac<T> {
             ));
         }
         let y = &self.y;
+        let [c1, c2] = &mut self.critics;
         let [[mse1, mq1, gap1], [mse2, mq2, gap2]] =
             match self.egpo.as_ref().map(|e| T::of(e.config.cql_beta)) {
                 Some(beta) => crate::parallel::join(
@@ -672,23 +663,16 @@ impl<T: Real> Sac<T> {
         let Some(e) = &mut self.egpo else {
             return 0.0;
         };
-        let (od, ad, b) = (self.obs_dim, self.act_dim, batch.size);
-        let next_action = self.next.action();
-        let [c1, c2] = &mut e.cost_critics;
-        crate::parallel::join(
-            || {
-                c1.target_q(&batch.next_obs, next_action, od, ad, b);
-            },
-            || {
-                c2.target_q(&batch.next_obs, next_action, od, ad, b);
-            },
-        );
+        let dims = (self.obs_dim, self.act_dim);
+        let min_next = min_target_q(&mut e.cost_critics, batch, self.next.action(), dims);
         let gamma = T::of(self.config.gamma);
-        let (q1, q2) = (c1.target_cache.output(), c2.target_cache.output());
         e.y.clear();
-        e.y.extend((0..b).map(|i| {
-            batch.takeover_start[i] + (T::one() - batch.terminated[i]) * gamma * q1[i].min(q2[i])
-        }));
+        e.y.extend(
+            min_next.iter().enumerate().map(|(i, &q)| {
+                batch.takeover_start[i] + (T::one() - batch.terminated[i]) * gamma * q
+            }),
+        );
+        let [c1, c2] = &mut e.cost_critics;
         let y = &e.y;
         let ((mse1, _), (mse2, _)) = crate::parallel::join(
             || c1.loss_and_grads(batch, y),
@@ -706,36 +690,26 @@ impl<T: Real> Sac<T> {
     fn actor_loss_and_grads(&mut self, batch: &Batch<T>, alpha: T) -> f64 {
         let (od, ad, b) = (self.obs_dim, self.act_dim, batch.size);
         let a_pi = self.pi.action();
-        let [c1, c2] = &mut self.critics;
-        crate::parallel::join(
-            || {
-                c1.q(&batch.obs, a_pi, od, ad, b);
-            },
-            || {
-                c2.q(&batch.obs, a_pi, od, ad, b);
-            },
-        );
         // EGPO: (alpha log pi - min Q + lambda min Qc) / (1 + lambda); SAC: lambda = 0.
         let (lambda, norm) = match &self.egpo {
             Some(e) if e.config.normalize_actor => (e.pid.lambda, 1.0 / (1.0 + e.pid.lambda)),
             Some(e) => (e.pid.lambda, 1.0),
             None => (0.0, 1.0),
         };
-        let (min_q, mut d_action) =
-            min_critic_action_grad([c1, c2], -T::of(norm) / T::of(b as f64), (od, ad));
+        let (min_q, mut d_action) = min_critic_action_grad(
+            &mut self.critics,
+            (&batch.obs, a_pi, b),
+            -T::of(norm) / T::of(b as f64),
+            (od, ad),
+        );
         let mut loss = actor_loss(self.pi.log_prob(), &min_q, alpha) * norm;
         if let Some(e) = &mut self.egpo {
-            let [k1, k2] = &mut e.cost_critics;
-            crate::parallel::join(
-                || {
-                    k1.q(&batch.obs, a_pi, od, ad, b);
-                },
-                || {
-                    k2.q(&batch.obs, a_pi, od, ad, b);
-                },
+            let (min_qc, d_cost) = min_critic_action_grad(
+                &mut e.cost_critics,
+                (&batch.obs, a_pi, b),
+                T::of(lambda * norm) / T::of(b as f64),
+                (od, ad),
             );
-            let (min_qc, d_cost) =
-                min_critic_action_grad([k1, k2], T::of(lambda * norm) / T::of(b as f64), (od, ad));
             let mean_qc = min_qc.iter().map(|v| v.to_f64_lossy()).sum::<f64>() / b as f64;
             loss += lambda * norm * mean_qc;
             for (d, c) in d_action.iter_mut().zip(&d_cost) {
@@ -787,13 +761,22 @@ impl<T: Real> Sac<T> {
     }
 }
 
-/// `min(Q1, Q2)` of the twins' last forward pass (torch.min picks the first
-/// critic on ties) and `scale * d min(Q1, Q2) / da` per row.
+/// `min(Q1, Q2)` of the twins at `(obs, act)` for `b` rows (torch.min picks the
+/// first critic on ties) and `scale * d min(Q1, Q2) / da` per row.
 fn min_critic_action_grad<T: Real>(
-    [c1, c2]: [&mut Critic<T>; 2],
+    [c1, c2]: &mut [Critic<T>; 2],
+    (obs, act, b): (&[T], &[T], usize),
     scale: T,
     (od, ad): (usize, usize),
 ) -> (Vec<T>, Vec<T>) {
+    crate::parallel::join(
+        || {
+            c1.q(obs, act, od, ad, b);
+        },
+        || {
+            c2.q(obs, act, od, ad, b);
+        },
+    );
     let (q1, q2) = (c1.cache.output(), c2.cache.output());
     let pick1: Vec<bool> = q1.iter().zip(q2).map(|(a, b)| a <= b).collect();
     let pick2: Vec<bool> = pick1.iter().map(|p| !p).collect();
@@ -809,6 +792,26 @@ fn min_critic_action_grad<T: Real>(
         .map(|(x, y)| *x + *y)
         .collect();
     (min_q, d_action)
+}
+
+/// `min(Qtarget_1, Qtarget_2)` at `(s', next_action)` for the batch's rows.
+fn min_target_q<T: Real>(
+    [c1, c2]: &mut [Critic<T>; 2],
+    batch: &Batch<T>,
+    next_action: &[T],
+    (od, ad): (usize, usize),
+) -> Vec<T> {
+    let b = batch.size;
+    crate::parallel::join(
+        || {
+            c1.target_q(&batch.next_obs, next_action, od, ad, b);
+        },
+        || {
+            c2.target_q(&batch.next_obs, next_action, od, ad, b);
+        },
+    );
+    let (q1, q2) = (c1.target_cache.output(), c2.target_cache.output());
+    q1.iter().zip(q2).map(|(a, b)| a.min(*b)).collect()
 }
 
 /// Fills `buf` with `n` standard-normal draws.
