@@ -53,6 +53,11 @@ pub fn train_unguarded(
     progress: &mut impl FnMut(Progress<'_>),
 ) -> Result<RunReport> {
     cfg.validate()?;
+    if cfg.method == Method::Guarded {
+        return Err(ServiceError::InvalidArgument(
+            "the guarded method runs the roles: `ts2c_server::run::train`".into(),
+        ));
+    }
     let mut run = RunDir::open(cfg, resume)?;
     if matches!(cfg.method, Method::Bc | Method::Teacher) && !run.rows.is_empty() {
         return Err(ServiceError::InvalidArgument(format!(
@@ -65,11 +70,7 @@ pub fn train_unguarded(
         Method::Ppo => train_ppo(cfg, &mut run, stop, progress)?,
         Method::Bc => train_bc(cfg, &mut run, stop, progress)?,
         Method::Teacher => drive_teacher(cfg, &mut run, stop, progress)?,
-        Method::Guarded => {
-            return Err(ServiceError::InvalidArgument(
-                "the guarded method runs the roles: `ts2c_server::run::train`".into(),
-            ));
-        }
+        Method::Guarded => unreachable!("refused above"),
     }
     run.finish(cfg, progress)
 }
@@ -397,8 +398,11 @@ struct Stretch<'a> {
 
 /// Drives the training envs with the teacher for `total_steps`, executing its
 /// actions plus `N(0, noise^2)`; at each evaluation step and at the end calls
-/// `at_eval` with the demonstrations since the last call; stops early when it
-/// returns false.
+/// `at_eval` with the demonstrations since the last call.
+///
+/// # Errors
+/// [`ServiceError::Unavailable`] when `at_eval` returns false before the end
+/// (a stop: these runs keep no demonstrations to resume from).
 fn drive_with_teacher(
     cfg: &TrainConfig,
     noise: f64,
@@ -451,8 +455,11 @@ fn drive_with_teacher(
             let go_on = at_eval(stretch, progress)?;
             demo_obs.clear();
             demo_act.clear();
-            if !go_on {
-                break;
+            if !go_on && steps < cfg.total_steps {
+                return Err(ServiceError::Unavailable(format!(
+                    "interrupted at step {steps}; a {} run cannot resume, start it afresh",
+                    cfg.method.name()
+                )));
             }
         }
     }
@@ -482,12 +489,6 @@ fn train_bc(
         },
         progress,
     )?;
-    if run.last_step() < cfg.total_steps {
-        return Err(ServiceError::Unavailable(format!(
-            "interrupted at step {}; a BC run cannot resume, start it afresh",
-            run.last_step()
-        )));
-    }
     run.policy = Some(clone.actor);
     Ok(())
 }
@@ -563,12 +564,5 @@ fn drive_teacher(
             Ok(!stop.load(Ordering::Relaxed))
         },
         progress,
-    )?;
-    if run.last_step() < cfg.total_steps {
-        return Err(ServiceError::Unavailable(format!(
-            "interrupted at step {}",
-            run.last_step()
-        )));
-    }
-    Ok(())
+    )
 }
