@@ -58,6 +58,21 @@ pub struct Bc<T> {
     grads: Vec<T>,
 }
 
+impl BcConfig {
+    /// Checks sizes.
+    ///
+    /// # Errors
+    /// [`Error::InvalidConfig`] when the minibatch or the epoch count is 0.
+    pub fn validate(&self) -> Result<()> {
+        if self.batch_size == 0 || self.epochs == 0 {
+            return Err(Error::InvalidConfig(
+                "bc: batch_size and epochs must be at least 1".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
 impl<T: Real> Bc<T> {
     /// A fresh policy for `obs_dim` / `act_dim`, initialised from `seed`.
     ///
@@ -65,11 +80,7 @@ impl<T: Real> Bc<T> {
     /// [`Error::InvalidConfig`] for zero dimensions or sizes.
     pub fn new(obs_dim: usize, act_dim: usize, config: BcConfig, seed: u64) -> Result<Self> {
         use rand::SeedableRng;
-        if config.batch_size == 0 || config.epochs == 0 {
-            return Err(Error::InvalidConfig(
-                "bc: batch_size and epochs must be at least 1".into(),
-            ));
-        }
+        config.validate()?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let actor =
             SquashedGaussian::new(obs_dim, act_dim, &config.hidden, config.policy, &mut rng)?;

@@ -299,10 +299,8 @@ impl TrainConfig {
         self.calibration.validate()?;
         match self.method {
             Method::Ppo => self.ppo.validate()?,
-            Method::Bc if self.bc.batch_size == 0 || self.bc.epochs == 0 => {
-                return bad("bc batch_size and epochs must be positive".into());
-            }
-            _ => {}
+            Method::Bc => self.bc.validate()?,
+            Method::Guarded | Method::Teacher => {}
         }
         if self.rule.needs_teacher_gaussian() && !is_policy_file(&self.teacher) {
             return bad(format!(
