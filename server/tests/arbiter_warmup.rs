@@ -2,11 +2,14 @@
 //! with a hosted teacher answering at s' and without one (the recorded action);
 //! warmup is counted in the run's own environment steps.
 
+use std::time::Duration;
+
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use ts2c_core::{EnsembleConfig, SquashedGaussian, Transition};
 use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig, DecideQuery};
 use ts2c_server::roles::task::HostedTeacher;
+use ts2c_server::service::ArbiterHandle;
 
 fn config() -> ArbiterConfig {
     ArbiterConfig {
@@ -135,11 +138,35 @@ fn the_warmups_transitions_train_the_ensemble_however_late_they_arrive() {
     .unwrap();
     arbiter.decide(&query(10, true)).unwrap();
     assert!(!arbiter.in_warmup());
+    assert!(
+        arbiter.ensemble_learning(),
+        "the warmup's transitions are awaited"
+    );
     feed(&mut arbiter, 15);
     assert_eq!(
         arbiter.counters().ensemble_updates,
         7,
         "transitions 4 to 10 (a batch of 4 first), none of the 5 after warmup's 10"
+    );
+    assert!(!arbiter.ensemble_learning());
+}
+
+#[tokio::test]
+async fn the_handle_takes_the_warmups_transitions_after_the_warmups_decisions() {
+    // Front ends (the zenoh loop of a run) ask the handle whether to send
+    // transitions at all: it must say yes until the warmup's have been fed.
+    let cfg = ArbiterConfig {
+        warmup_steps: 10,
+        ..config()
+    };
+    let handle =
+        ArbiterHandle::spawn(Arbiter::new(cfg, None).unwrap(), Duration::from_secs(5)).unwrap();
+    let outcome = handle.decide(query(10, true)).await.unwrap();
+    assert!(outcome.warmup, "the tenth step was still the warmup's");
+    handle.status().await.unwrap();
+    assert!(
+        handle.ensemble_learning(),
+        "warmup decided, its transitions not yet fed"
     );
 }
 

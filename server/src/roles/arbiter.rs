@@ -347,6 +347,13 @@ impl Arbiter {
         self.counters.env_steps < self.config.warmup_steps
     }
 
+    /// Whether the next transition fed trains the ensemble: one of the first
+    /// `warmup_steps` fed (the warmup's, which may arrive after the warmup's
+    /// decisions are done), or any with `train_after_warmup`.
+    pub fn ensemble_learning(&self) -> bool {
+        self.counters.transitions < self.config.warmup_steps || self.config.train_after_warmup
+    }
+
     /// The ensemble (for checkpoints and inspection).
     pub fn ensemble(&self) -> &QEnsemble<f32> {
         &self.ensemble
@@ -547,12 +554,11 @@ impl Arbiter {
     /// # Errors
     /// [`ServiceError::InvalidArgument`] on a malformed transition (nothing is stored).
     pub fn observe(&mut self, t: &Transition<'_, f32>) -> Result<()> {
+        let training = self.ensemble_learning();
         self.store
             .push(t)
             .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
         self.counters.transitions += 1;
-        let training =
-            self.counters.transitions <= self.config.warmup_steps || self.config.train_after_warmup;
         if !training || self.store.len() < self.config.ensemble.batch_size {
             return Ok(());
         }

@@ -98,9 +98,7 @@ impl ArbiterHandle {
             max_batch: cfg.max_batch,
         };
         let (tx, rx) = mpsc::channel::<Job>(QUEUE_DEPTH);
-        let learning = Arc::new(AtomicBool::new(
-            arbiter.in_warmup() || cfg.train_after_warmup,
-        ));
+        let learning = Arc::new(AtomicBool::new(arbiter.ensemble_learning()));
         let hosted = arbiter.hosts_teacher();
         let (thread_run, thread_learning) = (run_id.clone(), learning.clone());
         thread::spawn("ts2c-arbiter", move || {
@@ -208,8 +206,9 @@ impl ArbiterHandle {
         })
     }
 
-    /// Whether the ensemble still learns from observed transitions; after warmup
-    /// (unless `train_after_warmup`) front ends need not send them.
+    /// Whether the ensemble still learns from observed transitions: until it
+    /// has been fed the warmup's (unless `train_after_warmup`); after that front
+    /// ends need not send them.
     pub fn ensemble_learning(&self) -> bool {
         self.learning.load(Ordering::Relaxed)
     }
@@ -330,9 +329,6 @@ fn serve(mut arbiter: Arbiter, mut rx: mpsc::Receiver<Job>, run: &str, learning:
                 }
             }
         }
-        learning.store(
-            arbiter.in_warmup() || arbiter.config().train_after_warmup,
-            Ordering::Relaxed,
-        );
+        learning.store(arbiter.ensemble_learning(), Ordering::Relaxed);
     }
 }
