@@ -58,6 +58,10 @@ pub struct PpoConfig {
     pub normalize_reward: bool,
     /// Adam for both nets. Default lr 3e-4.
     pub adam: AdamConfig,
+    /// Environment steps over which the learning rate falls linearly from
+    /// `adam.lr` to zero (rl-zoo's `lin_` schedules, which end at the run's
+    /// budget); 0 keeps it constant. Default 0.
+    pub lr_anneal_steps: u64,
     /// Log-std clamp of the actor.
     pub policy: PolicyConfig,
 }
@@ -83,12 +87,23 @@ impl Default for PpoConfig {
                 lr: 3e-4,
                 ..AdamConfig::default()
             },
+            lr_anneal_steps: 0,
             policy: PolicyConfig::default(),
         }
     }
 }
 
 impl PpoConfig {
+    /// The learning rate after `steps` environment steps: `adam.lr`, or
+    /// `adam.lr (1 - steps / lr_anneal_steps)` down to zero when annealed.
+    pub fn lr_at(&self, steps: u64) -> f64 {
+        if self.lr_anneal_steps == 0 {
+            return self.adam.lr;
+        }
+        let left = 1.0 - steps as f64 / self.lr_anneal_steps as f64;
+        self.adam.lr * left.max(0.0)
+    }
+
     /// Checks ranges.
     ///
     /// # Errors
@@ -478,6 +493,7 @@ impl<T: Real> Ppo<T> {
 
     /// One gradient step on `mb`: loss and gradients, the global norm clip
     /// (`max_grad_norm`, as `torch.nn.utils.clip_grad_norm_`), then Adam.
+    /// The learning rate is that of [`Ppo::set_lr`] (the config's at first).
     ///
     /// # Errors
     /// As [`Ppo::loss_and_grads`].
@@ -495,6 +511,12 @@ impl<T: Real> Ppo<T> {
         self.value_adam
             .step(self.value.params_mut(), &self.value_grads);
         Ok(loss)
+    }
+
+    /// Sets both optimisers' learning rate (for [`PpoConfig::lr_at`]'s schedule).
+    pub fn set_lr(&mut self, lr: f64) {
+        self.actor_adam.config.lr = lr;
+        self.value_adam.config.lr = lr;
     }
 
     /// The actor's gradients of the last [`Ppo::loss_and_grads`].
@@ -621,6 +643,17 @@ mod tests {
             );
             assert!((ret[i] - (want[i] + values[i])).abs() < 1e-12);
         }
+    }
+
+    #[test]
+    fn the_annealed_learning_rate_falls_linearly_to_zero() {
+        let mut c = PpoConfig::default();
+        assert_eq!(c.lr_at(5_000_000), 3e-4, "constant unless annealed");
+        c.lr_anneal_steps = 1000;
+        assert_eq!(c.lr_at(0), 3e-4);
+        assert!((c.lr_at(250) - 2.25e-4).abs() < 1e-15);
+        assert_eq!(c.lr_at(1000), 0.0);
+        assert_eq!(c.lr_at(4000), 0.0, "never negative past the budget");
     }
 
     #[test]

@@ -260,6 +260,7 @@ impl PpoRun {
             .iter()
             .flat_map(|t| t.values.iter().copied())
             .collect();
+        self.ppo.set_lr(cfg.lr_at(self.steps));
         let rows = adv.len();
         let mut order: Vec<usize> = (0..rows).collect();
         let mut last = PpoLoss::default();
