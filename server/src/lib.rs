@@ -13,7 +13,9 @@
 //!   teacher's [`service::TeacherLink`];
 //! - [`wire`]: every protobuf <-> domain conversion and every check of outside input;
 //! - [`grpc`] and [`zenoh`]: transport adapters (all zenoh keys in [`zenoh::keys`]);
-//! - [`run`]: the role loops, the one assembly of a run, recorder, evaluation, report.
+//! - [`run`]: the role loops, the one assembly of a run, recorder, evaluation, report;
+//! - [`experiment`]: sweeps of runs over seeds and settings, their summaries and
+//!   figures ([`plot`]).
 //!
 //! A transition's path: `run::worker` (a `roles::worker::Worker` step) ->
 //! `wire::transitions` -> `zenoh::outbox` -> `run::learner` -> `wire::transitions`
@@ -24,7 +26,9 @@
 //! never reaches a role. The library does not depend on clap, anyhow or indicatif.
 
 pub mod error;
+pub mod experiment;
 pub mod grpc;
+pub mod plot;
 pub mod roles;
 pub mod run;
 pub mod service;

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use clap::Args;
-use ts2c_server::run::TrainConfig;
+use ts2c_server::run::{TrainConfig, config_file};
 
 /// Parses a task name (`driving`, `pendulum`) for `--env`.
 pub(crate) fn parse_task(s: &str) -> Result<ts2c_server::run::Task, String> {
@@ -24,51 +24,20 @@ pub(crate) struct ConfigArgs {
     overrides: Vec<String>,
 }
 
-/// Sets `path` (dotted) in `table` to `value`, parsed as a TOML value or else taken as a string.
-fn set_path(table: &mut toml::Table, path: &str, value: &str) -> anyhow::Result<()> {
-    let parsed: toml::Value = format!("v = {value}")
-        .parse::<toml::Table>()
-        .ok()
-        .and_then(|mut t| t.remove("v"))
-        .unwrap_or_else(|| toml::Value::String(value.to_string()));
-    let mut keys: Vec<&str> = path.split('.').collect();
-    let last = keys
-        .pop()
-        .filter(|k| !k.is_empty())
-        .with_context(|| format!("empty key in {path:?}"))?;
-    let mut cur = table;
-    for k in keys {
-        cur = cur
-            .entry(k)
-            .or_insert_with(|| toml::Value::Table(toml::Table::new()))
-            .as_table_mut()
-            .with_context(|| format!("{k} in {path:?} is not a table"))?;
-    }
-    cur.insert(last.to_string(), parsed);
-    Ok(())
-}
-
 impl ConfigArgs {
     /// The config file (or the defaults) with the overrides applied, checked.
     pub(crate) fn load(&self) -> anyhow::Result<TrainConfig> {
-        let mut table: toml::Table = match &self.config {
-            Some(path) => std::fs::read_to_string(path)
-                .with_context(|| format!("reading {}", path.display()))?
-                .parse()
-                .with_context(|| format!("parsing {}", path.display()))?,
-            None => toml::Table::try_from(TrainConfig::default()).context("default config")?,
+        let mut table = match &self.config {
+            Some(path) => config_file::read_table(path)?,
+            None => config_file::default_table()?,
         };
         for o in &self.overrides {
             let Some((k, v)) = o.split_once('=') else {
                 bail!("--set expects KEY=VALUE, got {o:?}");
             };
-            set_path(&mut table, k.trim(), v.trim())?;
+            config_file::set_path(&mut table, k.trim(), config_file::parse_value(v.trim()))?;
         }
-        let cfg: TrainConfig = toml::Value::Table(table)
-            .try_into()
-            .context("config fields")?;
-        cfg.validate().context("config")?;
-        Ok(cfg)
+        config_file::from_table(table).context("config")
     }
 }
 

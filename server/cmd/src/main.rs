@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 mod bench;
 mod cli;
 mod eval;
+mod experiment;
 mod render;
 mod roles;
 mod teacher;
@@ -33,6 +34,9 @@ enum Command {
     Render(render::RenderArgs),
     /// Train with every role in this process (the embedded default).
     Train(train::TrainArgs),
+    /// Run an experiment (a sweep of runs over methods, teachers, variants and seeds;
+    /// resumable), or rebuild its summary and figures (`ts2c experiment report DIR`).
+    Experiment(experiment::ExperimentArgs),
     /// Run a run's arbiter (teacher, Q-ensemble, intervention rule) as its own process.
     Arbiter(roles::ArbiterArgs),
     /// Run a run's learner (replay store, SAC student, recorder, evaluator) as its own process.
@@ -62,6 +66,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Command::Eval(args) => eval::run(&args)?,
         Command::Render(args) => render::run(&args)?,
         Command::Train(args) => train::run(&args)?,
+        Command::Experiment(args) => experiment::run(&args)?,
         Command::Teacher(args) => teacher::run(&args)?,
         Command::Arbiter(args) => roles::arbiter(&args)?,
         Command::Learner(args) => roles::learner(&args)?,

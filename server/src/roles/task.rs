@@ -139,7 +139,7 @@ pub fn is_policy_file(name: &str) -> bool {
 }
 
 /// Test-time scores of a policy or teacher on a task's held-out episodes.
-#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Score {
     /// Mean episode reward.
     pub reward: f64,

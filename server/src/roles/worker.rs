@@ -99,7 +99,7 @@ pub struct EpisodeStats {
 /// rule that fired after warmup. Every step is in exactly one of the first
 /// seven; `fallback` counts, among the takeovers, those where the fallback drove
 /// for a late or absent external teacher.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct DecisionCounts {
     /// Decided in warmup (the teacher drove, with noise).
     pub warmup: u64,

@@ -171,7 +171,7 @@ impl RunDir {
             }
             None => teacher,
         };
-        report::write_plots(&self.dir, &self.rows)?;
+        report::write_plots(&self.dir, cfg, &self.rows)?;
         let steps = self.last_step();
         let r = RunReport {
             env_steps: steps,
@@ -202,6 +202,7 @@ impl RunDir {
             dir: self.dir.clone(),
         };
         report::write_unguarded_report(&self.dir, cfg, &r)?;
+        report::write_report_json(&self.dir, &r)?;
         progress(Progress::Line(&report::final_line(
             cfg,
             cfg.method.name(),

@@ -2,12 +2,14 @@
 //! learner's ([`learner`]) and the workers' ([`worker`]); the [`assembly`]
 //! that builds, restores, spawns and exposes each role, used by both the
 //! [`embedded`] run and the role processes; the [`recorder`] with its
-//! [`evaluate`]-ion and [`report`]; and the run [`config`] every role reads.
+//! [`evaluate`]-ion and [`report`]; and the run [`config`] every role reads,
+//! from the TOML of [`config_file`].
 
 pub mod arbiter;
 pub mod assembly;
 pub mod baseline;
 pub mod config;
+pub mod config_file;
 pub mod embedded;
 pub mod evaluate;
 pub mod learner;

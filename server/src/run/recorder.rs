@@ -242,7 +242,7 @@ impl<'a> Recorder<'a> {
             let row = self.evaluate_row(&stats).await?;
             report::append_row(&mut self.csv, &self.csv_path, &row)?;
             self.rows.push(row);
-            report::write_plots(&self.dir, &self.rows)?;
+            report::write_plots(&self.dir, self.cfg, &self.rows)?;
             let line = format!(
                 "step {}/{}  test reward {:.1}  success {:.2}  cost {:.2}  episode takeover {:.3}  updates {}  {:.0}s",
                 row.step,
@@ -342,6 +342,7 @@ impl<'a> Recorder<'a> {
         };
         let report = self.report(start, policy.version, student, teacher);
         report::write_report(&self.dir, self.cfg, &report)?;
+        report::write_report_json(&self.dir, &report)?;
         progress(Progress::Line(&report::final_line(
             self.cfg, "student", &report,
         )));

@@ -16,8 +16,10 @@ use crate::error::{Result, ServiceError};
 use crate::roles::task::Score;
 use crate::roles::worker::DecisionCounts;
 
-/// What a run did.
-#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+/// What a run did: printed by `ts2c train` as JSON and kept as `report.json`
+/// in the run directory (whose presence marks the run finished).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct RunReport {
     /// Environment steps the learner stored.
     pub env_steps: u64,
@@ -235,34 +237,54 @@ pub fn append_row(csv: &mut std::fs::File, path: &Path, row: &Row) -> Result<()>
         .map_err(|e| ServiceError::io(path, e))
 }
 
-/// The three curves of a run as PNG files: test reward, training cost and
-/// takeover rate against steps.
+/// The three curves of a run (PNG and SVG, drawn by [`crate::plot`] as the
+/// experiments' figures are): test reward, training cost per episode and
+/// episode takeover rate against steps.
 ///
 /// # Errors
 /// [`ServiceError::Io`] when a file cannot be written.
-pub fn write_plots(dir: &Path, rows: &[Row]) -> Result<()> {
+pub fn write_plots(dir: &Path, cfg: &TrainConfig, rows: &[Row]) -> Result<()> {
+    use crate::plot::{Figure, Panel, Series};
     let xs: Vec<f64> = rows.iter().map(|r| r.step as f64).collect();
     let curves: [(&str, &str, Vec<f64>); 3] = [
         (
-            "test_reward.png",
-            "TEST REWARD",
+            "test_reward",
+            "test reward",
             rows.iter().map(|r| r.test.reward).collect(),
         ),
         (
-            "train_cost.png",
-            "TRAINING COST PER EPISODE",
+            "train_cost",
+            "training cost per episode",
             rows.iter().map(|r| r.train_cost).collect(),
         ),
         (
-            "takeover_rate.png",
-            "EPISODE TAKEOVER RATE",
+            "takeover_rate",
+            "episode takeover rate",
             rows.iter().map(|r| r.episode_takeover_rate).collect(),
         ),
     ];
-    for (file, title, ys) in curves {
-        let path = dir.join(file);
-        ts2c_sim::plot::line_plot(title, &xs, &ys, &path)
-            .map_err(|e| ServiceError::io(&path, std::io::Error::other(e.to_string())))?;
+    for (file, what, ys) in curves {
+        Figure {
+            title: format!("{}: {what}", cfg.name),
+            x_label: "environment steps".into(),
+            y_label: what.into(),
+            panels: vec![Panel {
+                title: format!(
+                    "{} on {}, teacher {}",
+                    cfg.method.name(),
+                    cfg.task,
+                    cfg.teacher
+                ),
+                series: vec![Series {
+                    label: "student".into(),
+                    x: xs.clone(),
+                    mean: ys,
+                    std: Vec::new(),
+                }],
+                reference: None,
+            }],
+        }
+        .write(&dir.join(file))?;
     }
     Ok(())
 }
@@ -289,6 +311,37 @@ pub fn open_run_dir(cfg: &TrainConfig, resume: bool) -> Result<(PathBuf, std::fs
     };
     let csv = open_csv(&csv_path, &rows)?;
     Ok((csv_path, csv, rows))
+}
+
+/// The file of a finished run's [`RunReport`], written last.
+pub const REPORT_JSON: &str = "report.json";
+
+/// Writes [`REPORT_JSON`] (through a temporary file, so a file there is whole).
+///
+/// # Errors
+/// [`ServiceError::Io`].
+pub fn write_report_json(dir: &Path, r: &RunReport) -> Result<()> {
+    let path = dir.join(REPORT_JSON);
+    let tmp = dir.join(format!("{REPORT_JSON}.tmp"));
+    let text = serde_json::to_string_pretty(r)
+        .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
+    std::fs::write(&tmp, text).map_err(|e| ServiceError::io(&tmp, e))?;
+    std::fs::rename(&tmp, &path).map_err(|e| ServiceError::io(&path, e))
+}
+
+/// Reads a finished run's [`REPORT_JSON`]; `None` when the run has not finished.
+///
+/// # Errors
+/// [`ServiceError::Io`]; [`ServiceError::InvalidArgument`] for a file that does not parse.
+pub fn read_report_json(dir: &Path) -> Result<Option<RunReport>> {
+    let path = dir.join(REPORT_JSON);
+    match std::fs::read_to_string(&path) {
+        Ok(text) => serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|e| ServiceError::InvalidArgument(format!("{}: {e}", path.display()))),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(ServiceError::io(&path, e)),
+    }
 }
 
 /// Writes `report.md`: the run in a paragraph, then student and teacher side by side.

@@ -1,0 +1,379 @@
+//! `ts2c experiment FILE.toml`: runs an experiment's cells (each an ordinary
+//! `ts2c train --resume` in a child process, its log in the run directory),
+//! skipping finished ones and continuing stopped ones, and rewrites the
+//! summary after each; `ts2c experiment report DIR` rebuilds the summary and
+//! figures from the runs on disk.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use clap::{Args, Subcommand};
+use ts2c_server::experiment::{Cell, CellState, Experiment};
+use ts2c_server::run::report;
+
+use crate::cli;
+
+/// Arguments of `ts2c experiment`.
+#[derive(Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub(crate) struct ExperimentArgs {
+    #[command(subcommand)]
+    command: Option<ExperimentCommand>,
+    /// The experiment file (experiments/*.toml).
+    file: Option<PathBuf>,
+    /// Runs at a time; each gets an equal share of the cores for its math.
+    #[arg(long, default_value_t = 1)]
+    jobs: usize,
+    /// Only the cells whose name matches this glob (e.g. `driving-ts2c-*-s0`).
+    #[arg(long)]
+    only: Option<String>,
+    /// List the cells and where each stands; run nothing.
+    #[arg(long)]
+    list: bool,
+}
+
+#[derive(Subcommand)]
+enum ExperimentCommand {
+    /// Rebuild `summary.csv`, `summary.md` and the figures from an experiment's
+    /// run outputs (`metrics.csv`, `report.json`), without running anything.
+    Report {
+        /// The experiment's folder (`experiments/<name>`, next to `<name>.toml`) or its file.
+        path: PathBuf,
+    },
+}
+
+pub(crate) fn run(args: &ExperimentArgs) -> anyhow::Result<()> {
+    match (&args.command, &args.file) {
+        (Some(ExperimentCommand::Report { path }), _) => report_only(path),
+        (None, Some(file)) => sweep(args, file),
+        (None, None) => bail!("give an experiment file (experiments/*.toml), or `report DIR`"),
+    }
+}
+
+/// The experiment file of `path`: the file itself, or `<dir>.toml` beside a folder.
+fn experiment_file(path: &Path) -> anyhow::Result<PathBuf> {
+    if path.extension().is_some_and(|e| e == "toml") {
+        return Ok(path.to_path_buf());
+    }
+    let file = path.with_extension("toml");
+    if file.exists() {
+        Ok(file)
+    } else {
+        bail!(
+            "no experiment file {} for {}",
+            file.display(),
+            path.display()
+        )
+    }
+}
+
+fn report_only(path: &Path) -> anyhow::Result<()> {
+    let exp = Experiment::load(&experiment_file(path)?)?;
+    for f in exp.write_summary().context("writing the summary")? {
+        println!("{}", f.display());
+    }
+    Ok(())
+}
+
+/// A cell running in a child process.
+struct Running<'a> {
+    cell: &'a Cell,
+    child: Child,
+    started: Instant,
+}
+
+/// Seconds per env step of the finished runs of each kind of run (task and
+/// method), for the time left; all finished runs when a kind has none yet.
+struct Speed(Vec<(String, f64, f64)>);
+
+fn kind(cell: &Cell) -> String {
+    format!("{}-{}", cell.task, cell.config.method.name())
+}
+
+impl Speed {
+    fn add(&mut self, cell: &Cell, r: &report::RunReport) {
+        if r.env_steps > 0 && r.wall_s > 0.0 {
+            self.0.push((kind(cell), r.wall_s, r.env_steps as f64));
+        }
+    }
+
+    fn seconds_per_step(&self, cell: &Cell) -> Option<f64> {
+        let k = kind(cell);
+        let (mut w, mut s) = (0.0, 0.0);
+        for (kk, wall, steps) in &self.0 {
+            if *kk == k {
+                w += wall;
+                s += steps;
+            }
+        }
+        if s == 0.0 {
+            w = self.0.iter().map(|e| e.1).sum();
+            s = self.0.iter().map(|e| e.2).sum();
+        }
+        (s > 0.0).then(|| w / s)
+    }
+}
+
+fn steps_done(cell: &Cell) -> u64 {
+    report::read_rows(&cell.dir().join("metrics.csv"))
+        .ok()
+        .and_then(|rows| rows.last().map(|r| r.step))
+        .unwrap_or(0)
+}
+
+fn duration(s: f64) -> String {
+    let s = s.max(0.0) as u64;
+    if s >= 3600 {
+        format!("{} h {:02} min", s / 3600, (s % 3600) / 60)
+    } else {
+        format!("{} min {:02} s", s / 60, s % 60)
+    }
+}
+
+fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
+    if args.jobs == 0 {
+        bail!("--jobs must be at least 1");
+    }
+    let exp = Experiment::load(file)?;
+    let cells = exp.select(args.only.as_deref())?;
+    if cells.is_empty() {
+        bail!("no cell of {} matches {:?}", exp.name, args.only);
+    }
+    let mut speed = Speed(Vec::new());
+    let (mut todo, mut changed, mut finished) = (Vec::new(), Vec::new(), 0usize);
+    for &cell in &cells {
+        match cell.state() {
+            Ok(CellState::Finished(r)) => {
+                speed.add(cell, &r);
+                finished += 1;
+            }
+            Ok(state) => todo.push((cell, state)),
+            Err(e) => changed.push(e.to_string()),
+        }
+    }
+    if args.list {
+        for &cell in &cells {
+            let state = match cell.state() {
+                Ok(CellState::Finished(r)) => format!(
+                    "finished: test reward {:.1}, {:.0} s",
+                    r.student.reward, r.wall_s
+                ),
+                Ok(CellState::Unfinished) => format!("stopped at step {}", steps_done(cell)),
+                Ok(CellState::New) => "not started".into(),
+                Err(e) => format!("refused: {e}"),
+            };
+            println!("{}  {state}", cell.name);
+        }
+        return Ok(());
+    }
+    if !changed.is_empty() {
+        bail!("{}", changed.join("\n"));
+    }
+    let total = cells.len();
+    eprintln!(
+        "[ts2c experiment] {}: {total} runs, {finished} finished, {} to run ({} continue from where they stopped), {} at a time",
+        exp.name,
+        todo.len(),
+        todo.iter()
+            .filter(|(_, s)| *s == CellState::Unfinished)
+            .count(),
+        args.jobs
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    watch_signals(stop.clone())?;
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .div_ceil(args.jobs)
+        .max(1);
+    let exe = std::env::current_exe().context("locating the ts2c binary")?;
+    let mut queue = todo.into_iter();
+    let mut running: Vec<Running<'_>> = Vec::new();
+    let mut failed: Vec<String> = Vec::new();
+    let mut signalled = false;
+    loop {
+        while !stop.load(Ordering::Relaxed) && running.len() < args.jobs {
+            let Some((cell, state)) = queue.next() else {
+                break;
+            };
+            running.push(start(&exe, cell, &state, threads)?);
+        }
+        if running.is_empty() {
+            break;
+        }
+        if stop.load(Ordering::Relaxed) && !signalled {
+            signalled = true;
+            eprintln!(
+                "[ts2c experiment] stopping: the runs checkpoint; the same command continues them"
+            );
+            for r in &running {
+                terminate(&r.child);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(300));
+        let mut i = 0;
+        while i < running.len() {
+            let Some(status) = running[i].child.try_wait()? else {
+                i += 1;
+                continue;
+            };
+            let r = running.swap_remove(i);
+            match report::read_report_json(&r.cell.dir())? {
+                Some(rep) if status.success() => {
+                    finished += 1;
+                    speed.add(r.cell, &rep);
+                    let left: f64 = queue
+                        .as_slice()
+                        .iter()
+                        .map(|(c, _)| c)
+                        .chain(running.iter().map(|r| &r.cell))
+                        .map(|c| {
+                            let steps = c.config.total_steps.saturating_sub(steps_done(c));
+                            speed.seconds_per_step(c).unwrap_or(0.0) * steps as f64
+                        })
+                        .sum::<f64>()
+                        / args.jobs as f64;
+                    eprintln!(
+                        "[ts2c experiment] {finished}/{total} done: {} in {}, test reward {:.1} \
+                         (teacher {:.1}); {} left, about {} to go",
+                        r.cell.name,
+                        duration(r.started.elapsed().as_secs_f64()),
+                        rep.student.reward,
+                        rep.teacher.reward,
+                        total - finished,
+                        duration(left),
+                    );
+                    exp.write_summary().context("writing the summary")?;
+                }
+                _ if signalled => eprintln!("[ts2c experiment] {} stopped", r.cell.name),
+                _ => {
+                    let log = r.cell.dir().join("train.log");
+                    eprintln!(
+                        "[ts2c experiment] {} failed ({status}); its log: {}",
+                        r.cell.name,
+                        log.display()
+                    );
+                    failed.push(r.cell.name.clone());
+                }
+            }
+        }
+    }
+    if signalled {
+        bail!("stopped by a signal: {finished}/{total} runs finished");
+    }
+    if !failed.is_empty() {
+        bail!("{} runs failed: {}", failed.len(), failed.join(", "));
+    }
+    exp.write_summary().context("writing the summary")?;
+    eprintln!(
+        "[ts2c experiment] {}: all {total} runs finished; summary in {}",
+        exp.name,
+        exp.dir.join("summary.md").display()
+    );
+    Ok(())
+}
+
+/// Starts `cell` as `ts2c train --config <run dir>/config.toml --resume`, its
+/// output appended to `train.log` in the run directory. A stopped run that
+/// cannot resume (BC, the teacher alone: minutes long) starts again.
+fn start<'a>(
+    exe: &Path,
+    cell: &'a Cell,
+    state: &CellState,
+    threads: usize,
+) -> anyhow::Result<Running<'a>> {
+    let dir = cell.dir();
+    if *state == CellState::Unfinished && !cell.resumable() {
+        std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
+    }
+    let config = cell.write_config()?;
+    let log_path = dir.join("train.log");
+    let log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    let mut cmd = Command::new(exe);
+    cmd.arg("train")
+        .arg("--config")
+        .arg(&config)
+        .arg("--resume")
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log);
+    die_with_parent(&mut cmd);
+    let child = cmd
+        .spawn()
+        .with_context(|| format!("starting {}", exe.display()))?;
+    eprintln!(
+        "[ts2c experiment] {} {} (log: {})",
+        if *state == CellState::Unfinished && cell.resumable() {
+            "continuing"
+        } else {
+            "starting"
+        },
+        cell.name,
+        log_path.display()
+    );
+    Ok(Running {
+        cell,
+        child,
+        started: Instant::now(),
+    })
+}
+
+/// A run gets SIGTERM when the experiment process dies, even by SIGKILL, so
+/// no run goes on unwatched (and it checkpoints on the way out).
+#[cfg(target_os = "linux")]
+fn die_with_parent(cmd: &mut Command) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: prctl(PR_SET_PDEATHSIG) is async-signal-safe and touches only
+    // the child's own process attributes, between fork and exec.
+    unsafe {
+        cmd.pre_exec(|| {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) == 0 {
+                Ok(())
+            } else {
+                Err(std::io::Error::last_os_error())
+            }
+        });
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn die_with_parent(_: &mut Command) {}
+
+/// Asks a run to checkpoint and stop (SIGTERM).
+fn terminate(child: &Child) {
+    #[cfg(unix)]
+    {
+        if let Ok(pid) = libc::pid_t::try_from(child.id()) {
+            // SAFETY: kill(2) on a child we spawned and have not reaped.
+            unsafe {
+                libc::kill(pid, libc::SIGTERM);
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = child;
+}
+
+/// Sets `stop` on SIGINT or SIGTERM.
+fn watch_signals(stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("starting the signal watcher")?;
+    std::thread::Builder::new()
+        .name("ts2c-signals".into())
+        .spawn(move || {
+            rt.block_on(cli::shutdown_signal());
+            stop.store(true, Ordering::Relaxed);
+        })
+        .context("starting the signal watcher")?;
+    Ok(())
+}
