@@ -21,6 +21,7 @@
 //! name = "sac"
 //! config = "deploy/configs/{task}-sac.toml"
 //! teachers = false                  # not crossed with the teachers (one cell per seed)
+//! variants = false                  # nor with the variants
 //!
 //! [[teachers]]
 //! name = "low"
@@ -68,6 +69,10 @@ pub struct MethodEntry {
     /// (a method without a teacher, such as SAC or PPO). Default true.
     #[serde(default = "yes")]
     pub teachers: bool,
+    /// Crossed with the variants; false: run as configured only (another rule
+    /// beside a sweep of one rule's settings). Default true.
+    #[serde(default = "yes")]
+    pub variants: bool,
 }
 
 fn yes() -> bool {
@@ -186,16 +191,20 @@ pub struct Experiment {
     pub cells: Vec<Cell>,
 }
 
+/// Names of methods, teachers and variants are joined by `-` into cell names,
+/// so only the experiment's own name may contain one.
 fn check_name(what: &str, name: &str) -> Result<()> {
+    let dash = what == "experiment";
     let ok = !name.is_empty()
         && name
             .chars()
-            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '.');
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '.' || (dash && c == '-'));
     if ok {
         Ok(())
     } else {
+        let allowed = if dash { ", '-'" } else { "" };
         Err(invalid(format!(
-            "{what} name {name:?}: use letters, digits, '_' and '.'"
+            "{what} name {name:?}: use letters, digits, '_', '.'{allowed}"
         )))
     }
 }
@@ -310,8 +319,10 @@ impl Experiment {
                     } else {
                         vec![None]
                     };
+                    let own = [None];
+                    let variants = if m.variants { &variants[..] } else { &own[..] };
                     for &teacher in &teachers {
-                        for &variant in &variants {
+                        for &variant in variants {
                             cells.push(self.cell(task, mi, teacher, variant, seed)?);
                         }
                     }

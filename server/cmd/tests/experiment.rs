@@ -1,0 +1,148 @@
+//! `ts2c experiment` on a tiny Pendulum sweep (2 methods x 2 seeds, 3000
+//! steps each): killed half way, run again, it continues the stopped run from
+//! its checkpoints, never reruns a finished one, and its summary is what
+//! `ts2c experiment report` makes of the runs; a changed config is refused.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn ts2c() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_ts2c"))
+}
+
+fn write_file(dir: &Path, total_steps: u64) -> PathBuf {
+    let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/configs");
+    let text = format!(
+        r#"
+tasks = ["pendulum"]
+seeds = [0, 1]
+set = {{ total_steps = {total_steps}, eval_every = 500, eval_episodes = 1, final_eval_episodes = 2, checkpoint_every = 200, sac = {{ hidden = [32], batch_size = 32 }}, ensemble = {{ members = 2, hidden = [32], batch_size = 32 }} }}
+
+[[methods]]
+name = "ts2c"
+config = "{c}/{{task}}-ts2c.toml"
+set = {{ warmup_steps = 300 }}
+
+[[methods]]
+name = "sac"
+config = "{c}/{{task}}-sac.toml"
+"#,
+        c = configs.display()
+    );
+    let path = dir.join("tiny.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn wait_for(what: &str, limit: Duration, mut done: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !done() {
+        assert!(start.elapsed() < limit, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn a_killed_sweep_continues_without_rerunning_finished_runs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = write_file(tmp.path(), 3000);
+    let runs = tmp.path().join("tiny/runs");
+    let first = runs.join("pendulum-ts2c-s0");
+    let second = runs.join("pendulum-sac-s0");
+
+    let mut sweep = ts2c()
+        .arg("experiment")
+        .arg(&file)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let limit = Duration::from_secs(240);
+    wait_for("the first run to finish", limit, || {
+        first.join("report.json").exists()
+    });
+    wait_for("a checkpoint of the second run", limit, || {
+        second
+            .join("checkpoints/learner/learner.safetensors")
+            .exists()
+    });
+    sweep.kill().unwrap();
+    sweep.wait().unwrap();
+    // The run gets SIGTERM when the sweep dies: it checkpoints and stops.
+    wait_for("the second run to stop", Duration::from_secs(60), || {
+        std::fs::read_to_string(second.join("train.log"))
+            .is_ok_and(|l| l.contains("interrupted") || l.contains("report:"))
+    });
+    let finished = std::fs::read(first.join("report.json")).unwrap();
+    let finished_at = std::fs::metadata(first.join("report.json"))
+        .unwrap()
+        .modified()
+        .unwrap();
+
+    let out = ts2c().arg("experiment").arg(&file).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("4 runs, 1 finished, 3 to run"), "{err}");
+    assert!(
+        err.contains("continuing pendulum-sac-s0"),
+        "the stopped run continues: {err}"
+    );
+    assert!(!err.contains("starting pendulum-ts2c-s0"), "{err}");
+    assert_eq!(std::fs::read(first.join("report.json")).unwrap(), finished);
+    assert_eq!(
+        std::fs::metadata(first.join("report.json"))
+            .unwrap()
+            .modified()
+            .unwrap(),
+        finished_at,
+        "a finished run is never rerun"
+    );
+    let log = std::fs::read_to_string(second.join("train.log")).unwrap();
+    assert!(log.contains("resum"), "{log}");
+    let csv = std::fs::read_to_string(second.join("metrics.csv")).unwrap();
+    let steps: Vec<u64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .collect();
+    assert!(
+        steps.windows(2).all(|w| w[0] < w[1]) && steps.len() >= 3,
+        "one row per evaluation, none twice: {steps:?}"
+    );
+    for cell in [
+        "pendulum-ts2c-s0",
+        "pendulum-sac-s0",
+        "pendulum-ts2c-s1",
+        "pendulum-sac-s1",
+    ] {
+        assert!(runs.join(cell).join("report.json").exists(), "{cell}");
+    }
+
+    // The summary the sweep wrote is the one `report` rebuilds from the runs.
+    let summary = tmp.path().join("tiny/summary.csv");
+    let written = std::fs::read_to_string(&summary).unwrap();
+    assert_eq!(written.lines().filter(|l| l.contains(",end,")).count(), 2);
+    std::fs::remove_file(&summary).unwrap();
+    let report = ts2c()
+        .args(["experiment", "report"])
+        .arg(tmp.path().join("tiny"))
+        .output()
+        .unwrap();
+    assert!(report.status.success(), "{report:?}");
+    assert_eq!(std::fs::read_to_string(&summary).unwrap(), written);
+    assert!(tmp.path().join("tiny/pendulum-test_reward.svg").exists());
+
+    // Nothing left to run; a changed budget is refused, naming the field.
+    let again = ts2c().arg("experiment").arg(&file).output().unwrap();
+    assert!(again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("4 finished, 0 to run"));
+    let changed = ts2c()
+        .arg("experiment")
+        .arg(write_file(tmp.path(), 3100))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&changed.stderr);
+    assert!(!changed.status.success());
+    assert!(err.contains("total_steps (was 3000, now 3100)"), "{err}");
+}
