@@ -237,3 +237,31 @@ fn every_committed_summary_is_reproduced_from_its_committed_runs() {
     }
     eprintln!("{checked} committed summaries reproduced");
 }
+
+#[test]
+fn every_experiment_file_of_both_profiles_loads_with_three_seeds() {
+    let root = root();
+    for sub in ["experiments", "experiments/paper"] {
+        for entry in std::fs::read_dir(root.join(sub)).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_none_or(|e| e != "toml") {
+                continue;
+            }
+            let text = std::fs::read_to_string(&path).unwrap();
+            // Paths in the files are the repository root's; resolve them here without chdir.
+            let abs = text
+                .replace("\"deploy/", &format!("\"{}/deploy/", root.display()))
+                .replace("\"teachers/", &format!("\"{}/teachers/", root.display()));
+            let tmp = tempfile::tempdir().unwrap();
+            let copy = tmp.path().join(path.file_name().unwrap());
+            std::fs::write(&copy, abs).unwrap();
+            let exp = Experiment::load(&copy).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            assert!(exp.file.seeds.len() >= 3, "{}", path.display());
+            assert!(
+                !exp.file.budget.is_empty(),
+                "{} states its budget",
+                path.display()
+            );
+        }
+    }
+}

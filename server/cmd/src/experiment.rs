@@ -25,9 +25,11 @@ pub(crate) struct ExperimentArgs {
     command: Option<ExperimentCommand>,
     /// The experiment file (experiments/*.toml).
     file: Option<PathBuf>,
-    /// Runs at a time; each gets an equal share of the cores for its math.
-    #[arg(long, default_value_t = 1)]
-    jobs: usize,
+    /// Runs at a time, each with an equal share of the cores for its math. Default: one
+    /// run per core, one thread each (on 2 cores two driving runs side by side finished in
+    /// 292 s what one after the other at two threads each took 404 s for).
+    #[arg(long)]
+    jobs: Option<usize>,
     /// Only the cells whose name matches this glob (e.g. `driving-ts2c-*-s0`).
     #[arg(long)]
     only: Option<String>,
@@ -135,7 +137,9 @@ fn duration(s: f64) -> String {
 }
 
 fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
-    if args.jobs == 0 {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let jobs = args.jobs.unwrap_or(cores);
+    if jobs == 0 {
         bail!("--jobs must be at least 1");
     }
     let exp = Experiment::load(file)?;
@@ -181,21 +185,18 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
         todo.iter()
             .filter(|(_, s)| *s == CellState::Unfinished)
             .count(),
-        args.jobs
+        jobs
     );
     let stop = Arc::new(AtomicBool::new(false));
     watch_signals(stop.clone())?;
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .div_ceil(args.jobs)
-        .max(1);
+    let threads = (cores / jobs).max(1);
     let exe = std::env::current_exe().context("locating the ts2c binary")?;
     let mut queue = todo.into_iter();
     let mut running: Vec<Running<'_>> = Vec::new();
     let mut failed: Vec<String> = Vec::new();
     let mut signalled = false;
     loop {
-        while !stop.load(Ordering::Relaxed) && running.len() < args.jobs {
+        while !stop.load(Ordering::Relaxed) && running.len() < jobs {
             let Some((cell, state)) = queue.next() else {
                 break;
             };
@@ -235,7 +236,7 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
                             speed.seconds_per_step(c).unwrap_or(0.0) * steps as f64
                         })
                         .sum::<f64>()
-                        / args.jobs as f64;
+                        / jobs as f64;
                     eprintln!(
                         "[ts2c experiment] {finished}/{total} done: {} in {}, test reward {:.1} \
                          (teacher {:.1}); {} left, about {} to go",

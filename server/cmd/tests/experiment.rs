@@ -54,6 +54,7 @@ fn a_killed_sweep_continues_without_rerunning_finished_runs() {
     let mut sweep = ts2c()
         .arg("experiment")
         .arg(&file)
+        .args(["--jobs", "1"])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
