@@ -110,6 +110,12 @@ impl RuleConfig {
         matches!(self, Self::Egpo { .. })
     }
 
+    /// Whether the rule decides with the teacher's Q-ensemble (value-based: TS2C,
+    /// Importance Advising), which must be trained first.
+    pub fn needs_ensemble(&self) -> bool {
+        matches!(self, Self::Ts2c { .. } | Self::Importance { .. })
+    }
+
     /// The action rule with EGPO's free level.
     pub fn action() -> Self {
         Self::Action {

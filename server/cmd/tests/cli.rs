@@ -166,6 +166,54 @@ fn render_writes_png_and_gif() {
 }
 
 #[test]
+fn render_marks_the_teachers_steps_of_a_shared_control_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    let teachers = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../teachers");
+    let (student, teacher) = (
+        teachers.join("driving-low.safetensors"),
+        teachers.join("driving-medium.safetensors"),
+    );
+    let gif = dir.path().join("shared.gif");
+    let args = |rule: &str| {
+        vec![
+            "render".to_string(),
+            "--policy".into(),
+            student.display().to_string(),
+            "--teacher".into(),
+            teacher.display().to_string(),
+            "--rule".into(),
+            rule.into(),
+            "--seed".into(),
+            "100".into(),
+            "--every".into(),
+            "10".into(),
+            "--out".into(),
+            gif.display().to_string(),
+        ]
+    };
+    let run = |rule: &str| {
+        let a = args(rule);
+        ts2c(&a.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let out = run("action");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert_eq!(&std::fs::read(&gif).unwrap()[..3], b"GIF");
+    // The low teacher's actions are unlikely under the medium teacher's std 0.2 somewhere.
+    let drove: u64 = err
+        .split("drove ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no count of teacher steps: {err}"));
+    assert!(drove > 0 && err.contains("rule kind = \"action\""), "{err}");
+    let refused = run("ts2c");
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success());
+    assert!(err.contains("give --run DIR"), "{err}");
+}
+
+#[test]
 fn bench_prints_the_contract_fields() {
     let learn = json_lines(&ts2c(&[
         "bench",

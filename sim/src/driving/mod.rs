@@ -23,7 +23,10 @@ pub use env::{DrivingConfig, DrivingEnv, DrivingInfo, RewardConfig};
 pub use eval::{EvalSummary, evaluate, evaluate_teacher};
 pub use map::{Frenet, Map, MapConfig};
 pub use obs::OBS_DIM;
-pub use render::{Frame, RenderConfig, render_frame, render_gif, render_png, save_gif, save_png};
+pub use render::{
+    Control, Frame, Recording, RenderConfig, record_shared_episode, render_frame, render_gif,
+    render_png, save_gif, save_png,
+};
 pub use scene::{Agent, AgentId, AgentKind, Lidar, Scene, TrafficConfig, VehicleConfig};
 pub use teacher::{RuleTeacher, Teacher};
 

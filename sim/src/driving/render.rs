@@ -511,6 +511,107 @@ pub fn render_png(
     save_png(&render_frame(&scene, &lidar, None, render), path)
 }
 
+/// Who drove a step of a shared-control episode, for the frame's banner.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Control {
+    /// One driver alone: no banner.
+    Alone,
+    /// The student kept control.
+    Student,
+    /// The teacher took over; the text says why (the rule's branch).
+    Teacher(String),
+}
+
+impl Frame {
+    /// Marks who drove: a banner along the bottom (green for the student,
+    /// red with the reason for the teacher) and, under the teacher, a red border.
+    pub fn mark_control(&mut self, control: &Control) {
+        let scale = 2;
+        let (text, bg) = match control {
+            Control::Alone => return,
+            Control::Student => ("STUDENT".to_string(), Color::Ego),
+            Control::Teacher(why) => (format!("TEACHER: {why}"), Color::Crash),
+        };
+        let h = 6 * scale + 2 * scale;
+        let y = self.height.saturating_sub(h);
+        let w = text.len() * 4 * scale + 2 * scale;
+        self.rect(0, y, w, h, bg);
+        self.text(2 * scale, y + 2 * scale, &text, scale, Color::TextBg);
+        if matches!(control, Control::Teacher(_)) {
+            let b = 4;
+            let (width, height) = (self.width, self.height);
+            self.rect(0, 0, width, b, Color::Crash);
+            self.rect(0, height.saturating_sub(b), width, b, Color::Crash);
+            self.rect(0, 0, b, height, Color::Crash);
+            self.rect(width.saturating_sub(b), 0, b, height, Color::Crash);
+        }
+    }
+}
+
+/// What a recorded episode was.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Recording {
+    /// Every `render.every`-th frame and the last one.
+    pub frames: Vec<Frame>,
+    /// Steps driven.
+    pub steps: usize,
+    /// Steps under the teacher ([`Control::Teacher`]).
+    pub teacher_steps: usize,
+    /// The last step's info (how the episode ended).
+    pub last: DrivingInfo,
+}
+
+/// Drives scene `seed` for one episode with `drive`, which writes each step's
+/// action from the scene and the observation and says who drove, and records it.
+///
+/// # Errors
+/// As [`DrivingEnv::new`] and [`DrivingEnv::reset_scene`], and `drive`'s.
+pub fn record_shared_episode<E: From<Error>>(
+    cfg: &DrivingConfig,
+    seed: u64,
+    render: &RenderConfig,
+    mut drive: impl FnMut(&Scene, &[f32], &mut [f32]) -> std::result::Result<Control, E>,
+) -> std::result::Result<Recording, E> {
+    let mut env = DrivingEnv::new(
+        1,
+        DrivingConfig {
+            seeds: seed..seed + 1,
+            ..cfg.clone()
+        },
+    )?;
+    let mut obs = vec![0.0; super::obs::OBS_DIM];
+    env.reset(seed, &mut obs);
+    env.reset_scene(0, seed, &mut obs)?;
+    let mut frames = vec![render_frame(
+        env.scene(0),
+        env.lidar(),
+        Some(env.last_info(0)),
+        render,
+    )];
+    let mut action = [0.0f32; 2];
+    let mut teacher_steps = 0;
+    for step in 1.. {
+        let control = drive(env.scene(0), &obs, &mut action)?;
+        teacher_steps += usize::from(matches!(control, Control::Teacher(_)));
+        let info = env.step_env(0, action, &mut obs)?;
+        let ended = info.terminated || info.truncated;
+        if ended || step % render.every.max(1) == 0 {
+            let mut frame = render_frame(env.scene(0), env.lidar(), Some(&info), render);
+            frame.mark_control(&control);
+            frames.push(frame);
+        }
+        if ended {
+            return Ok(Recording {
+                frames,
+                steps: step,
+                teacher_steps,
+                last: info,
+            });
+        }
+    }
+    unreachable!("the loop returns when the episode ends")
+}
+
 /// Drives scene `seed` with `teacher` for one episode and returns every
 /// `render.every`-th frame (and the last one).
 ///
@@ -522,36 +623,12 @@ pub fn record_episode(
     teacher: &mut dyn Teacher,
     render: &RenderConfig,
 ) -> Result<Vec<Frame>> {
-    let mut env = DrivingEnv::new(
-        1,
-        DrivingConfig {
-            seeds: seed..seed + 1,
-            ..cfg.clone()
-        },
-    )?;
-    let mut obs = vec![0.0; super::obs::OBS_DIM];
-    env.reset(seed, &mut obs);
-    env.reset_scene(0, seed, &mut obs)?;
     teacher.reset();
-    let mut frames = vec![render_frame(
-        env.scene(0),
-        env.lidar(),
-        Some(env.last_info(0)),
-        render,
-    )];
-    let mut action = [0.0f32; 2];
-    for step in 1.. {
-        teacher.act(env.scene(0), &mut action);
-        let info = env.step_env(0, action, &mut obs)?;
-        let ended = info.terminated || info.truncated;
-        if ended || step % render.every.max(1) == 0 {
-            frames.push(render_frame(env.scene(0), env.lidar(), Some(&info), render));
-        }
-        if ended {
-            break;
-        }
-    }
-    Ok(frames)
+    let recording = record_shared_episode(cfg, seed, render, |scene, _, action| {
+        teacher.act(scene, action);
+        Ok::<_, Error>(Control::Alone)
+    })?;
+    Ok(recording.frames)
 }
 
 /// [`record_episode`] written as a GIF at real time (0.1 s per step).
