@@ -508,11 +508,17 @@ impl Experiment {
         let pm = |s: Stat, p: usize| format!("{:.p$} +- {:.p$}", s.mean, s.std);
         for g in groups.iter().filter(|g| !g.runs.is_empty()) {
             let e = g.end();
-            let teacher = g
-                .cell
-                .teacher
-                .map(|t| self.file.teachers[t].label().to_string())
-                .unwrap_or_else(|| "(own)".into());
+            let guarded_by_teacher = self.file.methods[g.cell.method].teachers;
+            let teacher = match g.cell.teacher {
+                Some(t) => self.file.teachers[t].label().to_string(),
+                None if guarded_by_teacher => "(the config's)".into(),
+                None => "none".into(),
+            };
+            let teacher_score = if guarded_by_teacher {
+                format!("{:.1}", e[12].mean)
+            } else {
+                "-".into()
+            };
             let variant = g
                 .cell
                 .variant
@@ -520,7 +526,7 @@ impl Experiment {
                 .unwrap_or_default();
             let _ = writeln!(
                 md,
-                "| {} | {} | {teacher} | {variant} | {}/{} | {} | {} | {} | {} | {} | {} | {:.1} |",
+                "| {} | {} | {teacher} | {variant} | {}/{} | {} | {} | {} | {} | {} | {} | {teacher_score} |",
                 g.cell.task,
                 self.file.methods[g.cell.method].label(),
                 g.runs.len(),
@@ -531,7 +537,6 @@ impl Experiment {
                 pm(e[3], 1),
                 pm(e[4], 1),
                 pm(e[5], 3),
-                e[12].mean,
             );
         }
         md.push_str("\n## Figures\n\n");
