@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 use super::{Cell, Experiment};
 use crate::error::{Result, ServiceError};
 use crate::plot::{Figure, Panel, Series};
+use crate::roles::task::Score;
 use crate::roles::worker::DecisionCounts;
 use crate::run::report::{self, Row, RunReport};
 use crate::run::{Method, Task};
@@ -136,14 +137,22 @@ fn rates(d: &DecisionCounts) -> [f64; 7] {
     ]
 }
 
-fn row_values(r: &Row, teacher: f64) -> [f64; N] {
-    let [t, vg, u, au, vr, al, fb] = rates(&r.decisions);
+/// The metrics in [`METRICS`]' order, from a test score, the training cost
+/// split and the decision counts (an evaluation's row or a run's end alike).
+fn values(
+    test: &Score,
+    cost_warmup: f64,
+    cost_after_warmup: f64,
+    d: &DecisionCounts,
+    teacher: f64,
+) -> [f64; N] {
+    let [t, vg, u, au, vr, al, fb] = rates(d);
     [
-        r.test.reward,
-        r.test.success,
-        r.test.cost,
-        r.cost_warmup + r.cost_after_warmup,
-        r.cost_after_warmup,
+        test.reward,
+        test.success,
+        test.cost,
+        cost_warmup + cost_after_warmup,
+        cost_after_warmup,
         t,
         vg,
         u,
@@ -155,23 +164,24 @@ fn row_values(r: &Row, teacher: f64) -> [f64; N] {
     ]
 }
 
+fn row_values(r: &Row, teacher: f64) -> [f64; N] {
+    values(
+        &r.test,
+        r.cost_warmup,
+        r.cost_after_warmup,
+        &r.decisions,
+        teacher,
+    )
+}
+
 fn end_values(r: &RunReport) -> [f64; N] {
-    let [t, vg, u, au, vr, al, fb] = rates(&r.decisions);
-    [
-        r.student.reward,
-        r.student.success,
-        r.student.cost,
-        r.train_cost_warmup + r.train_cost_after_warmup,
+    values(
+        &r.student,
+        r.train_cost_warmup,
         r.train_cost_after_warmup,
-        t,
-        vg,
-        u,
-        au,
-        vr,
-        al,
-        fb,
+        &r.decisions,
         r.teacher.reward,
-    ]
+    )
 }
 
 fn stats(per_seed: &[[f64; N]]) -> [Stat; N] {
