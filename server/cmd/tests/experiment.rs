@@ -1,6 +1,6 @@
 //! `ts2c experiment` on a tiny Pendulum sweep (2 methods x 2 seeds, 3000
 //! steps each): killed half way, run again, it continues the stopped run from
-//! its checkpoints, never reruns a finished one, and its summary is what
+//! its checkpoints (taking every step once), never reruns a finished one, and its summary is what
 //! `ts2c experiment report` makes of the runs; a changed config is refused.
 
 use std::path::{Path, PathBuf};
@@ -101,6 +101,10 @@ fn a_killed_sweep_continues_without_rerunning_finished_runs() {
     );
     let log = std::fs::read_to_string(second.join("train.log")).unwrap();
     assert!(log.contains("resum"), "{log}");
+    // The continued worker takes only the rest of its share: every step once.
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(second.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["env_steps"], 3000, "{report}");
     let csv = std::fs::read_to_string(second.join("metrics.csv")).unwrap();
     let steps: Vec<u64> = csv
         .lines()

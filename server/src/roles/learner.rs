@@ -166,6 +166,17 @@ impl Learner {
         self.store.len()
     }
 
+    /// Transitions stored from each worker id (every env): seqs start at 0 and
+    /// have no gaps, so a stream's last seq + 1 counts it. A restarted worker
+    /// reads what its slot already contributed, so that a run's steps are taken once.
+    pub fn stored_by_worker(&self) -> std::collections::BTreeMap<String, u64> {
+        let mut stored = std::collections::BTreeMap::new();
+        for ((worker, _), last) in &self.last_seq {
+            *stored.entry(worker.clone()).or_insert(0) += last + 1;
+        }
+        stored
+    }
+
     /// Statistics of the last update.
     pub fn last_stats(&self) -> SacStats {
         self.last_stats

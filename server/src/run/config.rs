@@ -394,10 +394,16 @@ impl TrainConfig {
         let incarnation = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.as_micros() as u64 & 0xff_ffff_ffff);
-        let id = format!("worker-{index}-{incarnation:010x}");
+        let id = format!("{}{incarnation:010x}", worker_slot(index));
         Ok(Worker::new(&id, env, actor, version, seed)?
             .with_student_samples(self.rule.student_samples()))
     }
+}
+
+/// The start of every id worker number `index` has had (`worker-<index>-`, then
+/// the incarnation): what the learner stored under it belongs to that slot's share.
+pub fn worker_slot(index: usize) -> String {
+    format!("worker-{index}-")
 }
 
 #[cfg(test)]

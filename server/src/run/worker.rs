@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use ts2c_proto::v1 as pb;
 
-use super::config::{ARBITER_TIMEOUT, TrainConfig};
+use super::config::{ARBITER_TIMEOUT, TrainConfig, worker_slot};
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::DecideQuery;
 use crate::roles::worker::{StepOutput, Worker, WorkerCounters};
@@ -43,7 +43,16 @@ pub async fn run_worker(
     index: usize,
 ) -> Result<WorkerCounters> {
     let mut run = WorkerRun::start(session, cfg, index).await?;
-    let budget = cfg.worker_steps();
+    // A restarted worker (a resumed run, a crash) takes only the rest of its slot's share.
+    let stored = run.stored_from_slot(index).await?;
+    let budget = cfg.worker_steps().saturating_sub(stored);
+    if stored > 0 {
+        tracing::info!(
+            stored,
+            budget,
+            "the learner holds earlier transitions of this worker slot"
+        );
+    }
     while run.counters.steps < budget {
         if run.learner_finished() {
             tracing::info!(
@@ -56,6 +65,19 @@ pub async fn run_worker(
     }
     run.complete_last().await?;
     run.report_done().await
+}
+
+/// Transitions in `stored_by_worker` from worker slot `index`, every incarnation.
+fn stored_from_slot(
+    stored_by_worker: &std::collections::HashMap<String, u64>,
+    index: usize,
+) -> u64 {
+    let slot = worker_slot(index);
+    stored_by_worker
+        .iter()
+        .filter(|(id, _)| id.starts_with(&slot))
+        .map(|(_, n)| n)
+        .sum()
 }
 
 /// A worker with its keys, subscriptions and outbox.
@@ -108,6 +130,22 @@ impl<'a> WorkerRun<'a> {
             policies,
             status,
         })
+    }
+
+    /// Transitions the learner holds from earlier workers of slot `index`
+    /// (ids `worker-<index>-<incarnation>`), from its first status.
+    async fn stored_from_slot(&self, index: usize) -> Result<u64> {
+        let sample = tokio::time::timeout(PEER_WAIT, self.status.recv_async())
+            .await
+            .map_err(|_| {
+                ServiceError::Unavailable(format!(
+                    "no learner status on {} within {PEER_WAIT:?}",
+                    self.keys.learner_status()
+                ))
+            })?
+            .map_err(|e| ServiceError::Transport(format!("learner status: {e}")))?;
+        let stats: pb::LearnerStats = decode(&sample, "LearnerStats")?;
+        Ok(stored_from_slot(&stats.stored_by_worker, index))
     }
 
     /// Whether the learner has published that the run is finished.
@@ -233,5 +271,27 @@ impl<'a> WorkerRun<'a> {
                 Err(e) => return Err(e),
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_slot_counts_its_own_incarnations_only() {
+        let stored = [
+            ("worker-1-00000000aa", 300),
+            ("worker-1-00000000bb", 20),
+            ("worker-10-00000000aa", 5_000),
+            ("worker-0-00000000aa", 7),
+            ("python-client", 11),
+        ]
+        .into_iter()
+        .map(|(id, n)| (id.to_string(), n))
+        .collect();
+        assert_eq!(stored_from_slot(&stored, 1), 320);
+        assert_eq!(stored_from_slot(&stored, 10), 5_000);
+        assert_eq!(stored_from_slot(&stored, 2), 0);
     }
 }

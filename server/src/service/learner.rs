@@ -31,7 +31,7 @@ pub struct PushAck {
 }
 
 /// The learner's counters and last losses, as a stats call reports them.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct LearnerStatus {
     /// Domain counters (stored, duplicates, updates, policy version, penalised).
     pub counters: LearnerCounters,
@@ -43,6 +43,8 @@ pub struct LearnerStatus {
     pub updates_owed: u64,
     /// Requests refused as bad input.
     pub refused: u64,
+    /// Transitions stored per worker id ([`Learner::stored_by_worker`]).
+    pub stored_by_worker: std::collections::BTreeMap<String, u64>,
 }
 
 enum Job {
@@ -173,6 +175,7 @@ fn status(learner: &Learner) -> LearnerStatus {
         last: learner.last_stats(),
         updates_owed: learner.updates_owed(),
         refused: 0,
+        stored_by_worker: learner.stored_by_worker(),
     }
 }
 

@@ -45,6 +45,7 @@ pub fn learner_stats(s: &LearnerStatus, finished: bool) -> pb::LearnerStats {
         takeover_starts: c.takeover_starts,
         episodes: c.episodes,
         egpo_lambda: s.last.lambda,
+        stored_by_worker: s.stored_by_worker.clone().into_iter().collect(),
     }
 }
 
