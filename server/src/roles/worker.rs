@@ -10,7 +10,10 @@ use ts2c_sim::{BatchedEnv, Pendulum, StepBatch};
 
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::{ArbiterDecision, DecideQuery};
+use crate::roles::streams::{EnvOutcome, TransitionStreams};
 use crate::roles::transition::OwnedTransition;
+
+pub use crate::roles::streams::EpisodeStats;
 
 /// The environments a worker can drive.
 pub enum WorkerEnv {
@@ -80,19 +83,6 @@ impl WorkerEnv {
             t.reset();
         }
     }
-}
-
-/// A finished episode.
-#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
-pub struct EpisodeStats {
-    /// Undiscounted return.
-    pub reward: f64,
-    /// Summed cost.
-    pub cost: f64,
-    /// Steps.
-    pub length: u64,
-    /// Share of steps the teacher took over.
-    pub takeover_rate: f64,
 }
 
 /// The run's env steps by what decided them: warmup, or the branch of the
@@ -232,26 +222,6 @@ pub struct WorkerCounters {
     pub done: bool,
 }
 
-/// The running totals of one env's episode.
-#[derive(Clone, Copy, Debug, Default)]
-struct EpisodeTally {
-    reward: f64,
-    cost: f64,
-    length: u64,
-    takeovers: u64,
-}
-
-impl EpisodeTally {
-    fn stats(&self) -> EpisodeStats {
-        EpisodeStats {
-            reward: self.reward,
-            cost: self.cost,
-            length: self.length,
-            takeover_rate: self.takeovers as f64 / self.length.max(1) as f64,
-        }
-    }
-}
-
 /// What one worker step produced.
 #[derive(Debug, Default)]
 pub struct StepOutput {
@@ -269,7 +239,6 @@ pub struct StepOutput {
 
 /// A batch of envs with the student's local policy.
 pub struct Worker {
-    worker_id: String,
     env: WorkerEnv,
     policy: SquashedGaussian<f32>,
     policy_version: u64,
@@ -278,9 +247,7 @@ pub struct Worker {
     obs: Vec<f32>,
     out: StepBatch,
     teacher: Vec<f32>,
-    pending: Vec<Option<OwnedTransition>>,
-    seq: Vec<u64>,
-    episode: Vec<EpisodeTally>,
+    streams: TransitionStreams,
     student_samples: usize,
 }
 
@@ -313,7 +280,7 @@ impl Worker {
             env.episode_started(i);
         }
         Ok(Self {
-            worker_id: worker_id.into(),
+            streams: TransitionStreams::new(worker_id, n, ad),
             env,
             policy: actor,
             policy_version: version,
@@ -322,9 +289,6 @@ impl Worker {
             obs,
             out: StepBatch::default(),
             teacher: Vec::new(),
-            pending: (0..n).map(|_| None).collect(),
-            seq: vec![0; n],
-            episode: vec![EpisodeTally::default(); n],
             student_samples: 0,
         })
     }
@@ -339,12 +303,12 @@ impl Worker {
 
     /// This worker's id (tags its transitions).
     pub fn worker_id(&self) -> &str {
-        &self.worker_id
+        self.streams.worker_id()
     }
 
     /// Envs in the batch.
     pub fn num_envs(&self) -> usize {
-        self.pending.len()
+        self.streams.num_envs()
     }
 
     /// Version of the local policy.
@@ -391,7 +355,7 @@ impl Worker {
             obs: self.obs.clone(),
             student_action,
             student_samples,
-            episode_step: self.episode.iter().map(|e| e.length).collect(),
+            episode_step: self.streams.episode_steps(),
             teacher_action: with_teacher.then(|| self.teacher.clone()),
             env_steps: true,
             ..DecideQuery::default()
@@ -405,44 +369,8 @@ impl Worker {
     /// [`ServiceError::InvalidArgument`] when the decisions do not match the batch.
     pub fn finish(&mut self, decisions: &[ArbiterDecision]) -> Result<Vec<OwnedTransition>> {
         let mut done = Vec::new();
-        self.complete_pending(decisions, &mut done)?;
+        self.streams.complete_all(decisions, &mut done)?;
         Ok(done)
-    }
-
-    /// Completes last step's transitions with the decisions on their `s'`
-    /// (`takeover(s')` and the teacher's action there), appending them to `out`.
-    fn complete_pending(
-        &mut self,
-        decisions: &[ArbiterDecision],
-        out: &mut Vec<OwnedTransition>,
-    ) -> Result<()> {
-        let ad = self.policy.act_dim();
-        if decisions.len() != self.num_envs() {
-            return Err(ServiceError::InvalidArgument(format!(
-                "{} decisions for {} envs",
-                decisions.len(),
-                self.num_envs()
-            )));
-        }
-        if let Some((i, d)) = decisions
-            .iter()
-            .enumerate()
-            .find(|(_, d)| d.action.len() != ad || d.teacher_action.len() != ad)
-        {
-            return Err(ServiceError::InvalidArgument(format!(
-                "decision {i} has {} action and {} teacher action values, expected {ad}",
-                d.action.len(),
-                d.teacher_action.len()
-            )));
-        }
-        for (d, pending) in decisions.iter().zip(&mut self.pending) {
-            if let Some(mut t) = pending.take() {
-                t.takeover_next = d.intervened();
-                t.next_teacher_action = d.teacher_action.clone();
-                out.push(t);
-            }
-        }
-        Ok(())
     }
 
     /// Applies the arbiter's decisions on `query` (from [`Worker::propose`]):
@@ -461,42 +389,30 @@ impl Worker {
             takeovers: decisions.iter().filter(|d| d.decision.takeover).count(),
             ..StepOutput::default()
         };
-        self.complete_pending(decisions, &mut output.transitions)?;
+        self.streams
+            .complete_all(decisions, &mut output.transitions)?;
         self.step_envs(decisions)?;
         output.cost = self.out.cost.iter().map(|&c| f64::from(c)).sum();
         let (od, ad) = (self.obs.len() / self.num_envs(), self.policy.act_dim());
         for (i, d) in decisions.iter().enumerate() {
-            let t = OwnedTransition {
-                worker_id: self.worker_id.clone(),
-                env_id: i as u32,
-                seq: self.seq[i],
-                obs: query.obs[i * od..(i + 1) * od].to_vec(),
-                next_obs: self.out.next_obs[i * od..(i + 1) * od].to_vec(),
-                behavior_action: d.action.clone(),
-                student_action: query.student_action[i * ad..(i + 1) * ad].to_vec(),
-                teacher_action: d.teacher_action.clone(),
-                next_teacher_action: Vec::new(),
+            let outcome = EnvOutcome {
+                next_obs: &self.out.next_obs[i * od..(i + 1) * od],
                 reward: self.out.reward[i],
                 cost: self.out.cost[i],
                 terminated: self.out.terminated[i],
                 truncated: self.out.truncated[i],
-                takeover: d.decision.takeover,
-                takeover_next: false,
             };
-            self.seq[i] += 1;
-            let ep = &mut self.episode[i];
-            ep.reward += f64::from(t.reward);
-            ep.cost += f64::from(t.cost);
-            ep.length += 1;
-            ep.takeovers += u64::from(d.decision.takeover);
-            if t.terminated || t.truncated {
-                // s' ends the episode: no decision follows it, so takeover(s') is false.
-                output.transitions.push(t);
-                output.episodes.push(ep.stats());
-                *ep = EpisodeTally::default();
+            let ended = self.streams.record(
+                i,
+                &query.obs[i * od..(i + 1) * od],
+                &query.student_action[i * ad..(i + 1) * ad],
+                d,
+                outcome,
+                &mut output.transitions,
+            );
+            if let Some(episode) = ended {
+                output.episodes.push(episode);
                 self.env.episode_started(i);
-            } else {
-                self.pending[i] = Some(t);
             }
         }
         self.obs.copy_from_slice(&self.out.obs);
