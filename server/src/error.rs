@@ -17,6 +17,10 @@ pub enum ServiceError {
     /// An unknown run id or env id.
     #[error("not found: {0}")]
     NotFound(String),
+    /// The request does not fit the state it is sent to (a step of an env
+    /// that was given no action: before its reset, or after its episode ended).
+    #[error("failed precondition: {0}")]
+    FailedPrecondition(String),
     /// The service is shutting down or its worker is gone.
     #[error("unavailable: {0}")]
     Unavailable(String),
@@ -51,8 +55,9 @@ pub type Result<T, E = ServiceError> = std::result::Result<T, E>;
 
 /// Every gRPC code a [`ServiceError`] maps to, with the name zenoh error
 /// replies carry (`CODE: message`); the one table both transports use.
-const CODE_NAMES: [(Code, &str); 7] = [
+const CODE_NAMES: [(Code, &str); 8] = [
     (Code::InvalidArgument, "INVALID_ARGUMENT"),
+    (Code::FailedPrecondition, "FAILED_PRECONDITION"),
     (Code::ResourceExhausted, "RESOURCE_EXHAUSTED"),
     (Code::NotFound, "NOT_FOUND"),
     (Code::Unavailable, "UNAVAILABLE"),
@@ -76,6 +81,7 @@ impl ServiceError {
             Self::InvalidArgument(_) => Code::InvalidArgument,
             Self::ResourceExhausted(_) => Code::ResourceExhausted,
             Self::NotFound(_) => Code::NotFound,
+            Self::FailedPrecondition(_) => Code::FailedPrecondition,
             Self::Unavailable(_) => Code::Unavailable,
             Self::DeadlineExceeded(_) => Code::DeadlineExceeded,
             Self::OutOfOrder(_) => Code::Aborted,
@@ -91,6 +97,7 @@ impl ServiceError {
             Code::InvalidArgument => Self::InvalidArgument(message),
             Code::ResourceExhausted => Self::ResourceExhausted(message),
             Code::NotFound => Self::NotFound(message),
+            Code::FailedPrecondition => Self::FailedPrecondition(message),
             Code::Unavailable => Self::Unavailable(message),
             Code::DeadlineExceeded => Self::DeadlineExceeded(message),
             Code::Aborted => Self::OutOfOrder(message),
@@ -146,6 +153,7 @@ mod tests {
             ServiceError::InvalidArgument("x".into()),
             ServiceError::ResourceExhausted("x".into()),
             ServiceError::NotFound("x".into()),
+            ServiceError::FailedPrecondition("x".into()),
             ServiceError::Unavailable("x".into()),
             ServiceError::DeadlineExceeded("x".into()),
             ServiceError::OutOfOrder("x".into()),

@@ -2,7 +2,8 @@
 //! (teacher, Q-ensemble, intervention rule, the [`calibration`] of its
 //! thresholds), the [`learner`] (replay store and
 //! SAC student) and the [`worker`] (a batch of environments and the student's
-//! local policy), plus what they share: the [`streams`] of transitions of a batch of envs, the [`task`]s and their teachers, the
+//! local policy), plus what they share: the [`streams`] of transitions of a batch of envs (a remote client's
+//! too, through an [`env_session`]), the [`task`]s and their teachers, the
 //! [`transition`] they pass around and the [`checkpoint`] shape.
 //!
 //! Nothing here may use tokio, zenoh, tonic or protobuf types: the layers
@@ -12,6 +13,7 @@
 pub mod arbiter;
 pub mod calibration;
 pub mod checkpoint;
+pub mod env_session;
 pub mod learner;
 pub mod streams;
 pub mod task;
