@@ -138,8 +138,8 @@ impl Figure {
             .axis_desc_style((FONT, 14))
             .x_labels(6)
             .y_labels(6)
-            .x_label_formatter(&|x| short_number(*x))
-            .y_label_formatter(&|y| short_number(*y))
+            .x_label_formatter(&|x| tick_label(*x, x0.abs().max(x1.abs())))
+            .y_label_formatter(&|y| tick_label(*y, y0.abs().max(y1.abs())))
             .light_line_style(WHITE.mix(0.0))
             .draw()?;
         for (i, s) in panel.series.iter().enumerate() {
@@ -231,16 +231,22 @@ fn min_max(values: impl Iterator<Item = f64>) -> (f64, f64) {
         })
 }
 
-/// Tick labels: `80k`, `1.2M`, `0.05`, `-350`.
-fn short_number(v: f64) -> String {
-    let a = v.abs();
-    if a >= 1e6 {
-        format!("{:.1}M", v / 1e6)
-    } else if a >= 1e4 {
-        format!("{:.0}k", v / 1e3)
-    } else if a >= 100.0 || v == v.round() {
+/// Tick labels: `80k`, `1.2M`, `0.05`, `-350`, in one unit per axis (from the
+/// axis's largest magnitude `axis`), so that `5k` stands beside `10k`, not `5000`.
+fn tick_label(v: f64, axis: f64) -> String {
+    let trimmed = |x: f64| {
+        let s = format!("{x:.1}");
+        s.strip_suffix(".0").map_or(s.clone(), str::to_string)
+    };
+    if v == 0.0 {
+        "0".into()
+    } else if axis >= 1e6 {
+        format!("{}M", trimmed(v / 1e6))
+    } else if axis >= 1e4 {
+        format!("{}k", trimmed(v / 1e3))
+    } else if v.abs() >= 100.0 || v == v.round() {
         format!("{v:.0}")
-    } else if a >= 1.0 {
+    } else if v.abs() >= 1.0 {
         format!("{v:.1}")
     } else {
         format!("{v:.2}")
@@ -288,9 +294,12 @@ mod tests {
 
     #[test]
     fn tick_labels_are_short() {
-        assert_eq!(short_number(80_000.0), "80k");
-        assert_eq!(short_number(1_200_000.0), "1.2M");
-        assert_eq!(short_number(-350.0), "-350");
-        assert_eq!(short_number(0.05), "0.05");
+        assert_eq!(tick_label(80_000.0, 80_000.0), "80k");
+        assert_eq!(tick_label(5_000.0, 80_000.0), "5k");
+        assert_eq!(tick_label(2_500.0, 20_000.0), "2.5k");
+        assert_eq!(tick_label(0.0, 20_000.0), "0");
+        assert_eq!(tick_label(1_200_000.0, 1_200_000.0), "1.2M");
+        assert_eq!(tick_label(-350.0, 600.0), "-350");
+        assert_eq!(tick_label(0.05, 0.2), "0.05");
     }
 }
