@@ -394,7 +394,9 @@ impl EnvSession {
                 self.last_tick
             )));
         }
-        let fits = |d: &ArbiterDecision| d.action.len() == ad && d.teacher_action.len() == ad;
+        // Test episodes have no teacher: their decisions carry none.
+        let teacher = if self.mode == EnvMode::Train { ad } else { 0 };
+        let fits = |d: &ArbiterDecision| d.action.len() == ad && d.teacher_action.len() == teacher;
         if decisions.len() != n || student_action.len() != n * ad || !decisions.iter().all(fits) {
             return Err(ServiceError::Internal(format!(
                 "{} decisions and {} proposal values for {n} states of {ad} actions",

@@ -1,14 +1,15 @@
 //! Each role on its own thread behind a bounded queue, so that transports
 //! (gRPC, zenoh) share one instance and never block it: [`ArbiterHandle`],
 //! [`LearnerHandle`], the [`TeacherLink`] an external teacher answers through
-//! (a deadline per query, a fallback when it is late or gone), and the
-//! counters of refused requests.
+//! (a deadline per query, a fallback when it is late or gone), the
+//! [`EnvSessions`] of remote clients' envs, and the counters of refused requests.
 //!
 //! Handles take and return domain types (`roles`); decoding and checking
 //! what comes from outside is the `wire` layer's job, and nothing here knows
 //! a transport.
 
 mod arbiter;
+mod env_sessions;
 mod learner;
 pub(crate) mod teacher_link;
 pub(crate) mod thread;
@@ -16,6 +17,7 @@ pub(crate) mod thread;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 pub use arbiter::{ArbiterHandle, ArbiterStatus, DecideOutcome, ExternalTeacherConfig, ReplyFn};
+pub use env_sessions::{EnvSessions, EnvSessionsConfig, SessionOpen, StudentPolicy, TickReply};
 pub use learner::{LearnerHandle, LearnerStatus, PushAck};
 pub use teacher_link::{TeacherAsk, TeacherCounters, TeacherLink};
 pub use thread::QUEUE_DEPTH;

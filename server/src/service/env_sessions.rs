@@ -1,0 +1,355 @@
+//! Remote env sessions on the process that hosts the arbiter: per session
+//! name its [`EnvSession`], the student's proposals from the newest policy
+//! the learner published, and the arbiter's decisions; what a tick produces
+//! (transitions, episodes) goes back to the caller, which publishes it as a
+//! sim worker does.
+//!
+//! Sessions outlive the streams that drive them: a client that reconnects
+//! under the same name resumes where it stood (its last tick is answered
+//! again). Their number is bounded; a session idle for longer than the
+//! configured time makes room for a new one.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tokio::sync::watch;
+use ts2c_core::{Branch, Decision, PolicyCache, SquashedGaussian};
+
+use super::ArbiterHandle;
+use crate::error::{Result, ServiceError};
+use crate::roles::arbiter::{ArbiterDecision, DecideQuery};
+use crate::roles::env_session::{
+    EnvMode, EnvSession, Planned, Tick, TickAnswer, TickOutput, TickPlan,
+};
+
+/// The student's policy the sessions propose with, as the learner published it.
+#[derive(Clone)]
+pub struct StudentPolicy {
+    /// Its version (0: the initial one).
+    pub version: u64,
+    /// The actor.
+    pub actor: Arc<SquashedGaussian<f32>>,
+}
+
+/// Bounds and shapes of a process's sessions.
+#[derive(Clone, Debug)]
+pub struct EnvSessionsConfig {
+    /// Observation width of the run.
+    pub obs_dim: usize,
+    /// Action width of the run.
+    pub act_dim: usize,
+    /// Draws of the student's policy per state for K-sample rules (0: none).
+    pub student_samples: usize,
+    /// Sessions held at once.
+    pub max_sessions: usize,
+    /// Envs one session may have.
+    pub max_envs: usize,
+    /// A session idle this long may be dropped to make room for a new one.
+    pub idle: Duration,
+    /// Seeds the sessions' proposal noise.
+    pub seed: u64,
+}
+
+impl Default for EnvSessionsConfig {
+    fn default() -> Self {
+        Self {
+            obs_dim: 0,
+            act_dim: 0,
+            student_samples: 0,
+            max_sessions: 64,
+            max_envs: 256,
+            idle: Duration::from_secs(600),
+            seed: 0,
+        }
+    }
+}
+
+/// How a client opens (or reopens) a session.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SessionOpen {
+    /// The session's name: letters, digits, '-', '_', '.'; at most 100 bytes.
+    pub name: String,
+    /// Its envs.
+    pub num_envs: usize,
+    /// Train or test.
+    pub mode: EnvMode,
+}
+
+/// The answer to one tick and what it produced.
+#[derive(Debug)]
+pub struct TickReply {
+    /// Per env of the tick: the decision and the student's proposal.
+    pub answer: TickAnswer,
+    /// Transitions and episodes, for the learner and the recorder (empty for a repeated tick).
+    pub output: TickOutput,
+    /// The policy version the proposals came from.
+    pub policy_version: u64,
+    /// Decided in warmup.
+    pub warmup: bool,
+    /// The id the session's transitions carry.
+    pub worker_id: String,
+}
+
+/// A session with the way it was opened (read without waiting for its lock).
+struct Held {
+    open: SessionOpen,
+    entry: Arc<tokio::sync::Mutex<Entry>>,
+}
+
+struct Entry {
+    session: EnvSession,
+    cache: PolicyCache<f32>,
+    rng: ChaCha8Rng,
+    last_used: Instant,
+}
+
+/// The sessions of one process (cheap to clone).
+#[derive(Clone)]
+pub struct EnvSessions {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    arbiter: ArbiterHandle,
+    policy: watch::Receiver<StudentPolicy>,
+    config: EnvSessionsConfig,
+    sessions: Mutex<HashMap<String, Held>>,
+    incarnation: u64,
+}
+
+impl EnvSessions {
+    /// Sessions deciding with `arbiter` and proposing with the newest policy on `policy`.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] when the config's shapes do not fit the policy.
+    pub fn new(
+        arbiter: ArbiterHandle,
+        policy: watch::Receiver<StudentPolicy>,
+        config: EnvSessionsConfig,
+    ) -> Result<Self> {
+        let actor = policy.borrow().actor.clone();
+        if (actor.obs_dim(), actor.act_dim()) != (config.obs_dim, config.act_dim) {
+            return Err(ServiceError::InvalidArgument(format!(
+                "sessions for obs {} / act {}, the policy has {} / {}",
+                config.obs_dim,
+                config.act_dim,
+                actor.obs_dim(),
+                actor.act_dim()
+            )));
+        }
+        // Names this process's sessions apart from an earlier process's: their
+        // seqs start again at 0, and the learner must not take them for duplicates.
+        let incarnation = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_micros() as u64 & 0xff_ffff_ffff);
+        Ok(Self {
+            inner: Arc::new(Inner {
+                arbiter,
+                policy,
+                config,
+                sessions: Mutex::new(HashMap::new()),
+                incarnation,
+            }),
+        })
+    }
+
+    /// Sessions held now.
+    pub fn len(&self) -> usize {
+        self.sessions().len()
+    }
+
+    /// No session is held.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn sessions(&self) -> std::sync::MutexGuard<'_, HashMap<String, Held>> {
+        // A panic while holding the map leaves it consistent (inserts and removes only).
+        self.inner
+            .sessions
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// The session `open` names: the one held under that name (it must have
+    /// been opened the same way), or a new one.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] for a bad name, no envs or too many,
+    /// or a name held by a session of another shape;
+    /// [`ServiceError::ResourceExhausted`] when every place is held by a session in use.
+    fn entry(&self, open: &SessionOpen) -> Result<Arc<tokio::sync::Mutex<Entry>>> {
+        let cfg = &self.inner.config;
+        if open.name.len() > 100 {
+            return Err(ServiceError::InvalidArgument(format!(
+                "session name of {} bytes exceeds 100",
+                open.name.len()
+            )));
+        }
+        crate::wire::check_worker_id(&open.name)
+            .map_err(|e| ServiceError::InvalidArgument(format!("session name: {e}")))?;
+        if open.num_envs == 0 || open.num_envs > cfg.max_envs {
+            return Err(ServiceError::InvalidArgument(format!(
+                "a session has 1 to {} envs, not {}",
+                cfg.max_envs, open.num_envs
+            )));
+        }
+        let mut sessions = self.sessions();
+        if let Some(held) = sessions.get(&open.name) {
+            if held.open != *open {
+                return Err(ServiceError::InvalidArgument(format!(
+                    "session {:?} has {} envs in {:?} mode, not {} in {:?} mode",
+                    open.name, held.open.num_envs, held.open.mode, open.num_envs, open.mode
+                )));
+            }
+            return Ok(held.entry.clone());
+        }
+        if sessions.len() >= cfg.max_sessions {
+            let idle = sessions
+                .iter()
+                .filter_map(|(name, held)| {
+                    held.entry
+                        .try_lock()
+                        .ok()
+                        .filter(|e| e.last_used.elapsed() >= cfg.idle)
+                        .map(|e| (name.clone(), e.last_used))
+                })
+                .min_by_key(|(_, used)| *used);
+            let Some((name, _)) = idle else {
+                return Err(ServiceError::ResourceExhausted(format!(
+                    "{} sessions are open, none idle for {:?}",
+                    sessions.len(),
+                    cfg.idle
+                )));
+            };
+            tracing::info!(session = %name, "idle session dropped for a new one");
+            sessions.remove(&name);
+        }
+        let worker_id = format!("{}-{:010x}", open.name, self.inner.incarnation);
+        let session = EnvSession::new(
+            &worker_id,
+            open.num_envs,
+            cfg.obs_dim,
+            cfg.act_dim,
+            open.mode,
+        )?;
+        let seed = cfg.seed ^ fnv1a(open.name.as_bytes());
+        let entry = Arc::new(tokio::sync::Mutex::new(Entry {
+            session,
+            cache: PolicyCache::default(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            last_used: Instant::now(),
+        }));
+        sessions.insert(
+            open.name.clone(),
+            Held {
+                open: open.clone(),
+                entry: entry.clone(),
+            },
+        );
+        tracing::info!(session = %open.name, envs = open.num_envs, mode = ?open.mode, "session opened");
+        Ok(entry)
+    }
+
+    /// Answers `tick` of the session `open` names: the student's proposals
+    /// from the newest policy, the arbiter's decisions (train mode) or the
+    /// student's deterministic actions (test mode), and what the tick completed.
+    /// Ticks of one session are answered one at a time, in order.
+    ///
+    /// # Errors
+    /// As [`EnvSession::plan`] and the session lookup; the arbiter's errors
+    /// (the tick is not applied and may be sent again).
+    pub async fn tick(&self, open: &SessionOpen, tick: Tick) -> Result<TickReply> {
+        let entry = self.entry(open)?;
+        let mut entry = entry.lock().await;
+        entry.last_used = Instant::now();
+        let worker_id = entry.session.worker_id().to_string();
+        let policy = self.inner.policy.borrow().clone();
+        let plan = match entry.session.plan(tick)? {
+            Planned::Repeat(answer) => {
+                return Ok(TickReply {
+                    answer,
+                    output: TickOutput::default(),
+                    policy_version: policy.version,
+                    warmup: false,
+                    worker_id,
+                });
+            }
+            Planned::New(plan) => plan,
+        };
+        let (proposals, decisions, warmup) = match entry.session.mode() {
+            EnvMode::Train => self.decide(&mut entry, &policy, &plan).await?,
+            EnvMode::Test => {
+                let (n, ad) = (plan.batch(), self.inner.config.act_dim);
+                let mut actions = vec![0.0; n * ad];
+                let Entry { cache, .. } = &mut *entry;
+                policy
+                    .actor
+                    .deterministic(&plan.obs, n, cache, &mut actions);
+                let decisions = actions
+                    .chunks_exact(ad)
+                    .map(|a| ArbiterDecision {
+                        action: a.to_vec(),
+                        teacher_action: Vec::new(),
+                        decision: Decision::plain(false, Branch::Student),
+                        warmup: false,
+                        fallback: false,
+                    })
+                    .collect();
+                (actions, decisions, false)
+            }
+        };
+        let (answer, output) = entry.session.apply(plan, &proposals, &decisions)?;
+        Ok(TickReply {
+            answer,
+            output,
+            policy_version: policy.version,
+            warmup,
+            worker_id,
+        })
+    }
+
+    /// The student's sampled proposals on the plan's states and the arbiter's decisions there.
+    async fn decide(
+        &self,
+        entry: &mut Entry,
+        policy: &StudentPolicy,
+        plan: &TickPlan,
+    ) -> Result<(Vec<f32>, Vec<ArbiterDecision>, bool)> {
+        let n = plan.batch();
+        let Entry { cache, rng, .. } = entry;
+        policy.actor.sample(&plan.obs, n, cache, rng);
+        let proposals = cache.action().to_vec();
+        let k = self.inner.config.student_samples;
+        let student_samples = (k > 0).then(|| {
+            let mut out = Vec::new();
+            policy.actor.sample_k(&plan.obs, n, k, cache, rng, &mut out);
+            out
+        });
+        let outcome = self
+            .inner
+            .arbiter
+            .decide(DecideQuery {
+                batch: n,
+                obs: plan.obs.clone(),
+                student_action: proposals.clone(),
+                student_samples,
+                episode_step: plan.episode_step.clone(),
+                teacher_action: plan.teacher_action.clone(),
+                env_steps: true,
+                ..DecideQuery::default()
+            })
+            .await?;
+        Ok((proposals, outcome.decisions, outcome.warmup))
+    }
+}
+
+/// FNV-1a of `bytes`: a stable seed per session name (std's hasher is seeded per process).
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    })
+}

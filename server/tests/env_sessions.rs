@@ -1,0 +1,295 @@
+//! Remote env sessions against a real arbiter thread: a client that brings its
+//! own teacher drives two envs through ticks; the warmup's takeovers, seqs and
+//! `takeover(s')` come out as a sim worker's would; a reconnect that repeats
+//! the last tick gets the same answer; sessions are bounded; test sessions act
+//! deterministically and store nothing.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tokio::sync::watch;
+use ts2c_core::{EnsembleConfig, PolicyConfig, SquashedGaussian};
+use ts2c_server::ServiceError;
+use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig};
+use ts2c_server::roles::env_session::{EnvItem, EnvMode, EnvReport, Tick};
+use ts2c_server::service::{
+    ArbiterHandle, EnvSessions, EnvSessionsConfig, SessionOpen, StudentPolicy,
+};
+
+fn sessions(max_sessions: usize) -> EnvSessions {
+    let arbiter = Arbiter::new(
+        ArbiterConfig {
+            obs_dim: 3,
+            act_dim: 1,
+            ensemble: EnsembleConfig {
+                members: 2,
+                hidden: vec![8],
+                batch_size: 4,
+                ..EnsembleConfig::default()
+            },
+            warmup_steps: 4,
+            warmup_noise_std: 0.0,
+            replay_capacity: 64,
+            ..ArbiterConfig::default()
+        },
+        None,
+    )
+    .unwrap();
+    let arbiter = ArbiterHandle::spawn(arbiter, Duration::from_secs(5)).unwrap();
+    let actor = SquashedGaussian::new(
+        3,
+        1,
+        &[8],
+        PolicyConfig::default(),
+        &mut ChaCha8Rng::seed_from_u64(1),
+    )
+    .unwrap();
+    let (_tx, policy) = watch::channel(StudentPolicy {
+        version: 3,
+        actor: Arc::new(actor),
+    });
+    EnvSessions::new(
+        arbiter,
+        policy,
+        EnvSessionsConfig {
+            obs_dim: 3,
+            act_dim: 1,
+            max_sessions,
+            idle: Duration::from_secs(3600),
+            ..EnvSessionsConfig::default()
+        },
+    )
+    .unwrap()
+}
+
+fn open(name: &str, num_envs: usize, mode: EnvMode) -> SessionOpen {
+    SessionOpen {
+        name: name.into(),
+        num_envs,
+        mode,
+    }
+}
+
+fn item(env_id: u32, report: EnvReport, teacher: Option<f32>) -> EnvItem {
+    EnvItem {
+        env_id,
+        report,
+        teacher_action: teacher.map(|a| vec![a]),
+    }
+}
+
+fn step(x: f32, end: bool) -> EnvReport {
+    EnvReport::Step {
+        next_obs: vec![x, 0.0, 1.0],
+        reward: 1.0,
+        cost: 0.0,
+        terminated: end,
+        truncated: false,
+        reset_obs: None,
+    }
+}
+
+fn reset(x: f32) -> EnvReport {
+    EnvReport::Reset {
+        obs: vec![x, 0.0, 1.0],
+    }
+}
+
+#[tokio::test]
+async fn a_clients_envs_make_a_workers_transitions_under_the_arbiters_decisions() {
+    let s = sessions(4);
+    let o = open("gym-pendulum", 2, EnvMode::Train);
+    let first = s
+        .tick(
+            &o,
+            Tick {
+                tick: 1,
+                items: vec![
+                    item(0, reset(0.0), Some(0.5)),
+                    item(1, reset(1.0), Some(0.5)),
+                ],
+            },
+        )
+        .await
+        .unwrap();
+    // Warmup (4 env steps): the client's teacher drives, exactly (no noise).
+    assert!(first.warmup);
+    assert_eq!(first.policy_version, 3);
+    for env in &first.answer.envs {
+        let d = env.decision.as_ref().unwrap();
+        assert!(d.decision.takeover && d.action == vec![0.5], "{d:?}");
+        assert_eq!(env.student_action.len(), 1);
+    }
+    let mut stored = Vec::new();
+    let mut ticks = 1;
+    for k in 0..4 {
+        ticks += 1;
+        let end = k == 3;
+        let r = s
+            .tick(
+                &o,
+                Tick {
+                    tick: ticks,
+                    items: vec![
+                        item(0, step(k as f32, end), (!end).then_some(0.5)),
+                        item(1, step(k as f32, false), Some(0.5)),
+                    ],
+                },
+            )
+            .await
+            .unwrap();
+        stored.extend(r.output.transitions);
+        assert_eq!(r.worker_id, first.worker_id);
+    }
+    let seqs: Vec<_> = stored.iter().map(|t| (t.env_id, t.seq)).collect();
+    assert_eq!(
+        seqs,
+        vec![
+            (0, 0),
+            (1, 0),
+            (0, 1),
+            (1, 1),
+            (0, 2),
+            (1, 2),
+            (0, 3),
+            (1, 3)
+        ]
+    );
+    assert!(
+        stored
+            .iter()
+            .all(|t| t.worker_id.starts_with("gym-pendulum-"))
+    );
+    // In warmup the teacher drives by the schedule, not because the rule intervened.
+    // (seq 0's s' was decided in warmup; seq 1 was taken in warmup, its s' after.)
+    assert!(stored[..2].iter().all(|t| t.takeover && !t.takeover_next));
+    assert!(stored[2..4].iter().all(|t| t.takeover));
+    assert!(stored[6].terminated);
+
+    // A reconnect sends the last tick again: the same answer, nothing stored twice.
+    let again = s
+        .tick(
+            &o,
+            Tick {
+                tick: ticks,
+                items: vec![
+                    item(0, step(3.0, true), None),
+                    item(1, step(3.0, false), Some(0.5)),
+                ],
+            },
+        )
+        .await
+        .unwrap();
+    assert!(again.output.transitions.is_empty());
+    let err = s
+        .tick(
+            &o,
+            Tick {
+                tick: ticks + 1,
+                items: vec![item(0, step(3.0, false), None)],
+            },
+        )
+        .await
+        .unwrap_err();
+    assert!(matches!(err, ServiceError::FailedPrecondition(_)), "{err}");
+    // The same name with another shape is refused; the session goes on.
+    let err = s
+        .tick(
+            &open("gym-pendulum", 3, EnvMode::Train),
+            Tick {
+                tick: 1,
+                items: vec![],
+            },
+        )
+        .await
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("has 2 envs in Train mode, not 3"),
+        "{err}"
+    );
+    let r = s
+        .tick(
+            &o,
+            Tick {
+                tick: ticks + 1,
+                items: vec![item(0, reset(0.0), Some(0.5))],
+            },
+        )
+        .await
+        .unwrap();
+    assert!(r.answer.envs[0].decision.is_some());
+}
+
+#[tokio::test]
+async fn test_sessions_act_deterministically_and_sessions_are_bounded() {
+    let s = sessions(1);
+    let o = open("eval", 1, EnvMode::Test);
+    let a = s
+        .tick(
+            &o,
+            Tick {
+                tick: 1,
+                items: vec![item(0, reset(0.3), None)],
+            },
+        )
+        .await
+        .unwrap();
+    let b = s
+        .tick(
+            &o,
+            Tick {
+                tick: 2,
+                items: vec![item(0, step(0.3, false), None)],
+            },
+        )
+        .await
+        .unwrap();
+    let (da, db) = (
+        a.answer.envs[0].decision.as_ref().unwrap(),
+        b.answer.envs[0].decision.as_ref().unwrap(),
+    );
+    assert_eq!(
+        da.action, db.action,
+        "the same state, the same deterministic action"
+    );
+    assert!(!da.decision.takeover && da.teacher_action.is_empty());
+    let c = s
+        .tick(
+            &o,
+            Tick {
+                tick: 3,
+                items: vec![item(0, step(0.3, true), None)],
+            },
+        )
+        .await
+        .unwrap();
+    assert!(c.output.transitions.is_empty() && b.output.transitions.is_empty());
+    assert_eq!(c.output.episodes.len(), 1);
+    assert_eq!(c.output.episodes[0].length, 2);
+
+    let err = s
+        .tick(
+            &open("other", 1, EnvMode::Train),
+            Tick {
+                tick: 1,
+                items: vec![item(0, reset(0.0), Some(0.1))],
+            },
+        )
+        .await
+        .unwrap_err();
+    assert!(matches!(err, ServiceError::ResourceExhausted(_)), "{err}");
+    let err = s
+        .tick(
+            &open("bad/name", 1, EnvMode::Train),
+            Tick {
+                tick: 1,
+                items: vec![],
+            },
+        )
+        .await
+        .unwrap_err();
+    assert!(err.to_string().contains("session name"), "{err}");
+    assert_eq!(s.len(), 1);
+}
