@@ -60,6 +60,7 @@ fn sessions(max_sessions: usize) -> EnvSessions {
             idle: Duration::from_secs(3600),
             ..EnvSessionsConfig::default()
         },
+        None,
     )
     .unwrap()
 }

@@ -1,11 +1,12 @@
 //! gRPC front ends (tonic): thin adapters that decode, call a service handle,
-//! encode and map errors to a status ([`arbiter`], [`learner`], [`teacher`]);
+//! encode and map errors to a status ([`arbiter`], [`learner`], [`teacher`], [`env`]);
 //! one server per process with health and reflection (v1 and v1alpha) listing
 //! exactly the services it hosts.
 //!
 //! Adapters only: checks of outside input live in `wire`, state in `service`.
 
 mod arbiter;
+mod env;
 mod learner;
 mod teacher;
 
@@ -13,15 +14,17 @@ use std::net::SocketAddr;
 
 use tonic::server::NamedService;
 use ts2c_proto::v1::arbiter_server::ArbiterServer;
+use ts2c_proto::v1::env_server::EnvServer;
 use ts2c_proto::v1::learner_server::LearnerServer;
 use ts2c_proto::v1::teacher_server::TeacherServer;
 
 pub use arbiter::ArbiterGrpc;
+pub use env::EnvGrpc;
 pub use learner::LearnerGrpc;
 pub use teacher::TeacherGrpc;
 
 use crate::error::{Result, ServiceError};
-use crate::service::{ArbiterHandle, LearnerHandle, TeacherLink};
+use crate::service::{ArbiterHandle, EnvSessions, LearnerHandle, TeacherLink};
 use crate::stop::Stop;
 
 /// tonic's own decode limit, above ours (`wire::MAX_MESSAGE_BYTES`) so that
@@ -37,6 +40,8 @@ pub struct Services {
     pub learner: Option<LearnerHandle>,
     /// `ts2c.v1.Teacher`, where external teachers dial in.
     pub teacher: Option<TeacherLink>,
+    /// `ts2c.v1.Env`, where remote envs join the run (beside the arbiter).
+    pub env: Option<EnvSessions>,
 }
 
 impl Services {
@@ -46,6 +51,7 @@ impl Services {
             teacher: handle.teacher_link().cloned(),
             arbiter: Some(handle),
             learner: None,
+            env: None,
         }
     }
 
@@ -64,6 +70,9 @@ impl Services {
         }
         if self.teacher.is_some() {
             names.push(TeacherServer::<TeacherGrpc>::NAME);
+        }
+        if self.env.is_some() {
+            names.push(EnvServer::<EnvGrpc>::NAME);
         }
         names
     }
@@ -138,6 +147,9 @@ pub async fn serve(
     if services.teacher.is_some() {
         reporter.set_serving::<TeacherServer<TeacherGrpc>>().await;
     }
+    if services.env.is_some() {
+        reporter.set_serving::<EnvServer<EnvGrpc>>().await;
+    }
     let arbiter = services.arbiter.map(|handle| {
         ArbiterServer::new(ArbiterGrpc::new(handle, streams_end.clone()))
             .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
@@ -151,6 +163,11 @@ pub async fn serve(
     let teacher = services
         .teacher
         .map(|link| TeacherServer::new(TeacherGrpc::new(link, streams_end.clone())));
+    let env = services.env.map(|sessions| {
+        EnvServer::new(EnvGrpc::new(sessions, streams_end.clone()))
+            .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
+            .max_encoding_message_size(TRANSPORT_LIMIT_BYTES)
+    });
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
     // No per-request timeout: Teacher.Connect and DecideStream are long-lived
     // streams; unary calls are bounded by the services' own deadlines.
@@ -161,6 +178,7 @@ pub async fn serve(
         .add_optional_service(arbiter)
         .add_optional_service(learner)
         .add_optional_service(teacher)
+        .add_optional_service(env)
         .serve_with_incoming_shutdown(incoming, shutdown)
         .await
         .map_err(|e| ServiceError::Transport(e.to_string()))

@@ -206,6 +206,11 @@ impl EnvSession {
         self.last_tick
     }
 
+    /// Transitions the session has produced so far, every env together.
+    pub fn steps(&self) -> u64 {
+        self.streams.seqs().iter().sum()
+    }
+
     /// The sender id of the session's transitions.
     pub fn worker_id(&self) -> &str {
         self.streams.worker_id()

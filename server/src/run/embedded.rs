@@ -46,13 +46,16 @@ pub async fn train(
     let grpc = match assembly::grpc_address(cfg)? {
         None => None,
         Some(addr) => {
+            let env =
+                super::remote_envs::start(&session, cfg, arbiter.handle.clone(), &stop).await?;
             let services = Services {
                 learner: Some(learner.handle.clone()),
+                env: Some(env),
                 ..Services::arbiter(arbiter.handle.clone())
             };
             let (local, task) = assembly::start_grpc(addr, services, &stop).await?;
             progress(Progress::Line(&format!(
-                "gRPC on {local}: Arbiter, Learner, Teacher.Connect"
+                "gRPC on {local}: Arbiter, Learner, Teacher.Connect, Env.Run"
             )));
             Some(task)
         }

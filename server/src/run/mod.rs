@@ -1,5 +1,6 @@
 //! The loops that make a run, over zenoh: the arbiter's ([`arbiter`]), the
-//! learner's ([`learner`]) and the workers' ([`worker`]); the [`assembly`]
+//! learner's ([`learner`]), the workers' ([`worker`]) and the remote envs' sessions
+//! ([`remote_envs`]); the [`assembly`]
 //! that builds, restores, spawns and exposes each role, used by both the
 //! [`embedded`] run and the role processes; the [`recorder`] with its
 //! [`evaluate`]-ion and [`report`]; and the run [`config`] every role reads,
@@ -14,6 +15,7 @@ pub mod embedded;
 pub mod evaluate;
 pub mod learner;
 pub mod recorder;
+pub mod remote_envs;
 pub mod report;
 pub mod worker;
 

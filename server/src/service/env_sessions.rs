@@ -67,6 +67,19 @@ impl Default for EnvSessionsConfig {
     }
 }
 
+/// A tick's output on its way to the learner and the recorder: the sessions
+/// wait for `done` before answering the tick, so a slow learner slows the clients.
+pub struct Publication {
+    /// The id the transitions carry.
+    pub worker_id: String,
+    /// What the tick produced.
+    pub output: TickOutput,
+    /// Transitions the session has produced so far (the episodes' step in the metrics).
+    pub steps: u64,
+    /// Answered once the transitions are published within the back-pressure bound.
+    pub done: tokio::sync::oneshot::Sender<Result<()>>,
+}
+
 /// How a client opens (or reopens) a session.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct SessionOpen {
@@ -118,10 +131,13 @@ struct Inner {
     config: EnvSessionsConfig,
     sessions: Mutex<HashMap<String, Held>>,
     incarnation: u64,
+    publisher: Option<tokio::sync::mpsc::Sender<Publication>>,
 }
 
 impl EnvSessions {
-    /// Sessions deciding with `arbiter` and proposing with the newest policy on `policy`.
+    /// Sessions deciding with `arbiter` and proposing with the newest policy on
+    /// `policy`; with a `publisher`, every tick's output goes there (and is
+    /// waited for) before the tick is answered.
     ///
     /// # Errors
     /// [`ServiceError::InvalidArgument`] when the config's shapes do not fit the policy.
@@ -129,6 +145,7 @@ impl EnvSessions {
         arbiter: ArbiterHandle,
         policy: watch::Receiver<StudentPolicy>,
         config: EnvSessionsConfig,
+        publisher: Option<tokio::sync::mpsc::Sender<Publication>>,
     ) -> Result<Self> {
         let actor = policy.borrow().actor.clone();
         if (actor.obs_dim(), actor.act_dim()) != (config.obs_dim, config.act_dim) {
@@ -152,8 +169,34 @@ impl EnvSessions {
                 config,
                 sessions: Mutex::new(HashMap::new()),
                 incarnation,
+                publisher,
             }),
         })
+    }
+
+    /// The run the sessions belong to (the arbiter's).
+    pub fn run_id(&self) -> &str {
+        self.inner.arbiter.run_id()
+    }
+
+    /// Opens the session `open` names, or finds it held (opened the same
+    /// way); returns its worker id and its last tick (0 for a new session),
+    /// where the client goes on from.
+    ///
+    /// # Errors
+    /// As the ticks' session lookup ([`EnvSessions::tick`]).
+    pub async fn open(&self, open: &SessionOpen) -> Result<(String, u64)> {
+        let entry = self.entry(open)?;
+        let entry = entry.lock().await;
+        Ok((
+            entry.session.worker_id().to_string(),
+            entry.session.last_tick(),
+        ))
+    }
+
+    /// The shapes and bounds of the sessions.
+    pub fn config(&self) -> &EnvSessionsConfig {
+        &self.inner.config
     }
 
     /// Sessions held now.
@@ -303,6 +346,23 @@ impl EnvSessions {
             }
         };
         let (answer, output) = entry.session.apply(plan, &proposals, &decisions)?;
+        if let Some(publisher) = &self.inner.publisher
+            && !(output.transitions.is_empty() && output.episodes.is_empty())
+        {
+            let (done, published) = tokio::sync::oneshot::channel();
+            let publication = Publication {
+                worker_id: worker_id.clone(),
+                output: TickOutput {
+                    transitions: output.transitions.clone(),
+                    episodes: output.episodes.clone(),
+                },
+                steps: entry.session.steps(),
+                done,
+            };
+            let gone = || ServiceError::Unavailable("the transitions' publisher stopped".into());
+            publisher.send(publication).await.map_err(|_| gone())?;
+            published.await.map_err(|_| gone())??;
+        }
         Ok(TickReply {
             answer,
             output,

@@ -17,7 +17,9 @@ pub(crate) mod thread;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 pub use arbiter::{ArbiterHandle, ArbiterStatus, DecideOutcome, ExternalTeacherConfig, ReplyFn};
-pub use env_sessions::{EnvSessions, EnvSessionsConfig, SessionOpen, StudentPolicy, TickReply};
+pub use env_sessions::{
+    EnvSessions, EnvSessionsConfig, Publication, SessionOpen, StudentPolicy, TickReply,
+};
 pub use learner::{LearnerHandle, LearnerStatus, PushAck};
 pub use teacher_link::{TeacherAsk, TeacherCounters, TeacherLink};
 pub use thread::QUEUE_DEPTH;

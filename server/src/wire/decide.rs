@@ -174,7 +174,8 @@ pub fn branch_name(branch: Branch) -> &'static str {
     }
 }
 
-fn decision(d: ArbiterDecision) -> pb::Decision {
+/// The wire form of one decision.
+pub fn decision(d: ArbiterDecision) -> pb::Decision {
     pb::Decision {
         reason: reason(&d).into(),
         takeover: d.decision.takeover,

@@ -1,6 +1,6 @@
 //! Every protobuf <-> domain conversion and every check of outside input, in
 //! one place: decide queries and answers ([`decide`]), transitions
-//! ([`transitions`]), the metrics payloads and their names ([`metrics`]),
+//! ([`transitions`]), remote env sessions ([`env`]), the metrics payloads and their names ([`metrics`]),
 //! policies and stats ([`status`]).
 //!
 //! What crosses here from outside is checked before it takes a queue slot:
@@ -8,6 +8,7 @@
 //! counted at the handle it was meant for. Nothing here does I/O.
 
 pub mod decide;
+pub mod env;
 pub mod metrics;
 pub mod status;
 pub mod transitions;

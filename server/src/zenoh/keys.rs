@@ -3,11 +3,11 @@
 //! | key | who puts / answers | payload |
 //! |---|---|---|
 //! | `ts2c/<run>/decide` | arbiter (queryable) | `DecideRequest` -> `DecideResponse` |
-//! | `ts2c/<run>/transitions` | workers | `PushTransitionsRequest` (named, numbered batches) |
+//! | `ts2c/<run>/transitions` | workers, remote env sessions | `PushTransitionsRequest` (named, numbered batches) |
 //! | `ts2c/<run>/acks/<worker>` | learner | `TransitionsAck` |
 //! | `ts2c/<run>/stored` | learner: what it stored, from any path; the arbiter's ensemble learns from it | `PushTransitionsRequest` |
 //! | `ts2c/<run>/policy` | learner (put on each new version, and queryable) | `Policy` |
-//! | `ts2c/<run>/metrics` | workers, recorder | `Metrics` |
+//! | `ts2c/<run>/metrics` | workers, remote env sessions, recorder | `Metrics` |
 //! | `ts2c/<run>/status/learner` | learner, every 100 ms | `LearnerStats` |
 
 /// The zenoh keys of one run.
@@ -20,6 +20,10 @@ impl Keys {
     /// The keys of run `run`.
     pub fn new(run: &str) -> Self {
         Self { run: run.into() }
+    }
+    /// The run these keys belong to.
+    pub fn run(&self) -> &str {
+        &self.run
     }
     /// The arbiter's decide queryable.
     pub fn decide(&self) -> String {

@@ -1,0 +1,249 @@
+//! `Env.Run` from outside, as a remote client uses it: native Pendulum envs
+//! stepped by the client through a session of a run's arbiter and learner
+//! (in process, over gRPC on loopback). Every step the client sends becomes
+//! exactly one stored transition, under the session's worker id; a client
+//! that reconnects and resends its last tick stores nothing twice; bad input
+//! ends the stream with a clear status and the session goes on when reopened.
+
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::Streaming;
+use ts2c_core::{EnsembleConfig, SacConfig};
+use ts2c_proto::v1 as pb;
+use ts2c_proto::v1::env_client::EnvClient;
+use ts2c_proto::v1::learner_client::LearnerClient;
+use ts2c_server::grpc::Services;
+use ts2c_server::run::{Task, TrainConfig, assembly, remote_envs};
+use ts2c_sim::{BatchedEnv, Pendulum, StepBatch};
+use ts2c_tests::channel;
+
+const RUN: &str = "remote-env";
+const ENVS: usize = 2;
+
+/// One stream of a session: requests out, replies in.
+struct Stream {
+    tx: mpsc::Sender<pb::EnvRequest>,
+    rx: Streaming<pb::EnvReply>,
+}
+
+impl Stream {
+    async fn open(ch: tonic::transport::Channel, session: &str) -> (Self, pb::EnvReply) {
+        let (tx, requests) = mpsc::channel(4);
+        tx.send(pb::EnvRequest {
+            body: Some(pb::env_request::Body::Open(pb::EnvOpen {
+                run_id: RUN.into(),
+                session: session.into(),
+                num_envs: ENVS as u32,
+                mode: pb::EnvMode::Train as i32,
+            })),
+        })
+        .await
+        .unwrap();
+        let mut rx = EnvClient::new(ch)
+            .run(ReceiverStream::new(requests))
+            .await
+            .unwrap()
+            .into_inner();
+        let opened = rx.message().await.unwrap().expect("the open's answer");
+        (Self { tx, rx }, opened)
+    }
+
+    async fn tick(
+        &mut self,
+        tick: u64,
+        envs: Vec<pb::EnvReport>,
+    ) -> Result<pb::EnvReply, tonic::Status> {
+        let req = pb::EnvRequest {
+            body: Some(pb::env_request::Body::Tick(pb::EnvTick { tick, envs })),
+        };
+        if self.tx.send(req).await.is_err() {
+            return Err(tonic::Status::cancelled("stream closed"));
+        }
+        match self.rx.message().await {
+            Ok(Some(reply)) => Ok(reply),
+            Ok(None) => Err(tonic::Status::cancelled("stream ended")),
+            Err(status) => Err(status),
+        }
+    }
+}
+
+/// The reports of every env after applying `reply`'s actions.
+fn step_envs(env: &mut Pendulum, reply: &pb::EnvReply, out: &mut StepBatch) -> Vec<pb::EnvReport> {
+    let unit: Vec<f32> = reply.envs.iter().flat_map(|e| e.action.clone()).collect();
+    let mut actions = vec![0.0; unit.len()];
+    env.action_space().from_unit(&unit, &mut actions);
+    env.step(&actions, out).unwrap();
+    (0..ENVS)
+        .map(|i| {
+            let ended = out.terminated[i] || out.truncated[i];
+            pb::EnvReport {
+                env_id: i as u32,
+                obs: out.next_obs[i * 3..(i + 1) * 3].to_vec(),
+                reward: out.reward[i],
+                cost: out.cost[i],
+                terminated: out.terminated[i],
+                truncated: out.truncated[i],
+                // The env reset itself: the next episode is answered in the same tick.
+                reset_obs: if ended {
+                    out.obs[i * 3..(i + 1) * 3].to_vec()
+                } else {
+                    Vec::new()
+                },
+                ..Default::default()
+            }
+        })
+        .collect()
+}
+
+async fn stored(learner: &mut LearnerClient<tonic::transport::Channel>, worker_id: &str) -> u64 {
+    let stats = learner
+        .stats(pb::StatsRequest { run_id: RUN.into() })
+        .await
+        .unwrap()
+        .into_inner();
+    stats.stored_by_worker.get(worker_id).copied().unwrap_or(0)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_remote_clients_steps_are_stored_once_each_across_reconnects_and_refusals() {
+    let runs = tempfile::tempdir().unwrap();
+    let cfg = TrainConfig {
+        name: RUN.into(),
+        runs_dir: runs.path().to_path_buf(),
+        task: Task::Pendulum,
+        teacher: "pendulum-mediocre".into(),
+        total_steps: 100_000,
+        num_envs: 2,
+        warmup_steps: 100,
+        sac: SacConfig {
+            hidden: vec![16],
+            batch_size: 32,
+            ..SacConfig::default()
+        },
+        ensemble: EnsembleConfig {
+            members: 2,
+            hidden: vec![16],
+            batch_size: 8,
+            ..EnsembleConfig::default()
+        },
+        learning_starts: Some(100),
+        grpc: "127.0.0.1:0".into(),
+        ..TrainConfig::default()
+    };
+    let session = ts2c_server::zenoh::open_session(&[], &[]).await.unwrap();
+    let (stop_all, stop) = ts2c_server::stop::stop_signal();
+    let arbiter = assembly::start_arbiter(&session, &cfg, false, &stop, &mut |_| {}).unwrap();
+    let learner = assembly::start_learner(&session, &cfg, false, &stop, &mut |_| {}).unwrap();
+    let env_sessions = remote_envs::start(&session, &cfg, arbiter.handle.clone(), &stop)
+        .await
+        .unwrap();
+    let services = Services {
+        learner: Some(learner.handle.clone()),
+        env: Some(env_sessions),
+        ..Services::arbiter(arbiter.handle.clone())
+    };
+    let (addr, _grpc) = assembly::start_grpc(([127, 0, 0, 1], 0).into(), services, &stop)
+        .await
+        .unwrap();
+    let ch = channel(addr).await;
+    let mut learner_client = LearnerClient::new(ch.clone());
+
+    let (mut stream, opened) = Stream::open(ch.clone(), "gym-client").await;
+    assert_eq!(opened.tick, 0, "a new session");
+    let worker_id = opened.worker_id.clone();
+    assert!(worker_id.starts_with("gym-client-"), "{worker_id}");
+    let mut env = Pendulum::new(ENVS).unwrap();
+    let mut obs = vec![0.0; ENVS * 3];
+    env.reset(7, &mut obs);
+    let resets = (0..ENVS)
+        .map(|i| pb::EnvReport {
+            env_id: i as u32,
+            reset: true,
+            obs: obs[i * 3..(i + 1) * 3].to_vec(),
+            ..Default::default()
+        })
+        .collect();
+    let mut reply = stream.tick(1, resets).await.unwrap();
+    assert!(reply.warmup, "the teacher drives in warmup");
+    let mut out = StepBatch::default();
+    let mut tick = 1;
+    // 250 steps per env: through warmup, past the first episodes' ends (200 steps).
+    for _ in 0..250 {
+        tick += 1;
+        let reports = step_envs(&mut env, &reply, &mut out);
+        reply = stream.tick(tick, reports).await.unwrap();
+        assert_eq!(reply.envs.len(), ENVS);
+        assert!(reply.envs.iter().all(|e| e.action.len() == 1));
+    }
+    assert!(!reply.warmup);
+    // Each step is complete once its s' is decided, in the tick that reports it.
+    let expected = 250 * ENVS as u64;
+    let start = std::time::Instant::now();
+    while stored(&mut learner_client, &worker_id).await < expected
+        && start.elapsed() < Duration::from_secs(20)
+    {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(stored(&mut learner_client, &worker_id).await, expected);
+
+    // The client loses its stream after sending a tick; it reopens and resends it.
+    tick += 1;
+    let reports = step_envs(&mut env, &reply, &mut out);
+    let first = stream.tick(tick, reports.clone()).await.unwrap();
+    drop(stream);
+    let (mut stream, reopened) = Stream::open(ch.clone(), "gym-client").await;
+    assert_eq!(
+        (reopened.tick, reopened.worker_id.as_str()),
+        (tick, worker_id.as_str())
+    );
+    let again = stream.tick(tick, reports).await.unwrap();
+    assert_eq!(again, first, "the same answer");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert_eq!(
+        stored(&mut learner_client, &worker_id).await,
+        expected + ENVS as u64,
+        "stored once"
+    );
+
+    // Bad input ends the stream with its status; reopened, the session goes on.
+    let mut bad = step_envs(&mut env, &first, &mut out);
+    let good = bad.clone();
+    bad[1].obs[2] = f32::NAN;
+    let status = stream.tick(tick + 1, bad).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status}");
+    assert!(
+        status.message().contains("env 1: next obs[2] is NaN"),
+        "{status}"
+    );
+    let (mut stream, _) = Stream::open(ch.clone(), "gym-client").await;
+    let status = stream.tick(tick + 5, good.clone()).await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::Aborted, "{status}");
+    assert!(status.message().contains("send tick"), "{status}");
+    let (mut stream, _) = Stream::open(ch.clone(), "gym-client").await;
+    stream.tick(tick + 1, good).await.unwrap();
+
+    // A session name that cannot name a worker is refused at the open.
+    let (tx, requests) = mpsc::channel(1);
+    tx.send(pb::EnvRequest {
+        body: Some(pb::env_request::Body::Open(pb::EnvOpen {
+            run_id: RUN.into(),
+            session: "gym/client".into(),
+            num_envs: 1,
+            mode: pb::EnvMode::Train as i32,
+        })),
+    })
+    .await
+    .unwrap();
+    let mut rx = EnvClient::new(ch)
+        .run(ReceiverStream::new(requests))
+        .await
+        .unwrap()
+        .into_inner();
+    let status = rx.message().await.unwrap_err();
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status}");
+    assert!(status.message().contains("session name"), "{status}");
+    stop_all.stop();
+    let _ = session.close().await;
+}
