@@ -1,0 +1,49 @@
+"""ts2c from Python: remote environments for a ts2c run.
+
+A gymnasium env trains a run's student under its teacher's guard::
+
+    import gymnasium as gym
+    import ts2c
+
+    env = gym.make("Pendulum-v1")
+    with ts2c.Session("127.0.0.1:50051", run_id="pendulum-ts2c", name="laptop") as s:
+        obs, _ = env.reset(seed=0)
+        action = s.reset(obs)
+        for _ in range(10_000):
+            obs, r, term, trunc, info = env.step(action.scaled(env.action_space.low, env.action_space.high))
+            if term or trunc:
+                first, _ = env.reset()
+                action = s.step(obs, r, term, trunc, reset_obs=first)
+            else:
+                action = s.step(obs, r, term, trunc)
+
+or, the same loop: ``ts2c.train(env, url, run_id, steps)``.
+"""
+
+from .errors import (
+    FailedPrecondition,
+    InvalidArgument,
+    NotFound,
+    OutOfOrder,
+    ResourceExhausted,
+    Ts2cError,
+    Unavailable,
+)
+from .gym import Episodes, run, train
+from .session import Action, Report, Session
+
+__all__ = [
+    "Action",
+    "Episodes",
+    "FailedPrecondition",
+    "InvalidArgument",
+    "NotFound",
+    "OutOfOrder",
+    "Report",
+    "ResourceExhausted",
+    "Session",
+    "Ts2cError",
+    "Unavailable",
+    "run",
+    "train",
+]

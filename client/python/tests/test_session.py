@@ -1,0 +1,147 @@
+"""ts2c.Session against a real ts2c server: gymnasium's Pendulum-v1 trains
+through it; a client killed mid-episode and restarted loses and duplicates
+nothing; bad input gets the server's status and the session goes on."""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import textwrap
+import time
+
+import grpc
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ts2c
+
+
+def test_gymnasium_pendulum_trains_through_a_session(server):
+    env = gym.make("Pendulum-v1")
+    with ts2c.Session(server.url, server.run_id, "gym-train") as session:
+        assert session.last_tick == 0 and session.worker_id.startswith("gym-train-")
+        first_version = None
+        episodes = ts2c.Episodes()
+        for _ in range(3):
+            if first_version is None:
+                episodes = ts2c.run(env, session, 200, seed=0)
+                first_version = session.policy_version
+            else:
+                episodes = ts2c.run(env, session, 400)
+        # 1000 env steps (5 episodes of 200), each stored once under the session's id.
+        assert server.wait_stored(session.worker_id, 1000) == 1000
+        assert session.policy_version > first_version, "the learner trained and published new policies"
+        assert not session.warmup
+    stats = server.stats()
+    assert stats.updates > 0 and stats.rejected == 0
+    assert (server.run_dir / "config.toml").exists()
+    assert all(len(r) for r in [episodes.returns]) and all(n == 200 for n in episodes.lengths)
+
+
+CLIENT = textwrap.dedent(
+    """
+    import sys, gymnasium as gym, ts2c
+    url, run, log = sys.argv[1:4]
+    env = gym.make("Pendulum-v1")
+    s = ts2c.Session(url, run, "gym-killed")
+    low, high = env.action_space.low, env.action_space.high
+    obs, _ = env.reset(seed=int(s.last_tick))
+    with open(log, "a") as f:
+        # Every report is logged (tick and steps in it) before it is sent.
+        f.write(f"{s.last_tick + 1} 0\\n"); f.flush()
+        a = s.reset(obs)
+        while True:
+            obs, r, term, trunc, _ = env.step(a.scaled(low, high))
+            f.write(f"{s.last_tick + 1} 1\\n"); f.flush()
+            if term or trunc:
+                first, _ = env.reset()
+                a = s.step(obs, r, term, trunc, reset_obs=first)
+            else:
+                a = s.step(obs, r, term, trunc)
+    """
+)
+
+
+def test_a_client_killed_mid_episode_and_restarted_loses_and_duplicates_nothing(server, python, tmp_path):
+    script = tmp_path / "client.py"
+    script.write_text(CLIENT)
+    log = tmp_path / "ticks.log"
+    for run_for in (3.0, 2.0):
+        client = subprocess.Popen([python, str(script), server.url, server.run_id, str(log)])
+        time.sleep(run_for)
+        assert client.poll() is None, "the client runs until killed"
+        client.send_signal(signal.SIGKILL)
+        client.wait()
+    # The restarted session resumes where the server stands: the ticks it applied.
+    with ts2c.Session(server.url, server.run_id, "gym-killed") as session:
+        applied = session.last_tick
+        worker_id = session.worker_id
+    steps = {}
+    for line in log.read_text().split("\n"):
+        if line:
+            tick, n = map(int, line.split())
+            steps[tick] = n  # a tick the killed client logged but never sent is sent again
+    sent = sum(n for tick, n in steps.items() if tick <= applied)
+    assert sent > 100, f"the clients stepped ({sent} steps in {applied} ticks)"
+    assert server.wait_stored(worker_id, sent) == sent
+    time.sleep(0.5)
+    assert server.stored(worker_id) == sent, "nothing twice"
+
+
+def test_bad_input_gets_the_servers_status_and_the_session_goes_on(server):
+    with ts2c.Session(server.url, server.run_id, "gym-bad") as s:
+        cases = [
+            (lambda: s.step([0.0, 1.0, 0.0], 0.0, False, False), ts2c.FailedPrecondition, "reset the env first"),
+            (lambda: s.reset([0.0, 1.0]), ts2c.InvalidArgument, "env 0: obs has 2 values, expected 3"),
+            (lambda: s.reset([0.0, math.nan, 0.0]), ts2c.InvalidArgument, "env 0: obs[1] is NaN"),
+            (lambda: s.reset([1.0, 0.0, 0.0], env_id=3), ts2c.NotFound, "env 3 of a session of 1 envs"),
+            (
+                lambda: s.reset([1.0, 0.0, 0.0], teacher_action=[2.0]),
+                ts2c.InvalidArgument,
+                "teacher action[0] = 2 is outside [-1, 1]",
+            ),
+        ]
+        for call, error, message in cases:
+            with pytest.raises(error) as e:
+                call()
+            assert message in e.value.message, e.value
+            assert e.value.code == error.code
+        action = s.reset([1.0, 0.0, 0.0])
+        assert action.action.shape == (1,) and -1.0 <= action.action[0] <= 1.0
+        assert s.step([1.0, 0.0, 0.1], -0.5, False, False) is not None
+    with pytest.raises(ts2c.NotFound) as e:
+        ts2c.Session(server.url, "no-such-run", "gym-bad")
+    assert 'run "no-such-run"' in e.value.message
+    with pytest.raises(ts2c.InvalidArgument):
+        ts2c.Session(server.url, server.run_id, "gym bad name")
+
+
+def test_test_sessions_act_deterministically_and_store_nothing(server):
+    with ts2c.Session(server.url, server.run_id, "gym-eval", mode="test") as s:
+        a = s.reset([1.0, 0.0, 0.0])
+        b = s.step([1.0, 0.0, 0.0], -1.0, False, False)
+        assert b is not None and not a.takeover and a.reason == "student"
+        np.testing.assert_allclose(a.action, b.action)
+        assert s.step([1.0, 0.0, 0.0], -1.0, True, False) is None
+        time.sleep(0.3)
+        assert server.stored(s.worker_id) == 0
+    with pytest.raises(ValueError):
+        ts2c.Session(server.url, server.run_id, "x", mode="eval")
+
+
+def test_errors_carry_status_codes():
+    err = ts2c.errors.from_rpc_error(_FakeError(grpc.StatusCode.ABORTED, "tick 5 after tick 3: send tick 4"))
+    assert isinstance(err, ts2c.OutOfOrder) and "send tick 4" in str(err)
+
+
+class _FakeError(grpc.RpcError):
+    def __init__(self, code, details):
+        self._code, self._details = code, details
+
+    def code(self):
+        return self._code
+
+    def details(self):
+        return self._details

@@ -1,0 +1,48 @@
+//! The Python package's tests (`client/python/tests`, pytest) against this
+//! build's `ts2c`: gymnasium's Pendulum-v1 trained through `ts2c.Session`, a
+//! killed and restarted client, bad input, test sessions, the stubs against
+//! the schema. They need a Python with the package installed
+//! (`pip install ./client/python[test]`), named by `TS2C_PYTHON`; `.ci/run`
+//! makes that venv and sets `TS2C_REQUIRE_PYTHON=1`, so CI cannot skip them.
+
+use std::path::Path;
+use std::process::Command;
+
+#[test]
+fn the_python_package_passes_its_tests_against_this_server() {
+    let Some(python) = std::env::var_os("TS2C_PYTHON") else {
+        assert!(
+            std::env::var_os("TS2C_REQUIRE_PYTHON").is_none(),
+            "TS2C_REQUIRE_PYTHON is set but TS2C_PYTHON is not"
+        );
+        eprintln!(
+            "skipped: set TS2C_PYTHON to a Python with `pip install ./client/python[test]` (.ci/run does)"
+        );
+        return;
+    };
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let out = Command::new(python)
+        .args([
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "client/python/tests",
+        ])
+        .env("TS2C_BIN", env!("CARGO_BIN_EXE_ts2c"))
+        .current_dir(&root)
+        .output()
+        .expect("running pytest");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(out.status.success(), "pytest failed:\n{text}");
+    assert!(
+        !text.contains("skipped"),
+        "no Python test may skip here:\n{text}"
+    );
+    eprintln!("{text}");
+}
