@@ -17,7 +17,9 @@ A gymnasium env trains a run's student under its teacher's guard::
             else:
                 action = s.step(obs, r, term, trunc)
 
-or, the same loop: ``ts2c.train(env, url, run_id, steps)``.
+or, the same loop: ``ts2c.train(env, url, run_id, steps)``. An external teacher
+(a function of ``[batch, obs_dim]`` observations) guards the run with
+``ts2c.serve_teacher(fn, url)``.
 """
 
 from .errors import (
@@ -31,6 +33,7 @@ from .errors import (
 )
 from .gym import Episodes, run, train
 from .session import Action, Report, Session
+from .teacher import ServedTeacher, serve_teacher
 
 __all__ = [
     "Action",
@@ -41,9 +44,11 @@ __all__ = [
     "OutOfOrder",
     "Report",
     "ResourceExhausted",
+    "ServedTeacher",
     "Session",
     "Ts2cError",
     "Unavailable",
     "run",
+    "serve_teacher",
     "train",
 ]
