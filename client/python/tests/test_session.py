@@ -145,3 +145,23 @@ class _FakeError(grpc.RpcError):
 
     def details(self):
         return self._details
+
+
+def test_local_inference_equals_the_servers_to_1e_5(server):
+    local = ts2c.LocalPolicy(server.url, server.run_id, refresh_s=0.0)
+    assert local.policy is not None and local.policy.obs_dim == 3 and local.policy.act_dim == 1
+    rng = np.random.default_rng(0)
+    states = rng.uniform(-1.0, 1.0, size=(20, 3)).astype(np.float32)
+    with ts2c.Session(server.url, server.run_id, "local-check", num_envs=20, mode="test") as s:
+        # The learner publishes new versions as it trains: compare answers of one version.
+        for _ in range(50):
+            local.refresh(force=True)
+            actions = s.tick([ts2c.Report(i, states[i], reset=True) for i in range(20)])
+            if s.policy_version == local.version:
+                break
+        assert s.policy_version == local.version, (s.policy_version, local.version)
+    served = np.stack([a.action for a in actions])
+    np.testing.assert_allclose(local.policy.deterministic(states), served, atol=1e-5)
+    sampled = local.act(states, deterministic=False, rng=rng)
+    assert sampled.shape == (20, 1) and np.all(np.abs(sampled) <= 1.0)
+    local.close()

@@ -118,6 +118,9 @@ pub struct Learner {
     rng: ChaCha8Rng,
     counters: LearnerCounters,
     last_stats: SacStats,
+    /// The policy as published under its version: the weights of the update
+    /// that moved the version, so that one version always names one set of weights.
+    published: (u64, Vec<u8>),
 }
 
 impl Learner {
@@ -138,7 +141,9 @@ impl Learner {
             config.seed,
         )?;
         let store = ReplayStore::new(config.obs_dim, config.act_dim, config.replay_capacity)?;
+        let published = (0, policy_bytes(&sac, 0)?);
         Ok(Self {
+            published,
             batch: Batch::zeros(config.sac.batch_size, config.obs_dim, config.act_dim),
             rng: ChaCha8Rng::seed_from_u64(config.seed ^ 0x1ea5_0e55),
             sac,
@@ -294,20 +299,35 @@ impl Learner {
         self.counters.updates += 1;
         if self.counters.updates.is_multiple_of(self.config.sync_every) {
             self.counters.policy_version += 1;
+            self.publish()?;
             return Ok(true);
         }
         Ok(false)
     }
 
-    /// The current policy as safetensors bytes with its version.
+    /// Takes the current weights as the policy of the current version.
+    fn publish(&mut self) -> Result<()> {
+        let version = self.counters.policy_version;
+        self.published = (version, policy_bytes(&self.sac, version)?);
+        Ok(())
+    }
+
+    /// The policy of the current version as safetensors bytes, with the
+    /// version: the weights as they were when the version moved (training
+    /// goes on between versions; workers and clients act with these).
     ///
     /// # Errors
-    /// [`ServiceError::Core`] on a serialisation failure.
+    /// None today (the bytes are made when the version moves); kept for the handle's signature.
     pub fn policy(&self) -> Result<(u64, Vec<u8>)> {
-        let mut ck = self.sac.policy_checkpoint();
-        ck.set_meta("version", self.counters.policy_version);
-        Ok((self.counters.policy_version, ck.to_bytes()?))
+        Ok(self.published.clone())
     }
+}
+
+/// The student's policy as safetensors bytes tagged with `version`.
+fn policy_bytes(sac: &Sac<f32>, version: u64) -> Result<Vec<u8>> {
+    let mut ck = sac.policy_checkpoint();
+    ck.set_meta("version", version);
+    Ok(ck.to_bytes()?)
 }
 
 /// What a learner checkpoint holds besides the nets: its counters and, per
@@ -375,6 +395,67 @@ impl RoleCheckpoint for Learner {
             .into_iter()
             .map(|(w, e, s)| ((w, e), s))
             .collect();
-        Ok(())
+        // The restored weights are the version's from here on.
+        self.publish()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_policy_version_names_one_set_of_weights() {
+        let mut learner = Learner::new(LearnerConfig {
+            obs_dim: 2,
+            act_dim: 1,
+            sac: SacConfig {
+                hidden: vec![8],
+                batch_size: 4,
+                ..SacConfig::default()
+            },
+            replay_capacity: 64,
+            learning_starts: 0,
+            sync_every: 3,
+            ..LearnerConfig::default()
+        })
+        .unwrap();
+        let transitions = (0..16)
+            .map(|seq| OwnedTransition {
+                worker_id: "w".into(),
+                seq,
+                obs: vec![seq as f32 * 0.1, 1.0],
+                next_obs: vec![seq as f32 * 0.1 + 0.1, 1.0],
+                behavior_action: vec![0.5],
+                student_action: vec![0.5],
+                teacher_action: vec![0.5],
+                reward: 1.0,
+                ..OwnedTransition::default()
+            })
+            .collect();
+        learner.push(transitions).unwrap();
+        // The weights a policy's bytes carry, seen through its actions on fixed states.
+        let acts = |bytes: &[u8]| {
+            let ck = Checkpoint::from_bytes(bytes).unwrap();
+            let policy = ts2c_core::SquashedGaussian::<f32>::from_checkpoint(&ck).unwrap();
+            let mut out = vec![0.0; 3];
+            let obs = [0.1, 1.0, -0.5, 0.3, 2.0, -1.0];
+            policy.deterministic(&obs, 3, &mut ts2c_core::PolicyCache::default(), &mut out);
+            out
+        };
+        let v0 = learner.policy().unwrap();
+        assert!(!learner.update().unwrap() && !learner.update().unwrap());
+        let now = policy_bytes(&learner.sac, 0).unwrap();
+        assert_ne!(acts(&now), acts(&v0.1), "the updates changed the weights");
+        let served = learner.policy().unwrap();
+        assert_eq!(
+            (served.0, acts(&served.1)),
+            (0, acts(&v0.1)),
+            "version 0 serves its own weights"
+        );
+        assert!(learner.update().unwrap());
+        let v1 = learner.policy().unwrap();
+        assert_eq!(v1.0, 1);
+        assert_eq!(acts(&v1.1), acts(&policy_bytes(&learner.sac, 1).unwrap()));
     }
 }

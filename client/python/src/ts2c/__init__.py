@@ -32,6 +32,7 @@ from .errors import (
     Unavailable,
 )
 from .gym import Episodes, run, train
+from .policy import LocalPolicy, Policy
 from .session import Action, Report, Session
 from .teacher import ServedTeacher, serve_teacher
 
@@ -40,8 +41,10 @@ __all__ = [
     "Episodes",
     "FailedPrecondition",
     "InvalidArgument",
+    "LocalPolicy",
     "NotFound",
     "OutOfOrder",
+    "Policy",
     "Report",
     "ResourceExhausted",
     "ServedTeacher",
