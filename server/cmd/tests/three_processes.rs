@@ -1,6 +1,7 @@
 //! The embedded Pendulum run as three processes (`ts2c learner`, `ts2c arbiter`,
-//! `ts2c worker`) joined over zenoh on loopback; and a learner stopped by
-//! SIGTERM that checkpoints, is restarted, resumes, and loses nothing.
+//! `ts2c worker`) joined over zenoh on loopback; a learner stopped by
+//! SIGTERM that checkpoints, is restarted, resumes, and loses nothing; a worker
+//! killed and restarted that runs only the rest of its share.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -102,9 +103,13 @@ fn arbiter(config: &Path, ep: &Endpoints, logs: &Path) -> RoleProcess {
 }
 
 fn worker(config: &Path, ep: &Endpoints, logs: &Path) -> RoleProcess {
+    named_worker(config, ep, logs, "worker")
+}
+
+fn named_worker(config: &Path, ep: &Endpoints, logs: &Path, name: &str) -> RoleProcess {
     RoleProcess::start(
         env!("CARGO_BIN_EXE_ts2c"),
-        "worker",
+        name,
         &args(
             "worker",
             config,
@@ -265,6 +270,39 @@ fn a_learner_stopped_by_sigterm_resumes_and_loses_nothing() {
         "every transition stored exactly once across the restart"
     );
     assert_run_dir_complete(&tmp.path().join("runs").join("resume"), 3);
+}
+
+#[test]
+fn a_worker_killed_and_restarted_takes_only_the_rest_of_its_share() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = write_config(tmp.path(), "worker-restart", 1600);
+    let ep = endpoints();
+    let mut l = learner(&config, &ep, tmp.path(), "learner");
+    let mut a = arbiter(&config, &ep, tmp.path());
+    let mut w = worker(&config, &ep, tmp.path());
+    let csv = tmp.path().join("runs/worker-restart/metrics.csv");
+    wait_for_first_evaluation(&csv, &mut w);
+    w.child.kill().unwrap();
+    w.child.wait().unwrap();
+    let mut w2 = named_worker(&config, &ep, tmp.path(), "worker-2");
+    let worker_out = w2.expect_success(Duration::from_secs(240));
+    let report = l.expect_success(Duration::from_secs(60));
+    a.expect_success(Duration::from_secs(30));
+    let second = field(&worker_out, "steps");
+    assert!(
+        second > 0.0 && second < 1600.0,
+        "the rest of the share: {second}"
+    );
+    // What the killed worker published but the learner had not yet stored when its
+    // successor started (at most 4 unacked batches of one step of 2 envs) may be counted
+    // twice by the successor's share; nothing is stored twice and nothing is lost.
+    let stored = field(&report, "env_steps");
+    eprintln!("stored {stored}; the restarted worker ran {second} steps");
+    assert!(
+        (1600.0..=1608.0).contains(&stored),
+        "{stored} stored for 1600 steps (before the fix: the whole share again)"
+    );
+    assert_run_dir_complete(&tmp.path().join("runs").join("worker-restart"), 3);
 }
 
 #[test]
