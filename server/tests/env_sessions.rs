@@ -46,10 +46,10 @@ fn sessions(max_sessions: usize) -> EnvSessions {
         &mut ChaCha8Rng::seed_from_u64(1),
     )
     .unwrap();
-    let (_tx, policy) = watch::channel(StudentPolicy {
+    let (_tx, policy) = watch::channel(Some(StudentPolicy {
         version: 3,
         actor: Arc::new(actor),
-    });
+    }));
     EnvSessions::new(
         arbiter,
         policy,

@@ -7,6 +7,7 @@ use std::net::SocketAddr;
 use std::time::Duration;
 
 use tokio::sync::oneshot;
+use ts2c_proto::v1 as pb;
 use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig};
 use ts2c_server::service::{ArbiterHandle, LearnerHandle};
 
@@ -120,6 +121,64 @@ pub async fn start_learner(
         .await;
     });
     (addr, handle, stop)
+}
+
+/// One `Env.Run` stream of a session, as a remote client drives it: requests out, replies in.
+pub struct EnvStream {
+    tx: tokio::sync::mpsc::Sender<pb::EnvRequest>,
+    rx: tonic::Streaming<pb::EnvReply>,
+}
+
+impl EnvStream {
+    /// Opens session `session` of run `run` with `num_envs` train-mode envs;
+    /// returns the stream and the open's answer.
+    pub async fn open(
+        ch: tonic::transport::Channel,
+        run: &str,
+        session: &str,
+        num_envs: usize,
+    ) -> (Self, pb::EnvReply) {
+        let (tx, requests) = tokio::sync::mpsc::channel(4);
+        tx.send(pb::EnvRequest {
+            body: Some(pb::env_request::Body::Open(pb::EnvOpen {
+                run_id: run.into(),
+                session: session.into(),
+                num_envs: num_envs as u32,
+                mode: pb::EnvMode::Train as i32,
+            })),
+        })
+        .await
+        .unwrap();
+        let mut rx = ts2c_proto::v1::env_client::EnvClient::new(ch)
+            .run(tokio_stream::wrappers::ReceiverStream::new(requests))
+            .await
+            .unwrap()
+            .into_inner();
+        let opened = rx.message().await.unwrap().expect("the open's answer");
+        (Self { tx, rx }, opened)
+    }
+
+    /// Sends tick `tick` and waits for its answer (or the status that ended the stream).
+    ///
+    /// # Errors
+    /// The stream's status.
+    pub async fn tick(
+        &mut self,
+        tick: u64,
+        envs: Vec<pb::EnvReport>,
+    ) -> Result<pb::EnvReply, tonic::Status> {
+        let req = pb::EnvRequest {
+            body: Some(pb::env_request::Body::Tick(pb::EnvTick { tick, envs })),
+        };
+        if self.tx.send(req).await.is_err() {
+            return Err(tonic::Status::cancelled("stream closed"));
+        }
+        match self.rx.message().await {
+            Ok(Some(reply)) => Ok(reply),
+            Ok(None) => Err(tonic::Status::cancelled("stream ended")),
+            Err(status) => Err(status),
+        }
+    }
 }
 
 /// A gRPC channel to `addr`.

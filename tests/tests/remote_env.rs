@@ -9,7 +9,6 @@ use std::time::Duration;
 
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::Streaming;
 use ts2c_core::{EnsembleConfig, SacConfig};
 use ts2c_proto::v1 as pb;
 use ts2c_proto::v1::env_client::EnvClient;
@@ -17,57 +16,10 @@ use ts2c_proto::v1::learner_client::LearnerClient;
 use ts2c_server::grpc::Services;
 use ts2c_server::run::{Task, TrainConfig, assembly, remote_envs};
 use ts2c_sim::{BatchedEnv, Pendulum, StepBatch};
-use ts2c_tests::channel;
+use ts2c_tests::{EnvStream, channel};
 
 const RUN: &str = "remote-env";
 const ENVS: usize = 2;
-
-/// One stream of a session: requests out, replies in.
-struct Stream {
-    tx: mpsc::Sender<pb::EnvRequest>,
-    rx: Streaming<pb::EnvReply>,
-}
-
-impl Stream {
-    async fn open(ch: tonic::transport::Channel, session: &str) -> (Self, pb::EnvReply) {
-        let (tx, requests) = mpsc::channel(4);
-        tx.send(pb::EnvRequest {
-            body: Some(pb::env_request::Body::Open(pb::EnvOpen {
-                run_id: RUN.into(),
-                session: session.into(),
-                num_envs: ENVS as u32,
-                mode: pb::EnvMode::Train as i32,
-            })),
-        })
-        .await
-        .unwrap();
-        let mut rx = EnvClient::new(ch)
-            .run(ReceiverStream::new(requests))
-            .await
-            .unwrap()
-            .into_inner();
-        let opened = rx.message().await.unwrap().expect("the open's answer");
-        (Self { tx, rx }, opened)
-    }
-
-    async fn tick(
-        &mut self,
-        tick: u64,
-        envs: Vec<pb::EnvReport>,
-    ) -> Result<pb::EnvReply, tonic::Status> {
-        let req = pb::EnvRequest {
-            body: Some(pb::env_request::Body::Tick(pb::EnvTick { tick, envs })),
-        };
-        if self.tx.send(req).await.is_err() {
-            return Err(tonic::Status::cancelled("stream closed"));
-        }
-        match self.rx.message().await {
-            Ok(Some(reply)) => Ok(reply),
-            Ok(None) => Err(tonic::Status::cancelled("stream ended")),
-            Err(status) => Err(status),
-        }
-    }
-}
 
 /// The reports of every env after applying `reply`'s actions.
 fn step_envs(env: &mut Pendulum, reply: &pb::EnvReply, out: &mut StepBatch) -> Vec<pb::EnvReport> {
@@ -150,7 +102,7 @@ async fn a_remote_clients_steps_are_stored_once_each_across_reconnects_and_refus
     let ch = channel(addr).await;
     let mut learner_client = LearnerClient::new(ch.clone());
 
-    let (mut stream, opened) = Stream::open(ch.clone(), "gym-client").await;
+    let (mut stream, opened) = EnvStream::open(ch.clone(), RUN, "gym-client", ENVS).await;
     assert_eq!(opened.tick, 0, "a new session");
     let worker_id = opened.worker_id.clone();
     assert!(worker_id.starts_with("gym-client-"), "{worker_id}");
@@ -193,7 +145,7 @@ async fn a_remote_clients_steps_are_stored_once_each_across_reconnects_and_refus
     let reports = step_envs(&mut env, &reply, &mut out);
     let first = stream.tick(tick, reports.clone()).await.unwrap();
     drop(stream);
-    let (mut stream, reopened) = Stream::open(ch.clone(), "gym-client").await;
+    let (mut stream, reopened) = EnvStream::open(ch.clone(), RUN, "gym-client", ENVS).await;
     assert_eq!(
         (reopened.tick, reopened.worker_id.as_str()),
         (tick, worker_id.as_str())
@@ -217,11 +169,11 @@ async fn a_remote_clients_steps_are_stored_once_each_across_reconnects_and_refus
         status.message().contains("env 1: next obs[2] is NaN"),
         "{status}"
     );
-    let (mut stream, _) = Stream::open(ch.clone(), "gym-client").await;
+    let (mut stream, _) = EnvStream::open(ch.clone(), RUN, "gym-client", ENVS).await;
     let status = stream.tick(tick + 5, good.clone()).await.unwrap_err();
     assert_eq!(status.code(), tonic::Code::Aborted, "{status}");
     assert!(status.message().contains("send tick"), "{status}");
-    let (mut stream, _) = Stream::open(ch.clone(), "gym-client").await;
+    let (mut stream, _) = EnvStream::open(ch.clone(), RUN, "gym-client", ENVS).await;
     stream.tick(tick + 1, good).await.unwrap();
 
     // A session name that cannot name a worker is refused at the open.

@@ -10,7 +10,7 @@ use anyhow::Context;
 use clap::Args;
 use ts2c_server::grpc::Services;
 use ts2c_server::run::assembly::{self, joined};
-use ts2c_server::run::{Progress, recorder};
+use ts2c_server::run::{Progress, recorder, remote_envs};
 use ts2c_server::stop::stop_signal;
 
 use crate::cli::{self, ConfigArgs};
@@ -52,7 +52,7 @@ pub(crate) struct ArbiterArgs {
     /// from it: its ensemble, counters and warmup progress).
     #[arg(long)]
     fresh: bool,
-    /// Also serve gRPC (`Arbiter`, `Teacher.Connect`, health, reflection) here, e.g. `127.0.0.1:50051`.
+    /// Also serve gRPC (`Arbiter`, `Teacher.Connect`, `Env.Run`, health, reflection) here, e.g. `127.0.0.1:50051`.
     #[arg(long, value_name = "ADDR")]
     grpc: Option<std::net::SocketAddr>,
 }
@@ -124,7 +124,18 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
         let arbiter =
             assembly::start_arbiter(&session, &cfg, !args.fresh, &stop, &mut say("arbiter"))
                 .context("starting the arbiter")?;
-        let services = Services::arbiter(arbiter.handle.clone());
+        let env = match args.grpc {
+            Some(_) => Some(
+                remote_envs::start(&session, &cfg, arbiter.handle.clone(), &stop)
+                    .await
+                    .context("starting Env.Run")?,
+            ),
+            None => None,
+        };
+        let services = Services {
+            env,
+            ..Services::arbiter(arbiter.handle.clone())
+        };
         let grpc = serve_grpc(args.grpc, services, &stop, "arbiter").await?;
         eprintln!(
             "[ts2c arbiter] run {} on zenoh (listen {:?}, connect {:?})",

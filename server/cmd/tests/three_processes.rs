@@ -349,3 +349,131 @@ fn an_arbiter_stopped_by_sigterm_resumes_without_a_second_warmup() {
         "the ensemble trained in the first warmup only: {updates} updates"
     );
 }
+
+/// A remote client drives Pendulum envs through `Env.Run` on the arbiter process
+/// (`ts2c arbiter --grpc`) of a three-process run: its steps reach the learner
+/// process, each stored once under the session's id.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_arbiter_process_hosts_remote_envs() {
+    use ts2c_proto::v1 as pb;
+    use ts2c_sim::{BatchedEnv, Pendulum, StepBatch};
+
+    let tmp = tempfile::tempdir().unwrap();
+    // Long enough that the run does not end while the client steps.
+    let config = write_config(tmp.path(), "remote", 100_000);
+    let ep = endpoints();
+    let port = |_| ts2c_server::zenoh::free_loopback_port().expect("free port");
+    let (arbiter_grpc, learner_grpc) = (
+        format!("127.0.0.1:{}", port(0)),
+        format!("127.0.0.1:{}", port(1)),
+    );
+    let bin = env!("CARGO_BIN_EXE_ts2c");
+    let l = RoleProcess::start(
+        bin,
+        "learner",
+        &args(
+            "learner",
+            &config,
+            &["--listen", &ep.learner, "--grpc", &learner_grpc],
+        ),
+        tmp.path(),
+    );
+    let a = RoleProcess::start(
+        bin,
+        "arbiter",
+        &args(
+            "arbiter",
+            &config,
+            &[
+                "--listen",
+                &ep.arbiter,
+                "--connect",
+                &ep.learner,
+                "--grpc",
+                &arbiter_grpc,
+            ],
+        ),
+        tmp.path(),
+    );
+    let _w = worker(&config, &ep, tmp.path());
+
+    let connect = |addr: String| async move {
+        let start = Instant::now();
+        loop {
+            let endpoint =
+                tonic::transport::Endpoint::from_shared(format!("http://{addr}")).unwrap();
+            match endpoint.connect().await {
+                Ok(ch) => break ch,
+                Err(e) => {
+                    assert!(start.elapsed() < Duration::from_secs(60), "{addr}: {e}");
+                    tokio::time::sleep(Duration::from_millis(100)).await;
+                }
+            }
+        }
+    };
+    let ch = connect(arbiter_grpc).await;
+    // The sessions answer UNAVAILABLE until the learner's first policy arrives.
+    let start = Instant::now();
+    let (mut stream, opened) = ts2c_tests::EnvStream::open(ch.clone(), "remote", "py-far", 1).await;
+    let mut env = Pendulum::new(1).unwrap();
+    let mut obs = vec![0.0; 3];
+    env.reset(3, &mut obs);
+    let reset = pb::EnvReport {
+        env_id: 0,
+        reset: true,
+        obs: obs.clone(),
+        ..Default::default()
+    };
+    let mut reply = loop {
+        match stream.tick(1, vec![reset.clone()]).await {
+            Ok(r) => break r,
+            Err(s) if s.code() == tonic::Code::Unavailable => {
+                assert!(start.elapsed() < Duration::from_secs(60), "{s}");
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                stream = ts2c_tests::EnvStream::open(ch.clone(), "remote", "py-far", 1)
+                    .await
+                    .0;
+            }
+            Err(s) => panic!("{s}"),
+        }
+    };
+    let mut out = StepBatch::default();
+    for tick in 2..=101 {
+        let unit = reply.envs[0].action.clone();
+        let mut action = vec![0.0; 1];
+        env.action_space().from_unit(&unit, &mut action);
+        env.step(&action, &mut out).unwrap();
+        let report = pb::EnvReport {
+            env_id: 0,
+            obs: out.next_obs.clone(),
+            reward: out.reward[0],
+            terminated: out.terminated[0],
+            truncated: out.truncated[0],
+            ..Default::default()
+        };
+        reply = stream.tick(tick, vec![report]).await.unwrap();
+    }
+    let mut learner =
+        ts2c_proto::v1::learner_client::LearnerClient::new(connect(learner_grpc).await);
+    let start = Instant::now();
+    let stored = loop {
+        let stats = learner
+            .stats(pb::StatsRequest {
+                run_id: "remote".into(),
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let n = stats
+            .stored_by_worker
+            .get(&opened.worker_id)
+            .copied()
+            .unwrap_or(0);
+        if n >= 100 || start.elapsed() > Duration::from_secs(20) {
+            break n;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!(stored, 100, "the client's 100 steps, each stored once");
+    drop((l, a));
+}

@@ -27,12 +27,12 @@ use crate::zenoh::pubsub::{
 const PUBLICATION_QUEUE: usize = 64;
 
 /// Starts the sessions of run `cfg` on `session`: fetches the learner's
-/// policy, follows its new versions and publishes the sessions' output,
+/// policy (in the background: the sessions answer UNAVAILABLE until it
+/// comes), follows its new versions and publishes the sessions' output,
 /// until `stop` fires.
 ///
 /// # Errors
-/// [`ServiceError::Unavailable`] when no learner answers for its policy;
-/// config and policy errors.
+/// [`ServiceError::Transport`] when a key cannot be subscribed; config errors.
 pub async fn start(
     session: &zenoh::Session,
     cfg: &TrainConfig,
@@ -40,11 +40,7 @@ pub async fn start(
     stop: &Stop,
 ) -> Result<EnvSessions> {
     let keys = Keys::new(&cfg.name);
-    let initial = fetch_policy(session, &keys).await?;
-    let (policy_tx, policy) = watch::channel(StudentPolicy {
-        version: initial.version,
-        actor: Arc::new(wire::status::decode_policy(&initial)?),
-    });
+    let (policy_tx, policy) = watch::channel(None);
     let (obs_dim, act_dim) = cfg.task.dims();
     let (publisher, publications) = mpsc::channel(PUBLICATION_QUEUE);
     let sessions = EnvSessions::new(
@@ -60,7 +56,13 @@ pub async fn start(
         Some(publisher),
     )?;
     let policies = subscribe_latest(session, &keys.policy()).await?;
-    tokio::spawn(follow_policy(policies, policy_tx, stop.clone()));
+    tokio::spawn(follow_policy(
+        session.clone(),
+        keys.clone(),
+        policies,
+        policy_tx,
+        stop.clone(),
+    ));
     let resend_after = Duration::from_secs_f64(cfg.resend_after_s.max(0.001));
     tokio::spawn(publish_outputs(
         session.clone(),
@@ -72,14 +74,34 @@ pub async fn start(
     Ok(sessions)
 }
 
-/// Hands every new policy version the learner publishes to the sessions.
+/// Fetches the learner's current policy, then hands every newer version it
+/// publishes to the sessions.
 async fn follow_policy(
+    session: zenoh::Session,
+    keys: Keys,
     policies: crate::zenoh::pubsub::LatestSubscriber,
-    tx: watch::Sender<StudentPolicy>,
+    tx: watch::Sender<Option<StudentPolicy>>,
     stop: Stop,
 ) {
     let stopped = stop.wait();
     tokio::pin!(stopped);
+    let initial = tokio::select! {
+        p = fetch_policy(&session, &keys) => p,
+        () = &mut stopped => return,
+    };
+    match initial.and_then(|p| {
+        Ok(StudentPolicy {
+            version: p.version,
+            actor: Arc::new(wire::status::decode_policy(&p)?),
+        })
+    }) {
+        Ok(policy) => {
+            tx.send_replace(Some(policy));
+        }
+        Err(e) => {
+            tracing::warn!(error = %e, "no initial policy for the env sessions; waiting for a published one")
+        }
+    }
     loop {
         let sample = tokio::select! {
             s = policies.recv_async() => match s {
@@ -89,7 +111,8 @@ async fn follow_policy(
             () = &mut stopped => break,
         };
         let taken = decode::<pb::Policy>(&sample, "Policy").and_then(|p| {
-            if p.safetensors.is_empty() || p.version <= tx.borrow().version {
+            let held = tx.borrow().as_ref().map(|h| h.version);
+            if p.safetensors.is_empty() || held.is_some_and(|v| p.version <= v) {
                 return Ok(None);
             }
             Ok(Some(StudentPolicy {
@@ -99,7 +122,7 @@ async fn follow_policy(
         });
         match taken {
             Ok(Some(policy)) => {
-                tx.send_replace(policy);
+                tx.send_replace(Some(policy));
             }
             Ok(None) => {}
             Err(e) => tracing::warn!(error = %e, "published policy not used by the env sessions"),

@@ -127,7 +127,7 @@ pub struct EnvSessions {
 
 struct Inner {
     arbiter: ArbiterHandle,
-    policy: watch::Receiver<StudentPolicy>,
+    policy: watch::Receiver<Option<StudentPolicy>>,
     config: EnvSessionsConfig,
     sessions: Mutex<HashMap<String, Held>>,
     incarnation: u64,
@@ -136,25 +136,23 @@ struct Inner {
 
 impl EnvSessions {
     /// Sessions deciding with `arbiter` and proposing with the newest policy on
-    /// `policy`; with a `publisher`, every tick's output goes there (and is
-    /// waited for) before the tick is answered.
+    /// `policy` (ticks are answered UNAVAILABLE until there is one); with a
+    /// `publisher`, every tick's output goes there (and is waited for) before
+    /// the tick is answered.
     ///
     /// # Errors
-    /// [`ServiceError::InvalidArgument`] when the config's shapes do not fit the policy.
+    /// [`ServiceError::InvalidArgument`] when the config's shapes do not fit the arbiter's.
     pub fn new(
         arbiter: ArbiterHandle,
-        policy: watch::Receiver<StudentPolicy>,
+        policy: watch::Receiver<Option<StudentPolicy>>,
         config: EnvSessionsConfig,
         publisher: Option<tokio::sync::mpsc::Sender<Publication>>,
     ) -> Result<Self> {
-        let actor = policy.borrow().actor.clone();
-        if (actor.obs_dim(), actor.act_dim()) != (config.obs_dim, config.act_dim) {
+        let limits = arbiter.limits();
+        if (limits.obs_dim, limits.act_dim) != (config.obs_dim, config.act_dim) {
             return Err(ServiceError::InvalidArgument(format!(
-                "sessions for obs {} / act {}, the policy has {} / {}",
-                config.obs_dim,
-                config.act_dim,
-                actor.obs_dim(),
-                actor.act_dim()
+                "sessions for obs {} / act {}, the arbiter decides obs {} / act {}",
+                config.obs_dim, config.act_dim, limits.obs_dim, limits.act_dim
             )));
         }
         // Names this process's sessions apart from an earlier process's: their
@@ -310,7 +308,11 @@ impl EnvSessions {
         let mut entry = entry.lock().await;
         entry.last_used = Instant::now();
         let worker_id = entry.session.worker_id().to_string();
-        let policy = self.inner.policy.borrow().clone();
+        let Some(policy) = self.inner.policy.borrow().clone() else {
+            return Err(ServiceError::Unavailable(
+                "no policy from the learner yet; send the tick again".into(),
+            ));
+        };
         let plan = match entry.session.plan(tick)? {
             Planned::Repeat(answer) => {
                 return Ok(TickReply {
