@@ -41,7 +41,7 @@ def free_port() -> int:
 class Server:
     """A running `ts2c train` and how to reach it."""
 
-    def __init__(self, tmp: Path, name: str):
+    def __init__(self, tmp: Path, name: str, settings: dict | None = None, binary: str | None = None):
         self.run_id = name
         self.port = free_port()
         self.url = f"127.0.0.1:{self.port}"
@@ -60,8 +60,9 @@ class Server:
             "ensemble.members": 2,
             "ensemble.hidden": "[32]",
             "ensemble.batch_size": 32,
+            **(settings or {}),
         }
-        args = [ts2c_binary(), "train", "--config", str(ROOT / "deploy/configs/pendulum-ts2c.toml")]
+        args = [binary or ts2c_binary(), "train", "--config", str(ROOT / "deploy/configs/pendulum-ts2c.toml")]
         for key, value in settings.items():
             args += ["--set", f"{key}={value}"]
         self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, cwd=ROOT)
