@@ -520,7 +520,11 @@ mod tests {
         match session.plan(tick)? {
             Planned::Repeat(answer) => Ok((answer, TickOutput::default())),
             Planned::New(plan) => {
-                let (proposals, decisions) = decide(&plan);
+                let (proposals, mut decisions) = decide(&plan);
+                if session.mode() == EnvMode::Test {
+                    // Test episodes have no teacher.
+                    decisions.iter_mut().for_each(|d| d.teacher_action.clear());
+                }
                 session.apply(plan, &proposals, &decisions)
             }
         }
@@ -718,6 +722,15 @@ mod tests {
     #[test]
     fn test_sessions_score_episodes_and_store_nothing() {
         let mut s = EnvSession::new("py-eval", 1, 2, 1, EnvMode::Test).unwrap();
+        let Planned::New(plan) = s.plan(tick(1, vec![reset(0, &[1.0, 0.0])])).unwrap() else {
+            panic!("a new tick")
+        };
+        let (proposals, decisions) = decide(&plan);
+        let err = s.apply(plan, &proposals, &decisions).unwrap_err();
+        assert!(
+            matches!(err, ServiceError::Internal(_)),
+            "a teacher in a test session: {err}"
+        );
         run(&mut s, tick(1, vec![reset(0, &[1.0, 0.0])])).unwrap();
         run(&mut s, tick(2, vec![step(0, [1.0, 0.0], false)])).unwrap();
         let (_, out) = run(&mut s, tick(3, vec![step(0, [1.0, 0.0], true)])).unwrap();
