@@ -183,7 +183,7 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
         exp.name,
         todo.len(),
         todo.iter()
-            .filter(|(_, s)| *s == CellState::Unfinished)
+            .filter(|(c, s)| *s == CellState::Unfinished && c.resumable())
             .count(),
         jobs
     );

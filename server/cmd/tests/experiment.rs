@@ -1,6 +1,7 @@
 //! `ts2c experiment` on a tiny Pendulum sweep (2 methods x 2 seeds, 3000
 //! steps each): killed half way, run again, it continues the stopped run from
-//! its checkpoints (taking every step once), never reruns a finished one, and its summary is what
+//! its checkpoints (taking every step once), starts again one stopped before
+//! its first checkpoint, never reruns a finished one, and its summary is what
 //! `ts2c experiment report` makes of the runs; a changed config is refused.
 
 use std::path::{Path, PathBuf};
@@ -81,10 +82,25 @@ fn a_killed_sweep_continues_without_rerunning_finished_runs() {
         .modified()
         .unwrap();
 
+    // A run stopped before its first checkpoint (here: its rows copied in by
+    // hand, as a clone of a half-committed sweep has them) starts again.
+    let stale = runs.join("pendulum-ts2c-s1");
+    std::fs::create_dir_all(&stale).unwrap();
+    let config = std::fs::read_to_string(first.join("config.toml")).unwrap();
+    let config = config
+        .replace("pendulum-ts2c-s0", "pendulum-ts2c-s1")
+        .replace("\nseed = 0\n", "\nseed = 1\n");
+    std::fs::write(stale.join("config.toml"), config).unwrap();
+    std::fs::copy(first.join("metrics.csv"), stale.join("metrics.csv")).unwrap();
+
     let out = ts2c().arg("experiment").arg(&file).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
-    assert!(err.contains("4 runs, 1 finished, 3 to run"), "{err}");
+    assert!(
+        err.contains("4 runs, 1 finished, 3 to run (1 continue"),
+        "{err}"
+    );
+    assert!(err.contains("starting pendulum-ts2c-s1"), "{err}");
     assert!(
         err.contains("continuing pendulum-sac-s0"),
         "the stopped run continues: {err}"
@@ -105,16 +121,19 @@ fn a_killed_sweep_continues_without_rerunning_finished_runs() {
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(second.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["env_steps"], 3000, "{report}");
-    let csv = std::fs::read_to_string(second.join("metrics.csv")).unwrap();
-    let steps: Vec<u64> = csv
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').next().unwrap().parse().unwrap())
-        .collect();
-    assert!(
-        steps.windows(2).all(|w| w[0] < w[1]) && steps.len() >= 3,
-        "one row per evaluation, none twice: {steps:?}"
-    );
+    for run in [&second, &stale] {
+        let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+        let steps: Vec<u64> = csv
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').next().unwrap().parse().unwrap())
+            .collect();
+        assert!(
+            steps.windows(2).all(|w| w[0] < w[1]) && steps.len() >= 3,
+            "{}: one row per evaluation, none twice: {steps:?}",
+            run.display()
+        );
+    }
     for cell in [
         "pendulum-ts2c-s0",
         "pendulum-sac-s0",

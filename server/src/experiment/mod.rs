@@ -45,7 +45,7 @@ use std::path::{Path, PathBuf};
 use crate::error::{Result, ServiceError};
 use crate::run::config_file::{self, leaves, set_path};
 use crate::run::report::{self, RunReport};
-use crate::run::{Method, Task, TrainConfig};
+use crate::run::{Task, TrainConfig};
 
 fn invalid(m: String) -> ServiceError {
     ServiceError::InvalidArgument(m)
@@ -415,10 +415,11 @@ impl Cell {
         self.config.run_dir()
     }
 
-    /// Whether a stopped run of this cell continues from its checkpoints; a
-    /// BC or teacher-alone run (minutes, no checkpoints) starts again.
+    /// Whether a stopped run of this cell continues from its checkpoints: it
+    /// has one on disk. A BC or teacher-alone run (minutes, no checkpoints), or
+    /// one stopped before its first checkpoint, starts again.
     pub fn resumable(&self) -> bool {
-        matches!(self.config.method, Method::Guarded | Method::Ppo)
+        self.config.resume_state().is_some_and(|p| p.exists())
     }
 
     /// Where the cell's run stands. A run directory whose config differs from

@@ -98,6 +98,13 @@ pub fn start_learner(
             c.accepted,
             c.updates
         )));
+    } else if resume && cfg.run_dir().join("metrics.csv").exists() {
+        return Err(ServiceError::InvalidArgument(format!(
+            "{} holds a run but no learner checkpoint in {}: nothing to resume from; \
+             move it away to start afresh",
+            cfg.run_dir().display(),
+            dir.display()
+        )));
     } else {
         check_fresh_run_dir(&cfg.run_dir())?;
     }

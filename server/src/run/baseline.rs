@@ -231,7 +231,7 @@ fn train_ppo(
     progress: &mut impl FnMut(Progress<'_>),
 ) -> Result<()> {
     let mut envs = cfg.training_envs()?;
-    let state = run.dir.join("checkpoints").join("ppo.safetensors");
+    let state = cfg.ppo_checkpoint();
     if !run.rows.is_empty() && !state.exists() {
         return Err(ServiceError::InvalidArgument(format!(
             "{} holds rows but no {}: nothing to resume from",

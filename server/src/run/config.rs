@@ -14,6 +14,7 @@ use ts2c_sim::driving::DrivingConfig;
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::{Arbiter, ArbiterConfig};
 use crate::roles::calibration::CalibrationConfig;
+use crate::roles::checkpoint::RoleCheckpoint;
 use crate::roles::learner::{Learner, LearnerConfig};
 pub use crate::roles::task::Task;
 use crate::roles::task::is_policy_file;
@@ -234,6 +235,22 @@ impl TrainConfig {
     /// Where the arbiter checkpoints itself (and resumes from).
     pub fn arbiter_checkpoint_dir(&self) -> PathBuf {
         self.run_dir().join("checkpoints").join("arbiter")
+    }
+
+    /// Where a PPO run keeps its state (written at each evaluation).
+    pub fn ppo_checkpoint(&self) -> PathBuf {
+        self.run_dir().join("checkpoints").join("ppo.safetensors")
+    }
+
+    /// The file whose presence lets a stopped run of this config continue
+    /// (`--resume`); `None` for methods that keep nothing to resume from (BC
+    /// and the teacher alone: minutes long, they start again).
+    pub fn resume_state(&self) -> Option<PathBuf> {
+        match self.method {
+            Method::Guarded => Some(self.learner_checkpoint_dir().join(Learner::STATE_FILE)),
+            Method::Ppo => Some(self.ppo_checkpoint()),
+            Method::Bc | Method::Teacher => None,
+        }
     }
 
     /// `num_envs` training envs of the task (driving: the training horizon and
