@@ -20,7 +20,7 @@ fn ts2c(samples: usize) -> RuleConfig {
 }
 
 fn arbiter(rule: RuleConfig, teacher: HostedTeacher) -> Arbiter {
-    let (obs_dim, act_dim) = Task::Pendulum.dims();
+    let (obs_dim, act_dim) = Task::Pendulum.dims().unwrap();
     Arbiter::new(
         ArbiterConfig {
             obs_dim,
@@ -71,7 +71,7 @@ fn teacher_values(d: &[ArbiterDecision]) -> Vec<f64> {
 fn a_deterministic_teacher_and_a_lone_proposal_are_not_sampled_around() {
     let pendulum = || {
         Task::Pendulum
-            .hosted_teacher("pendulum-mediocre", false)
+            .hosted_teacher("pendulum-mediocre", false, Task::Pendulum.dims().unwrap())
             .unwrap()
             .unwrap()
     };

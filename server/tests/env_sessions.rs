@@ -15,7 +15,7 @@ use ts2c_server::ServiceError;
 use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig};
 use ts2c_server::roles::env_session::{EnvItem, EnvMode, EnvReport, Tick};
 use ts2c_server::service::{
-    ArbiterHandle, EnvSessions, EnvSessionsConfig, SessionOpen, StudentPolicy,
+    ArbiterHandle, EnvSessions, EnvSessionsConfig, EvalDue, SessionOpen, StudentPolicy,
 };
 
 fn sessions(max_sessions: usize) -> EnvSessions {
@@ -293,4 +293,75 @@ async fn test_sessions_act_deterministically_and_sessions_are_bounded() {
         .unwrap_err();
     assert!(err.to_string().contains("session name"), "{err}");
     assert_eq!(s.len(), 1);
+}
+
+#[tokio::test]
+async fn teacher_sessions_apply_the_teachers_action_and_every_answer_carries_the_due_evaluation() {
+    let s = sessions(4);
+    let due = EvalDue {
+        step: 2000,
+        episodes: 2,
+        teacher_episodes: 2,
+        final_eval: true,
+        run_finished: false,
+    };
+    s.set_eval(due);
+    let o = open("eval-teacher", 1, EnvMode::Teacher);
+    // No policy teacher hosted here: the client must bring its own.
+    let err = s
+        .tick(
+            &o,
+            Tick {
+                tick: 1,
+                items: vec![item(0, reset(0.3), None)],
+            },
+        )
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, ServiceError::FailedPrecondition(ref m) if m.contains("teacher_action")),
+        "{err}"
+    );
+    let a = s
+        .tick(
+            &o,
+            Tick {
+                tick: 1,
+                items: vec![item(0, reset(0.3), Some(-0.75))],
+            },
+        )
+        .await
+        .unwrap();
+    assert_eq!(a.eval, due);
+    let d = a.answer.envs[0].decision.as_ref().unwrap();
+    assert_eq!(d.action, vec![-0.75], "the teacher's action, as given");
+    assert!(d.decision.takeover && !d.warmup);
+    let b = s
+        .tick(
+            &o,
+            Tick {
+                tick: 2,
+                items: vec![item(0, step(0.3, true), None)],
+            },
+        )
+        .await
+        .unwrap();
+    assert!(
+        b.output.transitions.is_empty(),
+        "a teacher session stores nothing"
+    );
+    assert_eq!(b.output.episodes.len(), 1);
+    s.set_eval(EvalDue::default());
+    let train = open("gym", 1, EnvMode::Train);
+    let c = s
+        .tick(
+            &train,
+            Tick {
+                tick: 1,
+                items: vec![item(0, reset(0.0), Some(0.5))],
+            },
+        )
+        .await
+        .unwrap();
+    assert_eq!(c.eval, EvalDue::default());
 }

@@ -23,7 +23,7 @@ fn policy(obs_dim: usize, act_dim: usize) -> SquashedGaussian<f32> {
 fn a_policy_file_is_hosted_by_the_arbiter_on_driving() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("teacher.safetensors");
-    let teacher = policy(Task::Driving.dims().0, 2);
+    let teacher = policy(Task::Driving.dims().unwrap().0, 2);
     teacher.save(&path).unwrap();
     let cfg = TrainConfig {
         task: Task::Driving,
@@ -36,7 +36,9 @@ fn a_policy_file_is_hosted_by_the_arbiter_on_driving() {
     cfg.validate().unwrap();
     let mut arbiter = cfg.arbiter().unwrap();
     assert!(arbiter.hosts_teacher());
-    let mut worker = cfg.worker(0, policy(Task::Driving.dims().0, 2), 0).unwrap();
+    let mut worker = cfg
+        .worker(0, policy(Task::Driving.dims().unwrap().0, 2), 0)
+        .unwrap();
     let q = worker.propose();
     assert!(q.teacher_action.is_none(), "no rule teacher in the worker");
     let decisions = arbiter.decide(&q).unwrap();
@@ -73,7 +75,7 @@ fn a_policy_of_other_dimensions_or_a_missing_file_is_refused() {
     let path = dir.path().join("pendulum.safetensors");
     policy(3, 1).save(&path).unwrap();
     let err = Task::Driving
-        .check_teacher(&path.display().to_string())
+        .check_teacher(&path.display().to_string(), Task::Driving.dims().unwrap())
         .unwrap_err()
         .to_string();
     assert!(
@@ -82,11 +84,14 @@ fn a_policy_of_other_dimensions_or_a_missing_file_is_refused() {
     );
     assert!(
         Task::Pendulum
-            .check_teacher(&path.display().to_string())
+            .check_teacher(&path.display().to_string(), Task::Pendulum.dims().unwrap())
             .is_ok()
     );
     let missing = Task::Pendulum
-        .check_teacher("nowhere/teacher.safetensors")
+        .check_teacher(
+            "nowhere/teacher.safetensors",
+            Task::Pendulum.dims().unwrap(),
+        )
         .unwrap_err()
         .to_string();
     assert!(missing.contains("nowhere/teacher.safetensors"), "{missing}");
@@ -106,7 +111,7 @@ fn the_egpo_rule_needs_a_policy_teacher_and_judges_its_gaussian() {
     // query that brings its own teacher action is refused.
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("teacher.safetensors");
-    let teacher = policy(Task::Driving.dims().0, 2);
+    let teacher = policy(Task::Driving.dims().unwrap().0, 2);
     teacher.save(&path).unwrap();
     let cfg = TrainConfig {
         rule: RuleConfig::egpo(),
@@ -117,7 +122,9 @@ fn the_egpo_rule_needs_a_policy_teacher_and_judges_its_gaussian() {
     };
     cfg.validate().unwrap();
     let mut arbiter = cfg.arbiter().unwrap();
-    let mut worker = cfg.worker(0, policy(Task::Driving.dims().0, 2), 0).unwrap();
+    let mut worker = cfg
+        .worker(0, policy(Task::Driving.dims().unwrap().0, 2), 0)
+        .unwrap();
     let mut q = worker.propose();
     let decisions = arbiter.decide(&q).unwrap();
     assert!(

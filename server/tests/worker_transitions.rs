@@ -14,7 +14,7 @@ use ts2c_sim::Pendulum;
 /// Runs `steps` steps of 2 pendulum envs (episodes of 200 steps) against an
 /// arbiter with `warmup` env steps and `rule`; returns every completed transition.
 fn run(warmup: u64, rule: RuleConfig, steps: usize) -> Vec<OwnedTransition> {
-    let (obs_dim, act_dim) = Task::Pendulum.dims();
+    let (obs_dim, act_dim) = Task::Pendulum.dims().unwrap();
     let mut arbiter = Arbiter::new(
         ArbiterConfig {
             obs_dim,
@@ -31,7 +31,7 @@ fn run(warmup: u64, rule: RuleConfig, steps: usize) -> Vec<OwnedTransition> {
             ..ArbiterConfig::default()
         },
         Task::Pendulum
-            .hosted_teacher("pendulum-mediocre", false)
+            .hosted_teacher("pendulum-mediocre", false, Task::Pendulum.dims().unwrap())
             .unwrap(),
     )
     .unwrap();

@@ -41,7 +41,14 @@ def free_port() -> int:
 class Server:
     """A running `ts2c train` and how to reach it."""
 
-    def __init__(self, tmp: Path, name: str, settings: dict | None = None, binary: str | None = None):
+    def __init__(
+        self,
+        tmp: Path,
+        name: str,
+        settings: dict | None = None,
+        binary: str | None = None,
+        config: str = "deploy/configs/pendulum-ts2c.toml",
+    ):
         self.run_id = name
         self.port = free_port()
         self.url = f"127.0.0.1:{self.port}"
@@ -62,7 +69,7 @@ class Server:
             "ensemble.batch_size": 32,
             **(settings or {}),
         }
-        args = [binary or ts2c_binary(), "train", "--config", str(ROOT / "deploy/configs/pendulum-ts2c.toml")]
+        args = [binary or ts2c_binary(), "train", "--config", str(ROOT / config)]
         for key, value in settings.items():
             args += ["--set", f"{key}={value}"]
         self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, cwd=ROOT)
@@ -102,6 +109,13 @@ class Server:
         self.log.flush()
         self.log.seek(0)
         return self.log.read()
+
+    def wait(self, limit: float) -> int:
+        """Waits for the run to end by itself; its exit status."""
+        try:
+            return self.proc.wait(timeout=limit)
+        except subprocess.TimeoutExpired:
+            raise RuntimeError(f"ts2c train still running after {limit} s:\n{self.output()}") from None
 
     def stop(self) -> None:
         if self.proc.poll() is None:

@@ -69,7 +69,11 @@ fn serve(args: &ServeArgs) -> anyhow::Result<()> {
         }
         (None, Some(name)) => {
             let Some(ts2c_server::roles::task::HostedTeacher::Pendulum(teacher)) =
-                ts2c_server::run::Task::Pendulum.hosted_teacher(name, false)?
+                ts2c_server::run::Task::Pendulum.hosted_teacher(
+                    name,
+                    false,
+                    ts2c_server::run::Task::Pendulum.native_dims()?,
+                )?
             else {
                 anyhow::bail!("{name:?} cannot answer from observations");
             };

@@ -97,6 +97,7 @@ fn env_for(task: Task, n: usize) -> anyhow::Result<Box<dyn BatchedEnv>> {
     Ok(match task {
         Task::Driving => Box::new(DrivingEnv::new(n, DrivingConfig::training())?),
         Task::Pendulum => Box::new(ts2c_sim::Pendulum::new(n)?),
+        Task::Remote => return Err(task.not_native().into()),
     })
 }
 
@@ -272,7 +273,7 @@ fn open_scores(path: &Path) -> anyhow::Result<std::fs::File> {
 /// shuffled minibatches for `bc.bc.epochs` passes, and scores the clone.
 fn train_bc(args: &TrainTeacherArgs, bc: &BcRun) -> anyhow::Result<()> {
     let start = Instant::now();
-    let (od, ad) = args.env.dims();
+    let (od, ad) = args.env.native_dims()?;
     let demonstrator = TrainConfig {
         task: args.env,
         teacher: bc.demonstrator.clone(),

@@ -89,6 +89,7 @@ async fn handle(
             Ok(pb::EnvReply {
                 tick: last_tick,
                 worker_id,
+                eval: Some(crate::wire::env::eval_due(&sessions.eval())),
                 ..pb::EnvReply::default()
             })
         }

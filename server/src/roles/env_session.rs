@@ -26,6 +26,16 @@ pub enum EnvMode {
     /// The student's deterministic action, no teacher, nothing stored: test
     /// episodes, whose scores the run reports.
     Test,
+    /// The teacher's deterministic action, nothing stored: the teacher's test
+    /// episodes, the reference the student's scores are read against.
+    Teacher,
+}
+
+impl EnvMode {
+    /// Whether the session's transitions are stored (and a teacher guards it).
+    pub fn trains(self) -> bool {
+        self == Self::Train
+    }
 }
 
 /// What one env of a tick reports.
@@ -140,6 +150,24 @@ pub struct TickOutput {
     pub transitions: Vec<OwnedTransition>,
     /// Episodes that ended (or were cut by a reset) in the tick.
     pub episodes: Vec<EpisodeStats>,
+    /// The steps the tick reported, split as a sim worker's counters are.
+    pub steps: StepTally,
+}
+
+/// Env steps by whether the action applied was decided in warmup, with
+/// their cost and takeovers: the run's training cost and takeover rate.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepTally {
+    /// Steps whose action was decided in warmup.
+    pub warmup: u64,
+    /// Steps whose action was decided after warmup.
+    pub after_warmup: u64,
+    /// Of those, the teacher's.
+    pub takeovers_after_warmup: u64,
+    /// Summed cost of the warmup steps.
+    pub cost_warmup: f64,
+    /// Summed cost of the steps after warmup.
+    pub cost_after_warmup: f64,
 }
 
 /// A state the env is in, with the action it was given there.
@@ -400,7 +428,7 @@ impl EnvSession {
             )));
         }
         // Test episodes have no teacher: their decisions carry none.
-        let teacher = if self.mode == EnvMode::Train { ad } else { 0 };
+        let teacher = if self.mode.trains() { ad } else { 0 };
         let fits = |d: &ArbiterDecision| d.action.len() == ad && d.teacher_action.len() == teacher;
         if decisions.len() != n || student_action.len() != n * ad || !decisions.iter().all(fits) {
             return Err(ServiceError::Internal(format!(
@@ -430,6 +458,16 @@ impl EnvSession {
                     let Some(acting) = self.acting[i].take() else {
                         return Err(ServiceError::Internal(format!("env {i} stepped unplanned")));
                     };
+                    let tally = &mut out.steps;
+                    if acting.decision.warmup {
+                        tally.warmup += 1;
+                        tally.cost_warmup += f64::from(*cost);
+                    } else {
+                        tally.after_warmup += 1;
+                        tally.cost_after_warmup += f64::from(*cost);
+                        tally.takeovers_after_warmup +=
+                            u64::from(acting.decision.decision.takeover);
+                    }
                     let outcome = EnvOutcome {
                         next_obs,
                         reward: *reward,
@@ -474,7 +512,7 @@ impl EnvSession {
                 decision: Some(decision.clone()),
             });
         }
-        if self.mode == EnvMode::Test {
+        if !self.mode.trains() {
             out.transitions.clear();
         }
         let answer = TickAnswer {
@@ -521,7 +559,7 @@ mod tests {
             Planned::Repeat(answer) => Ok((answer, TickOutput::default())),
             Planned::New(plan) => {
                 let (proposals, mut decisions) = decide(&plan);
-                if session.mode() == EnvMode::Test {
+                if !session.mode().trains() {
                     // Test episodes have no teacher.
                     decisions.iter_mut().for_each(|d| d.teacher_action.clear());
                 }

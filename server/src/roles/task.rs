@@ -18,33 +18,64 @@ pub enum Task {
     Driving,
     /// gymnasium's Pendulum-v1 (obs 3, act 1).
     Pendulum,
+    /// Envs that only remote clients have (gymnasium, MuJoCo, a robot), over
+    /// `Env.Run`; the config names their dimensions, the clients run the
+    /// evaluations.
+    Remote,
 }
+
+/// Pendulum-v1's observation and action widths.
+const PENDULUM_DIMS: (usize, usize) = (3, 1);
+
+/// The teacher of a remote task that the client brings: its action comes
+/// with each state (`EnvReport.teacher_action`).
+pub const CLIENT_TEACHER: &str = "client";
 
 impl Task {
     /// Every task, in the order the docs list them.
-    pub const ALL: [Task; 2] = [Task::Driving, Task::Pendulum];
+    pub const ALL: [Task; 3] = [Task::Driving, Task::Pendulum, Task::Remote];
 
     /// The task's name in configs and on the command line.
     pub fn name(self) -> &'static str {
         match self {
             Self::Driving => "driving",
             Self::Pendulum => "pendulum",
+            Self::Remote => "remote",
         }
     }
 
-    /// Observation and action dimensions.
-    pub fn dims(self) -> (usize, usize) {
+    /// Observation and action dimensions of a built-in task; `None` for a
+    /// remote one, whose config names them.
+    pub fn dims(self) -> Option<(usize, usize)> {
         match self {
-            Self::Driving => (driving::OBS_DIM, 2),
-            Self::Pendulum => (3, 1),
+            Self::Driving => Some((driving::OBS_DIM, 2)),
+            Self::Pendulum => Some(PENDULUM_DIMS),
+            Self::Remote => None,
         }
     }
 
-    /// Held-out seeds that evaluations draw their episodes from.
+    /// The dimensions of a task this process can step itself.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] for a remote task.
+    pub fn native_dims(self) -> Result<(usize, usize)> {
+        self.dims().ok_or_else(|| self.not_native())
+    }
+
+    /// The refusal of what needs the task's envs in this process.
+    pub fn not_native(self) -> ServiceError {
+        ServiceError::InvalidArgument(format!(
+            "the {self} task's envs are its clients' (Env.Run): nothing here steps them"
+        ))
+    }
+
+    /// Held-out seeds that evaluations draw their episodes from (none for a
+    /// remote task: its clients choose theirs).
     pub fn test_seeds(self) -> Range<u64> {
         match self {
             Self::Driving => driving::TEST_SEEDS,
             Self::Pendulum => ts2c_sim::pendulum::TEST_SEEDS,
+            Self::Remote => 0..0,
         }
     }
 
@@ -53,17 +84,18 @@ impl Task {
         match self {
             Self::Driving => &driving::teacher::TEACHER_NAMES,
             Self::Pendulum => &pendulum_teacher::NAMES,
+            Self::Remote => &[CLIENT_TEACHER],
         }
     }
 
     /// Checks that `name` is one of the task's teachers: a built-in name, or
-    /// a policy checkpoint (`*.safetensors`) of the task's dimensions.
+    /// a policy checkpoint (`*.safetensors`) of observations and actions `dims`.
     ///
     /// # Errors
     /// [`ServiceError::InvalidArgument`] listing the known names, or saying
     /// why the policy file does not fit.
-    pub fn check_teacher(self, name: &str) -> Result<()> {
-        if self.teacher_policy(name)?.is_some() || self.teacher_names().contains(&name) {
+    pub fn check_teacher(self, name: &str, dims: (usize, usize)) -> Result<()> {
+        if self.teacher_policy(name, dims)?.is_some() || self.teacher_names().contains(&name) {
             return Ok(());
         }
         Err(ServiceError::InvalidArgument(format!(
@@ -74,17 +106,21 @@ impl Task {
     }
 
     /// The teacher policy `name` names when it is a checkpoint (`*.safetensors`,
-    /// e.g. `teachers/driving-medium.safetensors`), loaded; `None` for a built-in name.
+    /// e.g. `teachers/driving-medium.safetensors`), loaded and checked to act on
+    /// `dims`; `None` for a built-in name.
     ///
     /// # Errors
     /// [`ServiceError::InvalidArgument`] when the file does not load or is of other dimensions.
-    pub fn teacher_policy(self, name: &str) -> Result<Option<SquashedGaussian<f32>>> {
+    pub fn teacher_policy(
+        self,
+        name: &str,
+        (od, ad): (usize, usize),
+    ) -> Result<Option<SquashedGaussian<f32>>> {
         if !is_policy_file(name) {
             return Ok(None);
         }
         let policy = SquashedGaussian::<f32>::load(std::path::Path::new(name))
             .map_err(|e| ServiceError::InvalidArgument(format!("teacher {name}: {e}")))?;
-        let (od, ad) = self.dims();
         if (policy.obs_dim(), policy.act_dim()) != (od, ad) {
             return Err(ServiceError::InvalidArgument(format!(
                 "teacher {name} is obs {} / act {}, {self} needs obs {od} / act {ad}",
@@ -97,17 +133,24 @@ impl Task {
 
     /// The teacher `name` as the arbiter hosts it, or `None` when it runs with the
     /// environment instead (driving rule teachers read the scene, not the
-    /// observation). A policy teacher samples its actions when `stochastic`.
+    /// observation; a remote client's own teacher comes with each state). A
+    /// policy teacher of observations and actions `dims` samples its actions
+    /// when `stochastic`.
     ///
     /// # Errors
     /// [`ServiceError::InvalidArgument`] for an unknown name or an unfit policy file.
-    pub fn hosted_teacher(self, name: &str, stochastic: bool) -> Result<Option<HostedTeacher>> {
-        if let Some(policy) = self.teacher_policy(name)? {
+    pub fn hosted_teacher(
+        self,
+        name: &str,
+        stochastic: bool,
+        dims: (usize, usize),
+    ) -> Result<Option<HostedTeacher>> {
+        if let Some(policy) = self.teacher_policy(name, dims)? {
             return Ok(Some(HostedTeacher::Policy { policy, stochastic }));
         }
-        self.check_teacher(name)?;
+        self.check_teacher(name, dims)?;
         match self {
-            Self::Driving => Ok(None),
+            Self::Driving | Self::Remote => Ok(None),
             Self::Pendulum => PendulumTeacher::named(name)
                 .map(|t| Some(HostedTeacher::Pendulum(t)))
                 .map_err(|e| ServiceError::InvalidArgument(e.to_string())),
@@ -168,7 +211,7 @@ impl HostedTeacher {
     pub fn dims(&self) -> (usize, usize) {
         match self {
             Self::Policy { policy, .. } => (policy.obs_dim(), policy.act_dim()),
-            Self::Pendulum(_) => Task::Pendulum.dims(),
+            Self::Pendulum(_) => PENDULUM_DIMS,
         }
     }
 

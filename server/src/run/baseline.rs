@@ -310,7 +310,7 @@ impl TeacherAtEnvs {
         Ok(Self {
             hosted: cfg
                 .task
-                .hosted_teacher(&cfg.teacher, cfg.teacher_stochastic)?,
+                .hosted_teacher(&cfg.teacher, cfg.teacher_stochastic, cfg.dims())?,
             cache: PolicyCache::default(),
         })
     }
@@ -413,7 +413,7 @@ fn drive_with_teacher(
     let mut envs = cfg.training_envs()?;
     let mut teacher = TeacherAtEnvs::new(cfg)?;
     let n = cfg.num_envs;
-    let (od, ad) = cfg.task.dims();
+    let (od, ad) = cfg.dims();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xdeb0);
     let jitter = Normal::new(0.0, noise.max(0.0))
         .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
@@ -473,7 +473,7 @@ fn train_bc(
     stop: &AtomicBool,
     progress: &mut impl FnMut(Progress<'_>),
 ) -> Result<()> {
-    let (od, ad) = cfg.task.dims();
+    let (od, ad) = cfg.dims();
     let mut clone: Bc<f32> = Bc::new(od, ad, cfg.bc.clone(), cfg.seed)?;
     let (mut all_obs, mut all_act) = (Vec::new(), Vec::new());
     let mut shuffle = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xbc);

@@ -71,6 +71,8 @@ pub struct TrainConfig {
     pub runs_dir: PathBuf,
     /// Task. Default driving.
     pub task: Task,
+    /// The envs of `task = "remote"`: their widths (the clients step them).
+    pub remote: RemoteTask,
     /// Teacher: `rule-low|rule-medium|rule-high` (driving), `pendulum-rule|pendulum-mediocre` (pendulum),
     /// or a policy checkpoint (`teachers/driving-medium.safetensors`) the arbiter hosts on either task.
     /// Default `rule-medium`.
@@ -164,6 +166,7 @@ impl Default for TrainConfig {
             name: "ts2c-driving".into(),
             runs_dir: "runs".into(),
             task: Task::Driving,
+            remote: RemoteTask::default(),
             teacher: "rule-medium".into(),
             teacher_stochastic: true,
             rule: RuleConfig::Ts2c {
@@ -210,6 +213,19 @@ impl Default for TrainConfig {
     }
 }
 
+/// The envs of a remote task, which only the clients of `Env.Run` have.
+/// Actions travel in `[-1, 1]` per dimension: the client maps them to its
+/// env's bounds (the Python package reads them from the action space), so the
+/// server needs the widths only.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RemoteTask {
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Action width.
+    pub act_dim: usize,
+}
+
 /// How long a role waits for one answer from the arbiter thread.
 pub const ARBITER_TIMEOUT: Duration = Duration::from_secs(60);
 /// How long a push may wait at the learner (including back-pressure).
@@ -253,13 +269,22 @@ impl TrainConfig {
         }
     }
 
+    /// Observation and action widths of the run's envs.
+    pub fn dims(&self) -> (usize, usize) {
+        self.task
+            .dims()
+            .unwrap_or((self.remote.obs_dim, self.remote.act_dim))
+    }
+
     /// `num_envs` training envs of the task (driving: the training horizon and
     /// scenes, with the rule teacher per env when the teacher is one).
     ///
     /// # Errors
-    /// [`ServiceError::InvalidArgument`] for a bad env config or unknown teacher.
+    /// [`ServiceError::InvalidArgument`] for a bad env config or unknown
+    /// teacher, or a remote task (its clients have the envs).
     pub fn training_envs(&self) -> Result<WorkerEnv> {
         Ok(match self.task {
+            Task::Remote => return Err(self.task.not_native()),
             Task::Pendulum => WorkerEnv::Pendulum(
                 Pendulum::new(self.num_envs)
                     .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?,
@@ -281,8 +306,12 @@ impl TrainConfig {
         per_worker.div_ceil(self.num_envs.max(1) as u64) * self.num_envs.max(1) as u64
     }
 
-    /// Env steps the learner waits for before the run is finished: every worker's share.
+    /// Env steps the learner waits for before the run is finished: every
+    /// worker's share (a remote task's clients: `total_steps`).
     pub fn expected_steps(&self) -> u64 {
+        if self.task == Task::Remote {
+            return self.total_steps;
+        }
         self.worker_steps() * self.workers.max(1) as u64
     }
 
@@ -298,7 +327,9 @@ impl TrainConfig {
                 self.name
             ));
         }
-        if self.workers == 0 || self.num_envs == 0 {
+        if self.task == Task::Remote {
+            self.validate_remote()?;
+        } else if self.workers == 0 || self.num_envs == 0 {
             return bad("workers and num_envs must be at least 1".into());
         }
         if self.resend_after_s.is_nan() || self.resend_after_s <= 0.0 {
@@ -326,7 +357,27 @@ impl TrainConfig {
                 self.rule, self.teacher
             ));
         }
-        self.task.check_teacher(&self.teacher)
+        self.task.check_teacher(&self.teacher, self.dims())
+    }
+
+    /// A remote task: widths named, no sim workers, gRPC for its clients.
+    fn validate_remote(&self) -> Result<()> {
+        let bad = |m: &str| Err(ServiceError::InvalidArgument(m.into()));
+        if self.remote.obs_dim == 0 || self.remote.act_dim == 0 {
+            return bad("a remote task names its envs' widths: remote.obs_dim and remote.act_dim");
+        }
+        if self.workers != 0 {
+            return bad(
+                "a remote task has no sim workers (its clients step the envs): set workers = 0",
+            );
+        }
+        if self.method != Method::Guarded {
+            return bad("a remote task trains the guarded SAC student (method = \"guarded\")");
+        }
+        if self.grpc.is_empty() {
+            return bad("a remote task's clients join over gRPC (Env.Run): set grpc to an address");
+        }
+        Ok(())
     }
 
     /// How the arbiter uses an external teacher that dials in over gRPC.
@@ -344,10 +395,10 @@ impl TrainConfig {
     /// [`ServiceError::InvalidArgument`] for a bad config.
     pub fn arbiter(&self) -> Result<Arbiter> {
         self.validate()?;
-        let (obs_dim, act_dim) = self.task.dims();
-        let hosted = self
-            .task
-            .hosted_teacher(&self.teacher, self.teacher_stochastic)?;
+        let (obs_dim, act_dim) = self.dims();
+        let hosted =
+            self.task
+                .hosted_teacher(&self.teacher, self.teacher_stochastic, self.dims())?;
         let cfg = ArbiterConfig {
             run_id: self.name.clone(),
             obs_dim,
@@ -377,7 +428,7 @@ impl TrainConfig {
     /// [`ServiceError::InvalidArgument`] for a bad config.
     pub fn learner(&self) -> Result<Learner> {
         self.validate()?;
-        let (obs_dim, act_dim) = self.task.dims();
+        let (obs_dim, act_dim) = self.dims();
         Learner::new(LearnerConfig {
             run_id: self.name.clone(),
             obs_dim,
@@ -439,6 +490,58 @@ mod tests {
             ..cfg
         };
         assert_eq!(early.learner().unwrap().config().learning_starts, 500);
+    }
+
+    #[test]
+    fn a_remote_task_names_its_widths_has_no_workers_and_waits_for_total_steps() {
+        let remote = TrainConfig {
+            task: Task::Remote,
+            remote: RemoteTask {
+                obs_dim: 11,
+                act_dim: 3,
+            },
+            teacher: "client".into(),
+            workers: 0,
+            total_steps: 5_000,
+            ..TrainConfig::default()
+        };
+        remote.validate().unwrap();
+        assert_eq!(remote.dims(), (11, 3));
+        assert_eq!(remote.expected_steps(), 5_000);
+        assert_eq!(remote.learner().unwrap().config().obs_dim, 11);
+        assert!(remote.training_envs().is_err());
+        let refused = |cfg: TrainConfig, what: &str| {
+            let err = cfg.validate().unwrap_err().to_string();
+            assert!(err.contains(what), "{err}");
+        };
+        refused(
+            TrainConfig {
+                workers: 1,
+                ..remote.clone()
+            },
+            "workers = 0",
+        );
+        refused(
+            TrainConfig {
+                remote: RemoteTask::default(),
+                ..remote.clone()
+            },
+            "remote.obs_dim",
+        );
+        refused(
+            TrainConfig {
+                grpc: String::new(),
+                ..remote.clone()
+            },
+            "gRPC",
+        );
+        refused(
+            TrainConfig {
+                teacher: "rule-medium".into(),
+                ..remote
+            },
+            "unknown teacher",
+        );
     }
 
     #[test]

@@ -53,23 +53,23 @@ pub fn evaluate(
     seeds: Range<u64>,
     horizon: Option<u32>,
 ) -> Result<EvalSummary> {
+    let (od, ad) = task.native_dims()?;
     if let Actor::Policy(p) = actor
-        && (p.obs_dim(), p.act_dim()) != task.dims()
+        && (p.obs_dim(), p.act_dim()) != (od, ad)
     {
         return Err(bad(format!(
-            "policy is obs {} / act {}, {task} needs obs {} / act {}",
+            "policy is obs {} / act {}, {task} needs obs {od} / act {ad}",
             p.obs_dim(),
             p.act_dim(),
-            task.dims().0,
-            task.dims().1
         )));
     }
     if let Actor::Teacher(name) = actor {
-        task.check_teacher(name)?;
+        task.check_teacher(name, (od, ad))?;
     }
     match task {
         Task::Driving => evaluate_driving(actor, seeds, horizon),
         Task::Pendulum => evaluate_pendulum(actor, seeds),
+        Task::Remote => Err(task.not_native()),
     }
 }
 

@@ -3,6 +3,10 @@
 //! `eval_every` steps (publishing each test as an "eval" metric), and writes
 //! `runs/<name>/` (resolved config, `metrics.csv`, plots, the final policy and
 //! `report.md`).
+//!
+//! A remote task's envs are its clients': there the recorder asks for each
+//! evaluation on `ts2c/<run>/eval` (every `Env.Run` answer carries it), and
+//! the test episodes the clients' test and teacher sessions report make the row.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -14,8 +18,9 @@ use super::config::TrainConfig;
 use super::evaluate::{self, Actor};
 use super::report::{self, Row, RunReport};
 use crate::error::{Result, ServiceError};
-use crate::roles::task::Score;
+use crate::roles::task::{Score, Task};
 use crate::roles::worker::{EpisodeStats, WorkerCounters};
+use crate::service::EvalDue;
 use crate::wire;
 use crate::zenoh::Keys;
 use crate::zenoh::pubsub::{
@@ -58,7 +63,7 @@ pub fn evaluate_student(cfg: &TrainConfig, policy: &pb::Policy, episodes: u64) -
 /// [`ServiceError::InvalidArgument`] for an unknown teacher.
 pub fn evaluate_teacher(cfg: &TrainConfig) -> Result<Score> {
     let seeds = evaluate::test_seeds(cfg.task, cfg.final_eval_episodes);
-    let policy = cfg.task.teacher_policy(&cfg.teacher)?;
+    let policy = cfg.task.teacher_policy(&cfg.teacher, cfg.dims())?;
     let actor = match &policy {
         Some(p) => Actor::Policy(p),
         None => Actor::Teacher(&cfg.teacher),
@@ -125,6 +130,36 @@ impl AfterWarmupSpeed {
     }
 }
 
+/// An evaluation a remote task's recorder waits for, and the test episodes in so far.
+struct PendingEval {
+    due: EvalDue,
+    stats: pb::LearnerStats,
+    student: Vec<EpisodeStats>,
+    teacher: Vec<EpisodeStats>,
+    asked_at: Instant,
+}
+
+impl PendingEval {
+    fn complete(&self) -> bool {
+        self.student.len() >= self.due.episodes as usize
+            && self.teacher.len() >= self.due.teacher_episodes as usize
+    }
+}
+
+/// How often a pending evaluation is asked for again (for env hosts that
+/// joined after it was first asked).
+const EVAL_REPEAT: Duration = Duration::from_secs(1);
+
+/// The mean of test episodes (no goal to reach: success 0).
+fn score_of(episodes: &[EpisodeStats]) -> Score {
+    let n = episodes.len().max(1) as f64;
+    Score {
+        reward: episodes.iter().map(|e| e.reward).sum::<f64>() / n,
+        success: 0.0,
+        cost: episodes.iter().map(|e| e.cost).sum::<f64>() / n,
+    }
+}
+
 /// A run being recorded.
 struct Recorder<'a> {
     session: &'a zenoh::Session,
@@ -142,6 +177,9 @@ struct Recorder<'a> {
     next_eval: u64,
     last: pb::LearnerStats,
     finished_at: Option<Instant>,
+    pending: Option<PendingEval>,
+    /// A remote task's final scores (student, teacher), from its clients.
+    remote_final: Option<(Score, Score)>,
 }
 
 impl<'a> Recorder<'a> {
@@ -168,6 +206,8 @@ impl<'a> Recorder<'a> {
             speed: AfterWarmupSpeed::default(),
             last: pb::LearnerStats::default(),
             finished_at: None,
+            pending: None,
+            remote_final: None,
         })
     }
 
@@ -194,6 +234,9 @@ impl<'a> Recorder<'a> {
                         Ok(m) => self.note(&m),
                         Err(e) => tracing::warn!(error = %e, "ignoring a metrics sample"),
                     }
+                    if self.pending.as_ref().is_some_and(PendingEval::complete) {
+                        self.complete_remote_eval(start, progress).await?;
+                    }
                 }
                 sample = self.status.recv_async() => {
                     let Ok(sample) = sample else { break };
@@ -214,6 +257,22 @@ impl<'a> Recorder<'a> {
     fn note(&mut self, m: &pb::Metrics) {
         match m.kind.as_str() {
             wire::metrics::KIND_EPISODE => self.episodes.push(wire::metrics::episode_stats(m)),
+            wire::metrics::KIND_TEST_EPISODE => {
+                let (e, teacher) = wire::metrics::test_episode_stats(m);
+                match &mut self.pending {
+                    Some(p) if p.due.step == m.step => {
+                        let (got, wanted) = if teacher {
+                            (&mut p.teacher, p.due.teacher_episodes)
+                        } else {
+                            (&mut p.student, p.due.episodes)
+                        };
+                        if got.len() < wanted as usize {
+                            got.push(e);
+                        }
+                    }
+                    _ => tracing::debug!(step = m.step, "a test episode for no pending evaluation"),
+                }
+            }
             wire::metrics::KIND_WORKER => {
                 self.workers
                     .insert(m.source.clone(), wire::metrics::worker_counters(m));
@@ -235,26 +294,17 @@ impl<'a> Recorder<'a> {
         progress(Progress::Steps(stats.env_steps.min(expected), expected));
         let finishing = stats.finished && self.finished_at.is_none();
         let due = (stats.env_steps >= self.next_eval && stats.env_steps < expected) || finishing;
+        if self.cfg.task == Task::Remote {
+            return self.on_remote_status(stats, due, progress).await;
+        }
         if due && stats.env_steps > self.rows.last().map_or(0, |r| r.step) {
             while self.next_eval <= stats.env_steps {
                 self.next_eval += self.cfg.eval_every;
             }
-            let row = self.evaluate_row(&stats).await?;
-            report::append_row(&mut self.csv, &self.csv_path, &row)?;
-            self.rows.push(row);
-            report::write_plots(&self.dir, self.cfg, &self.rows)?;
-            let line = format!(
-                "step {}/{}  test reward {:.1}  success {:.2}  cost {:.2}  episode takeover {:.3}  updates {}  {:.0}s",
-                row.step,
-                self.cfg.total_steps,
-                row.test.reward,
-                row.test.success,
-                row.test.cost,
-                row.episode_takeover_rate,
-                stats.updates,
-                start.elapsed().as_secs_f64()
-            );
-            progress(Progress::Line(&line));
+            let policy = fetch_policy(self.session, &self.keys).await?;
+            let c = self.cfg.clone();
+            let test = blocking(move || evaluate_student(&c, &policy, c.eval_episodes)).await?;
+            self.add_row(&stats, test, start, progress).await?;
         }
         if finishing {
             self.finished_at = Some(Instant::now());
@@ -263,20 +313,127 @@ impl<'a> Recorder<'a> {
         Ok(())
     }
 
-    /// Tests the learner's current policy, publishes the score and summarises
-    /// the last training episodes.
-    async fn evaluate_row(&self, stats: &pb::LearnerStats) -> Result<Row> {
-        let policy = fetch_policy(self.session, &self.keys).await?;
-        let c = self.cfg.clone();
-        let test = blocking(move || evaluate_student(&c, &policy, c.eval_episodes)).await?;
+    /// A remote task's status: asks the clients for an evaluation when one is
+    /// due (and none is pending), again every [`EVAL_REPEAT`] while it is.
+    async fn on_remote_status(
+        &mut self,
+        stats: pb::LearnerStats,
+        due: bool,
+        progress: &mut impl FnMut(Progress<'_>),
+    ) -> Result<()> {
+        let last_row = self.rows.last().map_or(0, |r| r.step);
+        let wanted = stats.finished || (due && stats.env_steps > last_row);
+        if self.pending.is_none() && self.remote_final.is_none() && wanted {
+            while self.next_eval <= stats.env_steps {
+                self.next_eval += self.cfg.eval_every;
+            }
+            let final_eval = stats.finished;
+            let episodes = if final_eval {
+                self.cfg.final_eval_episodes
+            } else {
+                self.cfg.eval_episodes
+            };
+            let due = EvalDue {
+                step: stats.env_steps.max(1),
+                episodes: episodes.clamp(1, u64::from(u32::MAX)) as u32,
+                teacher_episodes: if final_eval { episodes as u32 } else { 0 },
+                final_eval,
+                run_finished: false,
+            };
+            progress(Progress::Line(&format!(
+                "step {}: waiting for {} test episodes{} from the remote envs",
+                due.step,
+                due.episodes,
+                if final_eval {
+                    format!(" and {} of the teacher", due.teacher_episodes)
+                } else {
+                    String::new()
+                }
+            )));
+            self.pending = Some(PendingEval {
+                due,
+                stats: stats.clone(),
+                student: Vec::new(),
+                teacher: Vec::new(),
+                asked_at: Instant::now() - EVAL_REPEAT,
+            });
+        }
+        if let Some(p) = &mut self.pending
+            && p.asked_at.elapsed() >= EVAL_REPEAT
+        {
+            p.asked_at = Instant::now();
+            let msg = wire::env::eval_due(&p.due);
+            publish(self.session, &self.keys.eval(), &msg).await?;
+        }
+        self.last = stats;
+        Ok(())
+    }
+
+    /// A remote evaluation is in: its row, and (the final one) the run's scores.
+    async fn complete_remote_eval(
+        &mut self,
+        start: Instant,
+        progress: &mut impl FnMut(Progress<'_>),
+    ) -> Result<()> {
+        let Some(p) = self.pending.take() else {
+            return Ok(());
+        };
+        let test = score_of(&p.student);
+        if p.due.step > self.rows.last().map_or(0, |r| r.step) {
+            self.add_row(&p.stats, test, start, progress).await?;
+        }
+        let cleared = EvalDue::default();
+        publish(
+            self.session,
+            &self.keys.eval(),
+            &wire::env::eval_due(&cleared),
+        )
+        .await?;
+        if p.due.final_eval {
+            self.remote_final = Some((test, score_of(&p.teacher)));
+            self.finished_at = Some(Instant::now());
+        }
+        Ok(())
+    }
+
+    /// Appends the row of a test at `stats` (publishing its score) and shows it.
+    async fn add_row(
+        &mut self,
+        stats: &pb::LearnerStats,
+        test: Score,
+        start: Instant,
+        progress: &mut impl FnMut(Progress<'_>),
+    ) -> Result<()> {
         let m = wire::metrics::evaluation(&self.cfg.name, SOURCE, stats.env_steps, &test);
         publish(self.session, &self.keys.metrics(), &m).await?;
+        let row = self.row(stats, test);
+        report::append_row(&mut self.csv, &self.csv_path, &row)?;
+        self.rows.push(row);
+        report::write_plots(&self.dir, self.cfg, &self.rows)?;
+        let line = format!(
+            "step {}/{}  test reward {:.1}  success {:.2}  cost {:.2}  episode takeover {:.3}  updates {}  {:.0}s",
+            row.step,
+            self.cfg.total_steps,
+            row.test.reward,
+            row.test.success,
+            row.test.cost,
+            row.episode_takeover_rate,
+            stats.updates,
+            start.elapsed().as_secs_f64()
+        );
+        progress(Progress::Line(&line));
+        Ok(())
+    }
+
+    /// The row of a test at `stats`: the score with the last training episodes
+    /// and the workers' counters.
+    fn row(&self, stats: &pb::LearnerStats, test: Score) -> Row {
         let recent = &self.episodes[self.episodes.len().saturating_sub(RECENT_EPISODES)..];
         let mean = |f: fn(&EpisodeStats) -> f64| {
             recent.iter().map(f).sum::<f64>() / recent.len().max(1) as f64
         };
         let totals = self.worker_totals();
-        Ok(Row {
+        Row {
             step: stats.env_steps,
             train_reward: mean(|e| e.reward),
             train_cost: mean(|e| e.cost),
@@ -288,7 +445,7 @@ impl<'a> Recorder<'a> {
             cost_warmup: totals.cost_warmup,
             cost_after_warmup: totals.cost_after_warmup,
             decisions: totals.decisions,
-        })
+        }
     }
 
     /// The workers' latest counters, summed.
@@ -333,7 +490,9 @@ impl<'a> Recorder<'a> {
         let policy_path = self.dir.join("checkpoints").join("policy.safetensors");
         std::fs::write(&policy_path, &policy.safetensors)
             .map_err(|e| ServiceError::io(&policy_path, e))?;
-        let (student, teacher) = {
+        let (student, teacher) = if let Some(scores) = self.remote_final {
+            scores
+        } else {
             let (c1, c2, p) = (self.cfg.clone(), self.cfg.clone(), policy.clone());
             let student = blocking(move || evaluate_student(&c1, &p, c1.final_eval_episodes));
             let teacher = blocking(move || evaluate_teacher(&c2));
@@ -343,6 +502,13 @@ impl<'a> Recorder<'a> {
         let report = self.report(start, policy.version, student, teacher);
         report::write_report(&self.dir, self.cfg, &report)?;
         report::write_report_json(&self.dir, &report)?;
+        if self.cfg.task == Task::Remote {
+            let done = EvalDue {
+                run_finished: true,
+                ..EvalDue::default()
+            };
+            publish(self.session, &self.keys.eval(), &wire::env::eval_due(&done)).await?;
+        }
         progress(Progress::Line(&report::final_line(
             self.cfg, "student", &report,
         )));

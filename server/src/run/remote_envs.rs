@@ -3,7 +3,8 @@
 //! `ts2c/<run>/policy`, and their transitions go to the learner as a sim
 //! worker's do: numbered batches through an outbox, kept until acknowledged,
 //! at most [`MAX_UNACKED_BATCHES`] outstanding per session; their episodes
-//! go to the recorder on `ts2c/<run>/metrics`.
+//! and counters go to the recorder on `ts2c/<run>/metrics`, and the
+//! evaluation the recorder waits for (`ts2c/<run>/eval`) to every answer.
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -14,6 +15,7 @@ use ts2c_proto::v1 as pb;
 
 use super::config::TrainConfig;
 use crate::error::{Result, ServiceError};
+use crate::roles::env_session::EnvMode;
 use crate::service::{ArbiterHandle, EnvSessions, EnvSessionsConfig, Publication, StudentPolicy};
 use crate::stop::Stop;
 use crate::wire;
@@ -41,7 +43,11 @@ pub async fn start(
 ) -> Result<EnvSessions> {
     let keys = Keys::new(&cfg.name);
     let (policy_tx, policy) = watch::channel(None);
-    let (obs_dim, act_dim) = cfg.task.dims();
+    let (obs_dim, act_dim) = cfg.dims();
+    let teacher = cfg
+        .task
+        .teacher_policy(&cfg.teacher, cfg.dims())?
+        .map(Arc::new);
     let (publisher, publications) = mpsc::channel(PUBLICATION_QUEUE);
     let sessions = EnvSessions::new(
         arbiter,
@@ -51,10 +57,13 @@ pub async fn start(
             act_dim,
             student_samples: cfg.rule.student_samples(),
             seed: cfg.seed,
+            teacher,
             ..EnvSessionsConfig::default()
         },
         Some(publisher),
     )?;
+    let evals = subscribe_latest(session, &keys.eval()).await?;
+    tokio::spawn(follow_evals(evals, sessions.clone(), stop.clone()));
     let policies = subscribe_latest(session, &keys.policy()).await?;
     tokio::spawn(follow_policy(
         session.clone(),
@@ -130,6 +139,29 @@ async fn follow_policy(
     }
 }
 
+/// Hands each evaluation the recorder asks for to the sessions' answers.
+async fn follow_evals(
+    evals: crate::zenoh::pubsub::LatestSubscriber,
+    sessions: EnvSessions,
+    stop: Stop,
+) {
+    let stopped = stop.wait();
+    tokio::pin!(stopped);
+    loop {
+        let sample = tokio::select! {
+            s = evals.recv_async() => match s {
+                Ok(s) => s,
+                Err(_) => break,
+            },
+            () = &mut stopped => break,
+        };
+        match decode::<pb::EvalDue>(&sample, "EvalDue") {
+            Ok(d) => sessions.set_eval(wire::env::read_eval_due(&d)),
+            Err(e) => tracing::warn!(error = %e, "ignoring an evaluation request"),
+        }
+    }
+}
+
 /// A session's outbox and the subscription its acks arrive on.
 struct SessionOutbox {
     outbox: Outbox,
@@ -173,7 +205,20 @@ async fn publish_one(
 ) -> Result<()> {
     let run = keys.run().to_string();
     for e in &p.output.episodes {
-        let m = wire::metrics::episode(&run, &p.worker_id, p.steps, e);
+        let m = match p.mode {
+            EnvMode::Train => wire::metrics::episode(&run, &p.worker_id, p.steps, e),
+            EnvMode::Test | EnvMode::Teacher => wire::metrics::test_episode(
+                &run,
+                &p.worker_id,
+                p.eval_step,
+                p.mode == EnvMode::Teacher,
+                e,
+            ),
+        };
+        publish(session, &keys.metrics(), &m).await?;
+    }
+    if let Some(c) = &p.counters {
+        let m = wire::metrics::worker(&run, &p.worker_id, c);
         publish(session, &keys.metrics(), &m).await?;
     }
     if p.output.transitions.is_empty() {

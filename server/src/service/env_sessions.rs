@@ -18,12 +18,13 @@ use rand_chacha::ChaCha8Rng;
 use tokio::sync::watch;
 use ts2c_core::{Branch, Decision, PolicyCache, SquashedGaussian};
 
-use super::ArbiterHandle;
+use super::{ArbiterHandle, DecideOutcome};
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::{ArbiterDecision, DecideQuery};
 use crate::roles::env_session::{
     EnvMode, EnvSession, Planned, Tick, TickAnswer, TickOutput, TickPlan,
 };
+use crate::roles::worker::WorkerCounters;
 
 /// The student's policy the sessions propose with, as the learner published it.
 #[derive(Clone)]
@@ -51,6 +52,9 @@ pub struct EnvSessionsConfig {
     pub idle: Duration,
     /// Seeds the sessions' proposal noise.
     pub seed: u64,
+    /// The run's teacher when it is a policy this process hosts: it acts in
+    /// teacher sessions (else their clients send their teacher's actions).
+    pub teacher: Option<Arc<SquashedGaussian<f32>>>,
 }
 
 impl Default for EnvSessionsConfig {
@@ -63,8 +67,26 @@ impl Default for EnvSessionsConfig {
             max_envs: 256,
             idle: Duration::from_secs(600),
             seed: 0,
+            teacher: None,
         }
     }
+}
+
+/// An evaluation the run's recorder waits for (remote tasks, whose envs only
+/// the clients have): every answer carries it, and the episodes of test and
+/// teacher sessions that end while it is due count for it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct EvalDue {
+    /// The learner's env steps it is for (0: none due).
+    pub step: u64,
+    /// Test episodes of the student it waits for.
+    pub episodes: u32,
+    /// Test episodes of the teacher it waits for.
+    pub teacher_episodes: u32,
+    /// The final evaluation: the run ends once it is in.
+    pub final_eval: bool,
+    /// The run is finished and its report written.
+    pub run_finished: bool,
 }
 
 /// A tick's output on its way to the learner and the recorder: the sessions
@@ -72,8 +94,14 @@ impl Default for EnvSessionsConfig {
 pub struct Publication {
     /// The id the transitions carry.
     pub worker_id: String,
+    /// What the session's episodes are for (test episodes are scores, not training).
+    pub mode: EnvMode,
+    /// The evaluation due when the tick was answered (its step tags test episodes).
+    pub eval_step: u64,
     /// What the tick produced.
     pub output: TickOutput,
+    /// The session's counters, about once a second (as a sim worker reports them).
+    pub counters: Option<WorkerCounters>,
     /// Transitions the session has produced so far (the episodes' step in the metrics).
     pub steps: u64,
     /// Answered once the transitions are published within the back-pressure bound.
@@ -104,6 +132,8 @@ pub struct TickReply {
     pub warmup: bool,
     /// The id the session's transitions carry.
     pub worker_id: String,
+    /// The evaluation the run waits for.
+    pub eval: EvalDue,
 }
 
 /// A session with the way it was opened (read without waiting for its lock).
@@ -117,7 +147,12 @@ struct Entry {
     cache: PolicyCache<f32>,
     rng: ChaCha8Rng,
     last_used: Instant,
+    counters: WorkerCounters,
+    last_report: Option<Instant>,
 }
+
+/// How often a session's counters go to the recorder.
+const REPORT_EVERY: Duration = Duration::from_secs(1);
 
 /// The sessions of one process (cheap to clone).
 #[derive(Clone)]
@@ -132,6 +167,7 @@ struct Inner {
     sessions: Mutex<HashMap<String, Held>>,
     incarnation: u64,
     publisher: Option<tokio::sync::mpsc::Sender<Publication>>,
+    eval: watch::Sender<EvalDue>,
 }
 
 impl EnvSessions {
@@ -168,6 +204,7 @@ impl EnvSessions {
                 sessions: Mutex::new(HashMap::new()),
                 incarnation,
                 publisher,
+                eval: watch::Sender::new(EvalDue::default()),
             }),
         })
     }
@@ -190,6 +227,16 @@ impl EnvSessions {
             entry.session.worker_id().to_string(),
             entry.session.last_tick(),
         ))
+    }
+
+    /// Sets the evaluation the run waits for (from its recorder).
+    pub fn set_eval(&self, due: EvalDue) {
+        self.inner.eval.send_replace(due);
+    }
+
+    /// The evaluation the run waits for.
+    pub fn eval(&self) -> EvalDue {
+        *self.inner.eval.borrow()
     }
 
     /// The shapes and bounds of the sessions.
@@ -283,6 +330,8 @@ impl EnvSessions {
             cache: PolicyCache::default(),
             rng: ChaCha8Rng::seed_from_u64(seed),
             last_used: Instant::now(),
+            counters: WorkerCounters::default(),
+            last_report: None,
         }));
         sessions.insert(
             open.name.clone(),
@@ -313,6 +362,7 @@ impl EnvSessions {
                 "no policy from the learner yet; send the tick again".into(),
             ));
         };
+        let eval = self.eval();
         let plan = match entry.session.plan(tick)? {
             Planned::Repeat(answer) => {
                 return Ok(TickReply {
@@ -321,44 +371,70 @@ impl EnvSessions {
                     policy_version: policy.version,
                     warmup: false,
                     worker_id,
+                    eval,
                 });
             }
             Planned::New(plan) => plan,
         };
-        let (proposals, decisions, warmup) = match entry.session.mode() {
-            EnvMode::Train => self.decide(&mut entry, &policy, &plan).await?,
+        let mode = entry.session.mode();
+        let (proposals, decisions, warmup) = match mode {
+            EnvMode::Train => {
+                let (proposals, outcome) = self.decide(&mut entry, &policy, &plan).await?;
+                let c = &mut entry.counters;
+                c.decisions.add(&outcome.decisions);
+                c.ensemble_updates = outcome.ensemble_updates;
+                (c.eps1, c.eps2) = outcome.thresholds.unwrap_or_default();
+                (proposals, outcome.decisions, outcome.warmup)
+            }
             EnvMode::Test => {
-                let (n, ad) = (plan.batch(), self.inner.config.act_dim);
-                let mut actions = vec![0.0; n * ad];
-                let Entry { cache, .. } = &mut *entry;
-                policy
-                    .actor
-                    .deterministic(&plan.obs, n, cache, &mut actions);
-                let decisions = actions
-                    .chunks_exact(ad)
-                    .map(|a| ArbiterDecision {
-                        action: a.to_vec(),
-                        teacher_action: Vec::new(),
-                        decision: Decision::plain(false, Branch::Student),
-                        warmup: false,
-                        fallback: false,
-                    })
-                    .collect();
+                let actions = self.student_actions(&mut entry, &policy, &plan);
+                let decisions = untrained(&actions, self.inner.config.act_dim, false);
                 (actions, decisions, false)
+            }
+            EnvMode::Teacher => {
+                let actions = self.teacher_actions(&mut entry, &plan)?;
+                let proposals = self.student_actions(&mut entry, &policy, &plan);
+                let decisions = untrained(&actions, self.inner.config.act_dim, true);
+                (proposals, decisions, false)
             }
         };
         let (answer, output) = entry.session.apply(plan, &proposals, &decisions)?;
+        let steps = entry.session.steps();
+        let counters = mode.trains().then(|| {
+            let Entry {
+                counters: c,
+                last_report,
+                ..
+            } = &mut *entry;
+            let t = output.steps;
+            c.steps += t.warmup + t.after_warmup;
+            c.steps_after_warmup += t.after_warmup;
+            c.takeovers_after_warmup += t.takeovers_after_warmup;
+            c.cost_warmup += t.cost_warmup;
+            c.cost_after_warmup += t.cost_after_warmup;
+            c.policy_version = policy.version;
+            let due = last_report.is_none_or(|at| at.elapsed() >= REPORT_EVERY);
+            due.then(|| {
+                *last_report = Some(Instant::now());
+                *c
+            })
+        });
+        let counters = counters.flatten();
         if let Some(publisher) = &self.inner.publisher
-            && !(output.transitions.is_empty() && output.episodes.is_empty())
+            && !(output.transitions.is_empty() && output.episodes.is_empty() && counters.is_none())
         {
             let (done, published) = tokio::sync::oneshot::channel();
             let publication = Publication {
                 worker_id: worker_id.clone(),
+                mode,
+                eval_step: eval.step,
                 output: TickOutput {
                     transitions: output.transitions.clone(),
                     episodes: output.episodes.clone(),
+                    steps: output.steps,
                 },
-                steps: entry.session.steps(),
+                counters,
+                steps,
                 done,
             };
             let gone = || ServiceError::Unavailable("the transitions' publisher stopped".into());
@@ -371,7 +447,50 @@ impl EnvSessions {
             policy_version: policy.version,
             warmup,
             worker_id,
+            eval,
         })
+    }
+
+    /// The student's deterministic actions on the plan's states (its test episodes).
+    fn student_actions(
+        &self,
+        entry: &mut Entry,
+        policy: &StudentPolicy,
+        plan: &TickPlan,
+    ) -> Vec<f32> {
+        let (n, ad) = (plan.batch(), self.inner.config.act_dim);
+        let mut actions = vec![0.0; n * ad];
+        policy
+            .actor
+            .deterministic(&plan.obs, n, &mut entry.cache, &mut actions);
+        actions
+    }
+
+    /// The teacher's actions on the plan's states in a teacher session: the
+    /// client's own, or the hosted policy teacher's deterministic ones.
+    ///
+    /// # Errors
+    /// [`ServiceError::FailedPrecondition`] when the client sent none and the
+    /// run's teacher is not a policy this process hosts.
+    fn teacher_actions(&self, entry: &mut Entry, plan: &TickPlan) -> Result<Vec<f32>> {
+        if let Some(a) = &plan.teacher_action {
+            return Ok(a.clone());
+        }
+        if plan.batch() == 0 {
+            // Every env of the tick ended its episode: no state to act in.
+            return Ok(Vec::new());
+        }
+        let Some(teacher) = &self.inner.config.teacher else {
+            return Err(ServiceError::FailedPrecondition(
+                "the run's teacher is not a policy this server hosts: send teacher_action \
+                 with each state of a teacher session"
+                    .into(),
+            ));
+        };
+        let (n, ad) = (plan.batch(), self.inner.config.act_dim);
+        let mut actions = vec![0.0; n * ad];
+        teacher.deterministic(&plan.obs, n, &mut entry.cache, &mut actions);
+        Ok(actions)
     }
 
     /// The student's sampled proposals on the plan's states and the arbiter's decisions there.
@@ -380,7 +499,7 @@ impl EnvSessions {
         entry: &mut Entry,
         policy: &StudentPolicy,
         plan: &TickPlan,
-    ) -> Result<(Vec<f32>, Vec<ArbiterDecision>, bool)> {
+    ) -> Result<(Vec<f32>, DecideOutcome)> {
         let n = plan.batch();
         let Entry { cache, rng, .. } = entry;
         policy.actor.sample(&plan.obs, n, cache, rng);
@@ -405,8 +524,28 @@ impl EnvSessions {
                 ..DecideQuery::default()
             })
             .await?;
-        Ok((proposals, outcome.decisions, outcome.warmup))
+        Ok((proposals, outcome))
     }
+}
+
+/// Decisions of a session that stores nothing: `actions` apply as they are,
+/// the teacher's (`teacher`) or the student's.
+fn untrained(actions: &[f32], act_dim: usize, teacher: bool) -> Vec<ArbiterDecision> {
+    let branch = if teacher {
+        Branch::Always
+    } else {
+        Branch::Student
+    };
+    actions
+        .chunks_exact(act_dim)
+        .map(|a| ArbiterDecision {
+            action: a.to_vec(),
+            teacher_action: Vec::new(),
+            decision: Decision::plain(teacher, branch),
+            warmup: false,
+            fallback: false,
+        })
+        .collect()
 }
 
 /// FNV-1a of `bytes`: a stable seed per session name (std's hasher is seeded per process).

@@ -18,7 +18,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 pub use arbiter::{ArbiterHandle, ArbiterStatus, DecideOutcome, ExternalTeacherConfig, ReplyFn};
 pub use env_sessions::{
-    EnvSessions, EnvSessionsConfig, Publication, SessionOpen, StudentPolicy, TickReply,
+    EnvSessions, EnvSessionsConfig, EvalDue, Publication, SessionOpen, StudentPolicy, TickReply,
 };
 pub use learner::{LearnerHandle, LearnerStatus, PushAck};
 pub use teacher_link::{TeacherAsk, TeacherCounters, TeacherLink};

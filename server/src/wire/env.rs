@@ -6,7 +6,7 @@ use ts2c_proto::v1 as pb;
 use super::{check_count, check_run, decide};
 use crate::error::{Result, ServiceError};
 use crate::roles::env_session::{EnvItem, EnvMode, EnvReport, Tick, TickAnswer};
-use crate::service::{SessionOpen, TickReply};
+use crate::service::{EvalDue, SessionOpen, TickReply};
 
 /// What one `EnvRequest` asks for.
 #[derive(Debug)]
@@ -34,6 +34,7 @@ pub fn message(req: pb::EnvRequest, run_id: &str, max_envs: usize) -> Result<Env
             let mode = match pb::EnvMode::try_from(open.mode) {
                 Ok(pb::EnvMode::Train) => EnvMode::Train,
                 Ok(pb::EnvMode::Test) => EnvMode::Test,
+                Ok(pb::EnvMode::Teacher) => EnvMode::Teacher,
                 Err(_) => {
                     return Err(ServiceError::InvalidArgument(format!(
                         "unknown env mode {}",
@@ -85,6 +86,29 @@ pub fn reply(r: &TickReply) -> pb::EnvReply {
         policy_version: r.policy_version,
         warmup: r.warmup,
         worker_id: r.worker_id.clone(),
+        eval: Some(eval_due(&r.eval)),
+    }
+}
+
+/// The wire form of the evaluation a run waits for.
+pub fn eval_due(d: &EvalDue) -> pb::EvalDue {
+    pb::EvalDue {
+        step: d.step,
+        episodes: d.episodes,
+        teacher_episodes: d.teacher_episodes,
+        final_eval: d.final_eval,
+        run_finished: d.run_finished,
+    }
+}
+
+/// Reads [`eval_due`]'s message back.
+pub fn read_eval_due(d: &pb::EvalDue) -> EvalDue {
+    EvalDue {
+        step: d.step,
+        episodes: d.episodes,
+        teacher_episodes: d.teacher_episodes,
+        final_eval: d.final_eval,
+        run_finished: d.run_finished,
     }
 }
 

@@ -1,7 +1,8 @@
 //! The payloads of `ts2c/<run>/metrics`: one `Metrics` message per finished
-//! training episode (kind [`KIND_EPISODE`]), per worker report ([`KIND_WORKER`])
-//! and per evaluation of the student ([`KIND_EVAL`]); the value names of each
-//! kind are written and read only here.
+//! training episode (kind [`KIND_EPISODE`]), per worker report ([`KIND_WORKER`]),
+//! per evaluation of the student ([`KIND_EVAL`]) and per test episode a remote
+//! env session ran ([`KIND_TEST_EPISODE`]); the value names of each kind are
+//! written and read only here.
 
 use std::collections::HashMap;
 
@@ -16,6 +17,9 @@ pub const KIND_EPISODE: &str = "episode";
 pub const KIND_WORKER: &str = "worker";
 /// A test of the student on held-out episodes.
 pub const KIND_EVAL: &str = "eval";
+/// A test episode of a remote env session (the student's or the teacher's),
+/// for the evaluation its step names.
+pub const KIND_TEST_EPISODE: &str = "test_episode";
 
 fn metrics(kind: &str, run: &str, source: &str, step: u64, values: &[(&str, f64)]) -> pb::Metrics {
     pb::Metrics {
@@ -117,6 +121,36 @@ pub fn evaluation_score(m: &pb::Metrics) -> Score {
     }
 }
 
+/// A remote session's test episode for the evaluation at `eval_step`, of the
+/// teacher when `teacher` (else of the student).
+pub fn test_episode(
+    run: &str,
+    source: &str,
+    eval_step: u64,
+    teacher: bool,
+    e: &EpisodeStats,
+) -> pb::Metrics {
+    let values = [
+        ("reward", e.reward),
+        ("cost", e.cost),
+        ("length", e.length as f64),
+        ("teacher", f64::from(u8::from(teacher))),
+    ];
+    metrics(KIND_TEST_EPISODE, run, source, eval_step, &values)
+}
+
+/// Reads [`test_episode`]'s message back: the episode and whether the teacher drove it.
+pub fn test_episode_stats(m: &pb::Metrics) -> (EpisodeStats, bool) {
+    let v = |k| value(&m.values, k);
+    let e = EpisodeStats {
+        reward: v("reward"),
+        cost: v("cost"),
+        length: v("length") as u64,
+        takeover_rate: 0.0,
+    };
+    (e, v("teacher") == 1.0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,5 +186,14 @@ mod tests {
         };
         let m = evaluation("r", "recorder", 10, &s);
         assert_eq!((m.kind.as_str(), evaluation_score(&m)), (KIND_EVAL, s));
+        let t = EpisodeStats {
+            takeover_rate: 0.0,
+            ..e
+        };
+        for teacher in [false, true] {
+            let m = test_episode("r", "py-test", 2000, teacher, &t);
+            assert_eq!((m.kind.as_str(), m.step), (KIND_TEST_EPISODE, 2000));
+            assert_eq!(test_episode_stats(&m), (t, teacher));
+        }
     }
 }

@@ -9,6 +9,7 @@
 //! | `ts2c/<run>/policy` | learner (put on each new version, and queryable) | `Policy` |
 //! | `ts2c/<run>/metrics` | workers, remote env sessions, recorder | `Metrics` |
 //! | `ts2c/<run>/status/learner` | learner, every 100 ms | `LearnerStats` |
+//! | `ts2c/<run>/eval` | recorder of a remote task: the evaluation it waits for | `EvalDue` |
 
 /// The zenoh keys of one run.
 #[derive(Clone, Debug)]
@@ -52,5 +53,9 @@ impl Keys {
     /// The learner's status.
     pub fn learner_status(&self) -> String {
         format!("ts2c/{}/status/learner", self.run)
+    }
+    /// The evaluation a remote task's recorder waits for from the env sessions.
+    pub fn eval(&self) -> String {
+        format!("ts2c/{}/eval", self.run)
     }
 }

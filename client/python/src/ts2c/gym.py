@@ -1,12 +1,17 @@
-"""gymnasium envs through a ts2c session: a training loop and a wrapper."""
+"""gymnasium envs through a ts2c session: a training loop that also runs the
+evaluations the run asks for, and a test-episode helper."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
-from .session import Action, Session
+from .session import Action, EvalDue, Session
+
+#: ``teacher(obs) -> action in [-1, 1]``: a client's own teacher.
+TeacherFn = Callable[[np.ndarray], np.ndarray]
 
 
 @dataclass
@@ -16,6 +21,10 @@ class Episodes:
     returns: list[float] = field(default_factory=list)
     lengths: list[int] = field(default_factory=list)
     takeover_rates: list[float] = field(default_factory=list)
+    #: The evaluations run for the server (their steps), in order.
+    evaluations: list[int] = field(default_factory=list)
+    #: The run's final evaluation is in (the server asks for no more steps).
+    finished: bool = False
 
 
 def _bounds(env):
@@ -25,26 +34,105 @@ def _bounds(env):
     return np.asarray(space.low, dtype=np.float32), np.asarray(space.high, dtype=np.float32)
 
 
+def episodes(
+    env,
+    session: Session,
+    n: int,
+    seed: int | None = None,
+    cost_key: str = "cost",
+    teacher: TeacherFn | None = None,
+) -> list[float]:
+    """Runs ``n`` whole episodes of ``env`` with the session's actions (a test
+    or teacher session: nothing is stored); their returns. ``teacher`` sends
+    the client's own teacher's action with each state."""
+    low, high = _bounds(env)
+    act = (lambda o: None) if teacher is None else teacher
+    returns = []
+    for k in range(n):
+        obs, _ = env.reset(seed=None if seed is None else seed + k)
+        action: Action | None = session.reset(obs, teacher_action=act(obs))
+        ret = 0.0
+        while action is not None:
+            obs, reward, terminated, truncated, info = env.step(action.scaled(low, high))
+            ret += float(reward)
+            cost = float(info.get(cost_key, 0.0))
+            ended = terminated or truncated
+            action = session.step(
+                obs, reward, terminated, truncated, cost=cost, teacher_action=None if ended else act(obs)
+            )
+        returns.append(ret)
+    return returns
+
+
+def evaluate(
+    eval_env,
+    url: str,
+    run_id: str,
+    name: str,
+    due: EvalDue,
+    seed: int | None = None,
+    cost_key: str = "cost",
+    teacher: TeacherFn | None = None,
+) -> None:
+    """Runs the evaluation ``due`` asks for on ``eval_env``: the student's test
+    episodes in session ``<name>-test``, then the teacher's in ``<name>-teacher``."""
+    if due.episodes:
+        with Session(url, run_id, f"{name}-test", mode="test") as s:
+            episodes(eval_env, s, due.episodes, seed=seed, cost_key=cost_key)
+    if due.teacher_episodes:
+        with Session(url, run_id, f"{name}-teacher", mode="teacher") as s:
+            episodes(eval_env, s, due.teacher_episodes, seed=seed, cost_key=cost_key, teacher=teacher)
+
+
+def _eval_env_of(env):
+    import gymnasium
+
+    if env.spec is None:
+        raise ValueError("the run asks for test episodes: pass eval_env (this env has no spec to copy)")
+    return gymnasium.make(env.spec)
+
+
 def run(
     env,
     session: Session,
-    steps: int,
+    steps: int | None,
     seed: int | None = None,
     cost_key: str = "cost",
-    teacher=None,
+    teacher: TeacherFn | None = None,
+    eval_env=None,
+    eval_seed: int | None = 1_000_000,
+    url: str | None = None,
 ) -> Episodes:
-    """Steps ``env`` ``steps`` times with the session's actions (scaled to the
-    env's bounds); the cost of a step is ``info[cost_key]`` (0 without it).
+    """Steps ``env`` with the session's actions (scaled to the env's bounds)
+    ``steps`` times, or (``steps=None``) until the run's final evaluation is
+    in. The cost of a step is ``info[cost_key]`` (0 without it);
     ``teacher(obs) -> action in [-1, 1]``, when given, is the client's own
-    teacher, sent with each state."""
+    teacher, sent with each state. When the run asks for an evaluation (a
+    remote task), its test episodes run on ``eval_env`` (default: a copy of
+    ``env`` from its spec) through sessions at ``url`` (default: the
+    session's), seeded from ``eval_seed``."""
     low, high = _bounds(env)
     done = Episodes()
     ret, length, takeovers = 0.0, 0, 0
     obs, _ = env.reset(seed=seed)
-    act = lambda o: None if teacher is None else teacher(o)  # noqa: E731
+    act = (lambda o: None) if teacher is None else teacher
     action: Action = session.reset(obs, teacher_action=act(obs))
-    for _ in range(steps):
+    taken = 0
+    while steps is None or taken < steps:
+        due = session.eval
+        if due.run_finished:
+            done.finished = True
+            break
+        if due.step and due.step not in done.evaluations:
+            if eval_env is None:
+                eval_env = _eval_env_of(env)
+            evaluate(eval_env, url or session.url, session.run_id, session.name, due, eval_seed, cost_key, teacher)
+            done.evaluations.append(due.step)
+            if due.final_eval:
+                done.finished = True
+                break
         obs, reward, terminated, truncated, info = env.step(action.scaled(low, high))
+        taken += 1
         ret += float(reward)
         length += 1
         takeovers += int(action.takeover)
@@ -66,8 +154,12 @@ def run(
     return done
 
 
-def train(env, url: str, run_id: str, steps: int, name: str = "gym", **kwargs) -> Episodes:
-    """Trains run ``run_id`` at ``url`` on ``env`` for ``steps`` env steps
-    through the session ``name`` (resumed if the server holds it)."""
+def train(
+    env, url: str, run_id: str, steps: int | None = None, name: str = "gym", **kwargs
+) -> Episodes:
+    """Trains run ``run_id`` at ``url`` on ``env`` through the session ``name``
+    (resumed if the server holds it): ``steps`` env steps, or until the run's
+    final evaluation is in (``steps=None``, for a remote task), running the
+    evaluations it asks for on the way (see :func:`run`)."""
     with Session(url, run_id, name) as session:
-        return run(env, session, steps, **kwargs)
+        return run(env, session, steps, url=url, **kwargs)

@@ -27,7 +27,27 @@ from .v1 import ts2c_pb2_grpc as pb_grpc
 #: Status codes after which the stream is reopened and the tick sent again.
 _RECONNECT_CODES = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED)
 
-_MODES = {"train": pb.ENV_MODE_TRAIN, "test": pb.ENV_MODE_TEST}
+_MODES = {"train": pb.ENV_MODE_TRAIN, "test": pb.ENV_MODE_TEST, "teacher": pb.ENV_MODE_TEACHER}
+
+
+@dataclass(frozen=True)
+class EvalDue:
+    """The evaluation the run waits for (remote tasks, whose envs only the
+    clients have): ``episodes`` test episodes of the student (a session in
+    ``mode="test"``), then ``teacher_episodes`` of the teacher
+    (``mode="teacher"``). ``step`` 0: none due."""
+
+    step: int = 0
+    episodes: int = 0
+    teacher_episodes: int = 0
+    #: The final evaluation: the run ends once it is in.
+    final_eval: bool = False
+    #: The run is finished and its report written.
+    run_finished: bool = False
+
+    @staticmethod
+    def from_pb(d: pb.EvalDue) -> "EvalDue":
+        return EvalDue(d.step, d.episodes, d.teacher_episodes, d.final_eval, d.run_finished)
 
 
 @dataclass
@@ -109,7 +129,9 @@ class Session:
     """A named session of run ``run_id`` at ``url`` with ``num_envs`` envs.
 
     ``mode="test"`` runs test episodes: the student's deterministic action, no
-    teacher, nothing stored. ``connect_timeout`` bounds the wait for the
+    teacher, nothing stored; ``mode="teacher"`` the teacher's test episodes
+    (the hosted policy teacher's action, or the ``teacher_action`` the client
+    sends). ``connect_timeout`` bounds the wait for the
     server; ``reconnects`` how often a broken stream is reopened per call
     (waiting 0.1 s, doubling to 5 s, in between).
     """
@@ -126,6 +148,7 @@ class Session:
     ):
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {sorted(_MODES)}, not {mode!r}")
+        self.url = url
         self.run_id = run_id
         self.name = name
         self.num_envs = num_envs
@@ -147,6 +170,8 @@ class Session:
         self.policy_version = 0
         #: The last answer was decided in warmup.
         self.warmup = False
+        #: The evaluation the run waits for, as of the last answer.
+        self.eval = EvalDue()
         self._call(lambda: None)
 
     # -- one env -------------------------------------------------------------
@@ -186,6 +211,7 @@ class Session:
         self.last_tick = reply.tick
         self.policy_version = reply.policy_version
         self.warmup = reply.warmup
+        self.eval = EvalDue.from_pb(reply.eval)
         return [_action(a) for a in reply.envs]
 
     def close(self) -> None:
@@ -242,6 +268,7 @@ class Session:
         opened = self._next()
         self.worker_id = opened.worker_id
         self.last_tick = opened.tick
+        self.eval = EvalDue.from_pb(opened.eval)
         return opened
 
     def _send(self, request: pb.EnvRequest) -> pb.EnvReply:

@@ -11,8 +11,10 @@ class EnvMode(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     ENV_MODE_TRAIN: _ClassVar[EnvMode]
     ENV_MODE_TEST: _ClassVar[EnvMode]
+    ENV_MODE_TEACHER: _ClassVar[EnvMode]
 ENV_MODE_TRAIN: EnvMode
 ENV_MODE_TEST: EnvMode
+ENV_MODE_TEACHER: EnvMode
 
 class DecideItem(_message.Message):
     __slots__ = ("env_id", "step", "obs", "student_action", "teacher_action", "student_samples", "teacher_samples")
@@ -300,6 +302,20 @@ class EnvOpen(_message.Message):
     mode: EnvMode
     def __init__(self, run_id: _Optional[str] = ..., session: _Optional[str] = ..., num_envs: _Optional[int] = ..., mode: _Optional[_Union[EnvMode, str]] = ...) -> None: ...
 
+class EvalDue(_message.Message):
+    __slots__ = ("step", "episodes", "teacher_episodes", "final_eval", "run_finished")
+    STEP_FIELD_NUMBER: _ClassVar[int]
+    EPISODES_FIELD_NUMBER: _ClassVar[int]
+    TEACHER_EPISODES_FIELD_NUMBER: _ClassVar[int]
+    FINAL_EVAL_FIELD_NUMBER: _ClassVar[int]
+    RUN_FINISHED_FIELD_NUMBER: _ClassVar[int]
+    step: int
+    episodes: int
+    teacher_episodes: int
+    final_eval: bool
+    run_finished: bool
+    def __init__(self, step: _Optional[int] = ..., episodes: _Optional[int] = ..., teacher_episodes: _Optional[int] = ..., final_eval: _Optional[bool] = ..., run_finished: _Optional[bool] = ...) -> None: ...
+
 class EnvReport(_message.Message):
     __slots__ = ("env_id", "reset", "obs", "reward", "cost", "terminated", "truncated", "reset_obs", "teacher_action")
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
@@ -351,15 +367,17 @@ class EnvAction(_message.Message):
     def __init__(self, env_id: _Optional[int] = ..., action: _Optional[_Iterable[float]] = ..., decision: _Optional[_Union[Decision, _Mapping]] = ..., student_action: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class EnvReply(_message.Message):
-    __slots__ = ("tick", "envs", "policy_version", "warmup", "worker_id")
+    __slots__ = ("tick", "envs", "policy_version", "warmup", "worker_id", "eval")
     TICK_FIELD_NUMBER: _ClassVar[int]
     ENVS_FIELD_NUMBER: _ClassVar[int]
     POLICY_VERSION_FIELD_NUMBER: _ClassVar[int]
     WARMUP_FIELD_NUMBER: _ClassVar[int]
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    EVAL_FIELD_NUMBER: _ClassVar[int]
     tick: int
     envs: _containers.RepeatedCompositeFieldContainer[EnvAction]
     policy_version: int
     warmup: bool
     worker_id: str
-    def __init__(self, tick: _Optional[int] = ..., envs: _Optional[_Iterable[_Union[EnvAction, _Mapping]]] = ..., policy_version: _Optional[int] = ..., warmup: _Optional[bool] = ..., worker_id: _Optional[str] = ...) -> None: ...
+    eval: EvalDue
+    def __init__(self, tick: _Optional[int] = ..., envs: _Optional[_Iterable[_Union[EnvAction, _Mapping]]] = ..., policy_version: _Optional[int] = ..., warmup: _Optional[bool] = ..., worker_id: _Optional[str] = ..., eval: _Optional[_Union[EvalDue, _Mapping]] = ...) -> None: ...

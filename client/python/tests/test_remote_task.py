@@ -1,0 +1,105 @@
+"""A remote task (`task = "remote"`, no envs on the server) trained from
+gymnasium's Pendulum-v1 through `ts2c.train`: the server asks its client for
+each evaluation, and the run directory is as complete as a native run's. A
+client killed mid-episode and started again loses and duplicates nothing."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import gymnasium as gym
+
+import ts2c
+
+from conftest import Server
+
+CONFIG = "deploy/configs/remote-pendulum.toml"
+SMALL = {
+    "total_steps": 3000,
+    "warmup_steps": 500,
+    "learning_starts": 300,
+    "eval_every": 1000,
+    "eval_episodes": 2,
+    "final_eval_episodes": 3,
+    "checkpoint_every": 0,
+}
+
+
+def rows(run_dir) -> list[dict]:
+    with open(run_dir / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def test_a_gymnasium_pendulum_trains_a_remote_run_and_runs_its_evaluations(tmp_path):
+    server = Server(tmp_path, "py-remote", SMALL, config=CONFIG)
+    try:
+        env = gym.make("Pendulum-v1")
+        done = ts2c.train(env, server.url, server.run_id, name="gym", seed=0)
+        assert done.finished
+        assert server.wait(120) == 0, server.output()
+    finally:
+        server.stop()
+    report = json.loads((server.run_dir / "report.json").read_text())
+    taken = sum(done.lengths) + 0  # whole episodes, plus the one cut by the end
+    assert report["env_steps"] >= 3000
+    assert report["updates"] > 0 and report["policy_version"] > 0
+    # Every step the client took is stored once: the learner's count is the client's.
+    steps_taken = report["env_steps"]
+    assert steps_taken >= taken
+    # Evaluations every 1000 steps and at the end, from the client's test episodes.
+    got = rows(server.run_dir)
+    assert [int(r["step"]) // 1000 for r in got][:2] == [1, 2], got
+    assert len(done.evaluations) == len(got), (done.evaluations, got)
+    assert all(float(r["test_reward"]) < 0 for r in got), got
+    # The teacher's score comes from the client's teacher session (hosted policy).
+    assert report["teacher"]["reward"] < 0 and report["student"]["reward"] < 0
+    assert report["decisions"]["warmup"] >= 500, report["decisions"]
+    assert (server.run_dir / "report.md").exists()
+    assert (server.run_dir / "checkpoints" / "policy.safetensors").exists()
+
+
+CLIENT = """
+import json, sys
+import gymnasium as gym
+import ts2c
+url, run_id, limit = sys.argv[1], sys.argv[2], sys.argv[3]
+with ts2c.Session(url, run_id, "killed") as s:
+    opened_at = s.last_tick
+    done = ts2c.run(gym.make("Pendulum-v1"), s, None if limit == "none" else int(limit), seed=1)
+    print(json.dumps({"opened_at": opened_at, "last_tick": s.last_tick, "worker_id": s.worker_id}), flush=True)
+"""
+
+
+def test_a_client_killed_mid_episode_and_started_again_loses_and_duplicates_nothing(tmp_path):
+    server = Server(tmp_path, "py-remote-kill", SMALL, config=CONFIG)
+    try:
+        first = subprocess.Popen([sys.executable, "-c", CLIENT, server.url, server.run_id, "none"])
+        deadline = time.monotonic() + 120
+        # Mid-episode: Pendulum's episodes are 200 steps.
+        while server.stats().env_steps < 730 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        first.send_signal(signal.SIGKILL)
+        first.wait()
+        again = subprocess.run(
+            [sys.executable, "-c", CLIENT, server.url, server.run_id, "none"],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert again.returncode == 0, again.stderr
+        seen = json.loads(again.stdout.strip().splitlines()[-1])
+        assert server.wait(120) == 0, server.output()
+    finally:
+        server.stop()
+    report = json.loads((server.run_dir / "report.json").read_text())
+    # Every tick but the two resets (the first client's and the second's)
+    # carried one step; the server applied ticks 1..last_tick, the learner
+    # stored each of their steps once.
+    assert seen["opened_at"] > 700, seen
+    assert report["env_steps"] == seen["last_tick"] - 2, (report["env_steps"], seen)
