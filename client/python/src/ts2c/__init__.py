@@ -31,14 +31,15 @@ from .errors import (
     Ts2cError,
     Unavailable,
 )
-from .gym import Episodes, run, train
+from .gym import Episodes, episodes, evaluate, run, train
 from .policy import LocalPolicy, Policy
-from .session import Action, Report, Session
+from .session import Action, EvalDue, Report, Session
 from .teacher import ServedTeacher, serve_teacher
 
 __all__ = [
     "Action",
     "Episodes",
+    "EvalDue",
     "FailedPrecondition",
     "InvalidArgument",
     "LocalPolicy",
@@ -51,6 +52,8 @@ __all__ = [
     "Session",
     "Ts2cError",
     "Unavailable",
+    "episodes",
+    "evaluate",
     "run",
     "serve_teacher",
     "train",
