@@ -7,15 +7,10 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
-
-import gymnasium as gym
-
-import ts2c
 
 from conftest import Server
 
@@ -39,23 +34,29 @@ def rows(run_dir) -> list[dict]:
 def test_a_gymnasium_pendulum_trains_a_remote_run_and_runs_its_evaluations(tmp_path):
     server = Server(tmp_path, "py-remote", SMALL, config=CONFIG)
     try:
-        env = gym.make("Pendulum-v1")
-        done = ts2c.train(env, server.url, server.run_id, name="gym", seed=0)
-        assert done.finished
+        # The package's command line: `python -m ts2c train ENV --url --run`.
+        client = subprocess.run(
+            [sys.executable, "-m", "ts2c", "train", "Pendulum-v1", "--url", server.url, "--run", server.run_id],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+        assert client.returncode == 0, client.stderr
+        done = json.loads(client.stdout.strip().splitlines()[-1])
+        assert done["finished"], done
         assert server.wait(120) == 0, server.output()
     finally:
         server.stop()
     report = json.loads((server.run_dir / "report.json").read_text())
-    taken = sum(done.lengths) + 0  # whole episodes, plus the one cut by the end
-    assert report["env_steps"] >= 3000
+    # Whole episodes of 200 steps, stored once each (plus the few the client
+    # sent before it saw the final evaluation).
+    assert 3000 <= report["env_steps"] < 3000 + 200, report["env_steps"]
+    assert report["episodes"] >= 15
     assert report["updates"] > 0 and report["policy_version"] > 0
-    # Every step the client took is stored once: the learner's count is the client's.
-    steps_taken = report["env_steps"]
-    assert steps_taken >= taken
     # Evaluations every 1000 steps and at the end, from the client's test episodes.
     got = rows(server.run_dir)
     assert [int(r["step"]) // 1000 for r in got][:2] == [1, 2], got
-    assert len(done.evaluations) == len(got), (done.evaluations, got)
+    assert len(done["evaluations"]) == len(got), (done, got)
     assert all(float(r["test_reward"]) < 0 for r in got), got
     # The teacher's score comes from the client's teacher session (hosted policy).
     assert report["teacher"]["reward"] < 0 and report["student"]["reward"] < 0

@@ -1,0 +1,48 @@
+"""``python -m ts2c train ENV_ID --url URL --run RUN``: a gymnasium env joins a
+ts2c run (a remote task, or beside a native one's workers) and trains it until
+its final evaluation is in, running the evaluations it asks for."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .errors import Ts2cError
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m ts2c", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    train = sub.add_parser("train", help="train a run from a gymnasium env")
+    train.add_argument("env", help="gymnasium env id, e.g. Pendulum-v1 or Hopper-v5")
+    train.add_argument("--url", default="127.0.0.1:50051", help="the run's gRPC address")
+    train.add_argument("--run", required=True, help="the run's name (its run_id)")
+    train.add_argument("--name", default="gym", help="the session's name (resumed if the server holds it)")
+    train.add_argument("--seed", type=int, default=0, help="seed of the first training episode")
+    train.add_argument("--steps", type=int, default=None, help="stop after this many steps (default: the run's end)")
+    args = parser.parse_args(argv)
+
+    import gymnasium as gym
+
+    from .gym import train as train_env
+
+    try:
+        done = train_env(
+            gym.make(args.env), args.url, args.run, args.steps, name=args.name, seed=args.seed
+        )
+    except Ts2cError as e:
+        print(f"ts2c: {e}", file=sys.stderr)
+        return 1
+    summary = {
+        "episodes": len(done.returns),
+        "mean_return_last_10": sum(done.returns[-10:]) / max(1, len(done.returns[-10:])),
+        "evaluations": done.evaluations,
+        "finished": done.finished,
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
