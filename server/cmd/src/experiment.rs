@@ -85,6 +85,10 @@ fn report_only(path: &Path) -> anyhow::Result<()> {
 struct Running<'a> {
     cell: &'a Cell,
     child: Child,
+    /// The client stepping a remote task's envs, while it runs.
+    client: Option<Child>,
+    /// The client failed: the run was asked to stop.
+    client_failed: bool,
     started: Instant,
 }
 
@@ -147,6 +151,17 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
     if cells.is_empty() {
         bail!("no cell of {} matches {:?}", exp.name, args.only);
     }
+    // A remote cell's client dials its config's gRPC address: one at a time.
+    let remote = cells.iter().any(|c| exp.client_command(c).is_some());
+    if remote && jobs > 1 {
+        if args.jobs.is_some() {
+            bail!(
+                "remote cells run one at a time (their clients dial the run's gRPC address): --jobs 1"
+            );
+        }
+        eprintln!("[ts2c experiment] remote cells: one run at a time");
+    }
+    let jobs = if remote { 1 } else { jobs };
     let mut speed = Speed(Vec::new());
     let (mut todo, mut changed, mut finished) = (Vec::new(), Vec::new(), 0usize);
     for &cell in &cells {
@@ -200,7 +215,7 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
             let Some((cell, state)) = queue.next() else {
                 break;
             };
-            running.push(start(&exe, cell, &state, threads)?);
+            running.push(start(&exe, &exp, cell, &state, threads)?);
         }
         if running.is_empty() {
             break;
@@ -217,11 +232,13 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(300));
         let mut i = 0;
         while i < running.len() {
+            watch_client(&mut running[i])?;
             let Some(status) = running[i].child.try_wait()? else {
                 i += 1;
                 continue;
             };
-            let r = running.swap_remove(i);
+            let mut r = running.swap_remove(i);
+            stop_client(&mut r);
             match report::read_report_json(&r.cell.dir())? {
                 Some(rep) if status.success() => {
                     finished += 1;
@@ -249,7 +266,9 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
                     );
                     exp.write_summary().context("writing the summary")?;
                 }
-                _ if signalled => eprintln!("[ts2c experiment] {} stopped", r.cell.name),
+                _ if signalled && !r.client_failed => {
+                    eprintln!("[ts2c experiment] {} stopped", r.cell.name)
+                }
                 _ => {
                     let log = r.cell.dir().join("train.log");
                     eprintln!(
@@ -277,11 +296,48 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A remote cell's client that exited: a failure stops the run (it would
+/// wait for steps no one sends); a client done before its run is left be.
+fn watch_client(r: &mut Running<'_>) -> anyhow::Result<()> {
+    let Some(client) = &mut r.client else {
+        return Ok(());
+    };
+    let Some(status) = client.try_wait()? else {
+        return Ok(());
+    };
+    r.client = None;
+    if !status.success() {
+        eprintln!(
+            "[ts2c experiment] the client of {} failed ({status}); its log: {}",
+            r.cell.name,
+            r.cell.dir().join("client.log").display()
+        );
+        r.client_failed = true;
+        terminate(&r.child);
+    }
+    Ok(())
+}
+
+/// Stops a remote cell's client once its run has ended.
+fn stop_client(r: &mut Running<'_>) {
+    if let Some(mut client) = r.client.take() {
+        terminate(&client);
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while matches!(client.try_wait(), Ok(None)) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let _ = client.kill();
+        let _ = client.wait();
+    }
+}
+
 /// Starts `cell` as `ts2c train --config <run dir>/config.toml --resume`, its
-/// output appended to `train.log` in the run directory. A stopped run that
+/// output appended to `train.log` in the run directory, and a remote task's
+/// client beside it (its output in `client.log`). A stopped run that
 /// cannot resume (BC, the teacher alone: minutes long) starts again.
 fn start<'a>(
     exe: &Path,
+    exp: &Experiment,
     cell: &'a Cell,
     state: &CellState,
     threads: usize,
@@ -310,6 +366,30 @@ fn start<'a>(
     let child = cmd
         .spawn()
         .with_context(|| format!("starting {}", exe.display()))?;
+    let client = match exp.client_command(cell) {
+        None => None,
+        Some(argv) => {
+            let Some((program, args)) = argv.split_first() else {
+                bail!("the experiment's client command is empty");
+            };
+            let log_path = dir.join("client.log");
+            let log = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(&log_path)
+                .with_context(|| format!("opening {}", log_path.display()))?;
+            let mut cmd = Command::new(program);
+            cmd.args(args)
+                .stdin(Stdio::null())
+                .stdout(log.try_clone()?)
+                .stderr(log);
+            die_with_parent(&mut cmd);
+            Some(
+                cmd.spawn()
+                    .with_context(|| format!("starting the client {}", argv.join(" ")))?,
+            )
+        }
+    };
     eprintln!(
         "[ts2c experiment] {} {} (log: {})",
         if *state == CellState::Unfinished && cell.resumable() {
@@ -323,6 +403,8 @@ fn start<'a>(
     Ok(Running {
         cell,
         child,
+        client,
+        client_failed: false,
         started: Instant::now(),
     })
 }

@@ -2,7 +2,8 @@
 //! steps each): killed half way, run again, it continues the stopped run from
 //! its checkpoints (taking every step once), starts again one stopped before
 //! its first checkpoint, never reruns a finished one, and its summary is what
-//! `ts2c experiment report` makes of the runs; a changed config is refused.
+//! `ts2c experiment report` makes of the runs; a changed config is refused. A
+//! remote cell runs with its client (the Python package) beside it.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -169,4 +170,73 @@ fn a_killed_sweep_continues_without_rerunning_finished_runs() {
     let err = String::from_utf8_lossy(&changed.stderr);
     assert!(!changed.status.success());
     assert!(err.contains("total_steps (was 3000, now 3100)"), "{err}");
+}
+
+/// A free loopback port for a run's gRPC.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+#[test]
+fn a_remote_cell_runs_with_its_client_beside_it() {
+    // The client is the Python package's `python -m ts2c train`: it needs the
+    // venv `.ci/run` makes (TS2C_PYTHON); skipped without it, as the Python tests are.
+    let Some(python) = std::env::var_os("TS2C_PYTHON") else {
+        assert!(
+            std::env::var_os("TS2C_REQUIRE_PYTHON").is_none(),
+            "TS2C_REQUIRE_PYTHON is set but TS2C_PYTHON is not"
+        );
+        eprintln!("skipped: set TS2C_PYTHON to a Python with `pip install ./client/python[test]`");
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/configs");
+    let text = format!(
+        r#"
+tasks = ["remote"]
+seeds = [0]
+set = {{ total_steps = 1200, warmup_steps = 300, learning_starts = 200, eval_every = 600, eval_episodes = 1, final_eval_episodes = 1, checkpoint_every = 0, grpc = "127.0.0.1:{port}", sac = {{ hidden = [32], batch_size = 32 }}, ensemble = {{ members = 2, hidden = [32], batch_size = 32 }} }}
+client = "{python} -m ts2c train Pendulum-v1 --url {{url}} --run {{run}} --seed {{seed}}"
+
+[[methods]]
+name = "ts2c"
+config = "{c}/remote-pendulum.toml"
+"#,
+        port = free_port(),
+        python = Path::new(&python).display(),
+        c = configs.display()
+    );
+    let file = tmp.path().join("remote.toml");
+    std::fs::write(&file, text).unwrap();
+    let out = ts2c()
+        .arg("experiment")
+        .arg(&file)
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("../.."))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    let run = tmp.path().join("remote/runs/remote-ts2c-s0");
+    let client_log = std::fs::read_to_string(run.join("client.log")).unwrap_or_default();
+    assert!(out.status.success(), "{err}\nclient:\n{client_log}");
+    assert!(err.contains("one run at a time"), "{err}");
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
+    assert!(report["env_steps"].as_u64().unwrap() >= 1200, "{report}");
+    assert!(
+        report["teacher"]["reward"].as_f64().unwrap() < 0.0,
+        "{report}"
+    );
+    assert!(
+        client_log.contains("\"finished\": true"),
+        "the client ran until the final evaluation:\n{client_log}"
+    );
+    let rows = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
+    assert!(
+        rows.lines().count() >= 3,
+        "two evaluations at least:\n{rows}"
+    );
 }

@@ -138,6 +138,12 @@ pub struct ExperimentFile {
     /// The variants; none: one, unnamed.
     #[serde(default)]
     pub variants: Vec<VariantEntry>,
+    /// The command that steps a remote task's envs, started beside each remote
+    /// cell's run and stopped with it: `{url}` (the run's gRPC address), `{run}`
+    /// and `{seed}` are replaced, then it is split on whitespace. Example:
+    /// `python3 -m ts2c train Hopper-v5 --url {url} --run {run} --seed {seed}`.
+    #[serde(default)]
+    pub client: Option<String>,
 }
 
 fn default_tasks() -> Vec<Task> {
@@ -295,7 +301,30 @@ impl Experiment {
             cells: Vec::new(),
         };
         exp.cells = exp.expand()?;
+        if exp.file.client.is_none()
+            && let Some(c) = exp.cells.iter().find(|c| c.task == Task::Remote)
+        {
+            return Err(invalid(format!(
+                "cell {} is of a remote task: name the command that steps its envs (`client = ...`)",
+                c.name
+            )));
+        }
         Ok(exp)
+    }
+
+    /// The command line of the client that steps `cell`'s envs (a remote task's).
+    pub fn client_command(&self, cell: &Cell) -> Option<Vec<String>> {
+        let template = self.file.client.as_ref()?;
+        (cell.task == Task::Remote).then(|| {
+            template
+                .split_whitespace()
+                .map(|w| {
+                    w.replace("{url}", &cell.config.grpc)
+                        .replace("{run}", &cell.config.name)
+                        .replace("{seed}", &cell.seed.to_string())
+                })
+                .collect()
+        })
     }
 
     /// Where the cells' run directories are.

@@ -21,6 +21,9 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--name", default="gym", help="the session's name (resumed if the server holds it)")
     train.add_argument("--seed", type=int, default=0, help="seed of the first training episode")
     train.add_argument("--steps", type=int, default=None, help="stop after this many steps (default: the run's end)")
+    train.add_argument(
+        "--connect-timeout", type=float, default=120.0, help="seconds to wait for the server (it may be restoring)"
+    )
     args = parser.parse_args(argv)
 
     import gymnasium as gym
@@ -29,7 +32,13 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         done = train_env(
-            gym.make(args.env), args.url, args.run, args.steps, name=args.name, seed=args.seed
+            gym.make(args.env),
+            args.url,
+            args.run,
+            args.steps,
+            name=args.name,
+            seed=args.seed,
+            connect_timeout=args.connect_timeout,
         )
     except Ts2cError as e:
         print(f"ts2c: {e}", file=sys.stderr)

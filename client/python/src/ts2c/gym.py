@@ -155,11 +155,17 @@ def run(
 
 
 def train(
-    env, url: str, run_id: str, steps: int | None = None, name: str = "gym", **kwargs
+    env,
+    url: str,
+    run_id: str,
+    steps: int | None = None,
+    name: str = "gym",
+    connect_timeout: float = 30.0,
+    **kwargs,
 ) -> Episodes:
     """Trains run ``run_id`` at ``url`` on ``env`` through the session ``name``
     (resumed if the server holds it): ``steps`` env steps, or until the run's
     final evaluation is in (``steps=None``, for a remote task), running the
     evaluations it asks for on the way (see :func:`run`)."""
-    with Session(url, run_id, name) as session:
+    with Session(url, run_id, name, connect_timeout=connect_timeout) as session:
         return run(env, session, steps, url=url, **kwargs)
