@@ -1,5 +1,6 @@
 //! Every example config in deploy/configs/ parses into a valid run config whose
-//! task and method match its file name (`<task>-<method>.toml`), so the
+//! task and method match its file name (`<task>-<method>.toml`; a remote
+//! task's files are named after its gymnasium env), so the
 //! documented commands keep working and each file runs what it is named after.
 
 use ts2c_core::RuleConfig;
@@ -41,6 +42,8 @@ fn deploy_configs_parse_validate_and_match_their_names() {
             match task {
                 "driving" => Task::Driving,
                 "pendulum" => Task::Pendulum,
+                // gymnasium's envs, stepped by a remote client.
+                "gympendulum" | "hopper" | "walker2d" => Task::Remote,
                 other => panic!("unknown task {other}"),
             }
         );
@@ -88,7 +91,7 @@ fn deploy_configs_parse_validate_and_match_their_names() {
         seen.push(stem);
     }
     seen.sort();
-    let want: Vec<String> = ["driving", "pendulum"]
+    let mut want: Vec<String> = ["driving", "pendulum"]
         .iter()
         .flat_map(|t| {
             [
@@ -103,7 +106,9 @@ fn deploy_configs_parse_validate_and_match_their_names() {
             ]
             .map(|m| format!("{t}-{m}"))
         })
+        .chain(["gympendulum-ts2c".into(), "hopper-sac".into()])
         .collect();
+    want.sort();
     assert_eq!(seen, want);
 }
 

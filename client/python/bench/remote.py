@@ -1,19 +1,22 @@
-"""Speed of the remote path: one Python client stepping gymnasium's Pendulum-v1
-through ts2c.Session against a real `ts2c train` (the release build), with the
-student training and without (updates held off), and the round trip per step.
+"""Speed of the remote path: one Python client stepping gymnasium's Hopper-v5
+(MuJoCo) through ts2c.Session against a real `ts2c train` of a remote task (the
+release build), with the student training (one SAC update per env step) and
+without, the round trip per step, and the learner alone (`ts2c bench learn`'s
+`sac_update_hopper`) measured in the same run.
 
     python client/python/bench/remote.py [--steps 3000] [--json]
 
 Prints one JSON object per line with --json ({"bench", "value", "unit"}), as
-`ts2c bench` does. With training on, the learner's update rate in the same run
-says which side bounds the loop: at one update per env step, a client faster
-than the learner is held back by the learner's back-pressure, not by the session.
+`ts2c bench` does. At one update per env step the client cannot go faster than
+the learner: `remote_vs_learner_alone` (steps/s with training on over the
+learner's updates/s alone) says how much the session path costs on top.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -27,24 +30,30 @@ import conftest  # noqa: E402  (the tests' server harness)
 
 import ts2c  # noqa: E402
 
+CONFIG = "deploy/configs/hopper-sac.toml"
+ZERO = np.zeros(3, dtype=np.float32)
 
-def measure(server: conftest.Server, steps: int, name: str) -> dict:
-    env = gym.make("Pendulum-v1")
+
+def measure(server: conftest.Server, steps: int, warm: int, name: str) -> dict:
+    """Steps/s over `steps` steps after `warm` steps (the learner's first updates)."""
+    env = gym.make("Hopper-v5")
     low, high = env.action_space.low, env.action_space.high
     with ts2c.Session(server.url, server.run_id, name) as s:
         obs, _ = env.reset(seed=0)
-        action = s.reset(obs)
-        before = server.stats()
+        action = s.reset(obs, teacher_action=ZERO)
         rtts = []
-        start = time.perf_counter()
-        for _ in range(steps):
+        for i in range(warm + steps):
+            if i == warm:
+                before = server.stats()
+                start = time.perf_counter()
+                rtts.clear()
             obs, r, term, trunc, _ = env.step(action.scaled(low, high))
             t = time.perf_counter()
             if term or trunc:
                 first, _ = env.reset()
-                action = s.step(obs, r, term, trunc, reset_obs=first)
+                action = s.step(obs, r, term, trunc, reset_obs=first, teacher_action=ZERO)
             else:
-                action = s.step(obs, r, term, trunc)
+                action = s.step(obs, r, term, trunc, teacher_action=ZERO)
             rtts.append(time.perf_counter() - t)
         wall = time.perf_counter() - start
         after = server.stats()
@@ -57,34 +66,63 @@ def measure(server: conftest.Server, steps: int, name: str) -> dict:
     }
 
 
+def learner_alone(release: Path, threads: int) -> float:
+    out = subprocess.run(
+        [str(release), "bench", "learn", "--json", "--threads", str(threads), "--seconds", "5"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    for line in out.splitlines():
+        fig = json.loads(line)
+        if fig["bench"] == "sac_update_hopper" and fig["threads"] == threads:
+            return float(fig["value"])
+    raise RuntimeError(f"no sac_update_hopper in:\n{out}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--threads", type=int, default=2, help="the learner's threads (RAYON_NUM_THREADS)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     release = conftest.ROOT / "target/release/ts2c"
     if not release.exists():
         sys.exit("build the release binary first: cargo build --release -p ts2c")
+    import os
+
+    os.environ["RAYON_NUM_THREADS"] = str(args.threads)
+    warm = 500
     out = []
+    alone = learner_alone(release, args.threads)
     with tempfile.TemporaryDirectory() as tmp:
-        for training, learning_starts in (("off", 10**9), ("on", 100)):
+        for training, learning_starts in (("off", 10**9), ("on", 200)):
             server = conftest.Server(
                 Path(tmp),
                 f"bench-{training}",
-                settings={"learning_starts": learning_starts, "sac.hidden": "[256, 256]", "sac.batch_size": 256},
+                settings={
+                    "learning_starts": learning_starts,
+                    "warmup_steps": 0,
+                    "total_steps": 10**9,
+                    "sac.hidden": "[256, 256]",
+                    "sac.batch_size": 256,
+                },
                 binary=str(release),
+                config=CONFIG,
             )
             try:
-                m = measure(server, args.steps, f"bench-{training}")
+                m = measure(server, args.steps, warm, f"bench-{training}")
             finally:
                 server.stop()
             out += [
-                (f"remote_steps_per_s_training_{training}", m["steps_per_s"], "steps/s"),
-                (f"remote_rtt_p50_training_{training}", m["rtt_p50_ms"], "ms"),
-                (f"remote_rtt_p99_training_{training}", m["rtt_p99_ms"], "ms"),
+                (f"remote_hopper_steps_per_s_training_{training}", m["steps_per_s"], "steps/s"),
+                (f"remote_hopper_rtt_p50_training_{training}", m["rtt_p50_ms"], "ms"),
+                (f"remote_hopper_rtt_p99_training_{training}", m["rtt_p99_ms"], "ms"),
             ]
             if training == "on":
                 out.append(("learner_updates_per_s_same_run", m["updates_per_s"], "updates/s"))
+                out.append(("sac_update_hopper_alone", alone, "updates/s"))
+                out.append(("remote_vs_learner_alone", m["steps_per_s"] / alone, "ratio"))
     for bench, value, unit in out:
         if args.json:
             print(json.dumps({"bench": bench, "value": round(value, 3), "unit": unit}))

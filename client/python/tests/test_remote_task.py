@@ -14,7 +14,7 @@ import time
 
 from conftest import Server
 
-CONFIG = "deploy/configs/remote-pendulum.toml"
+CONFIG = "deploy/configs/gympendulum-ts2c.toml"
 SMALL = {
     "total_steps": 3000,
     "warmup_steps": 500,
@@ -63,6 +63,9 @@ def test_a_gymnasium_pendulum_trains_a_remote_run_and_runs_its_evaluations(tmp_p
     assert report["decisions"]["warmup"] >= 500, report["decisions"]
     assert (server.run_dir / "report.md").exists()
     assert (server.run_dir / "checkpoints" / "policy.safetensors").exists()
+    # One policy per evaluation, for choosing a teacher saved early.
+    snapshots = sorted((server.run_dir / "checkpoints").glob("policy-*.safetensors"))
+    assert len(snapshots) == len(got), snapshots
 
 
 CLIENT = """

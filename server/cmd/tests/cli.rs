@@ -228,6 +228,8 @@ fn bench_prints_the_contract_fields() {
     for want in [
         "sac_update_obs259",
         "sac_update_pendulum",
+        "sac_update_hopper",
+        "sac_update_walker2d",
         "ensemble10_update_obs259",
         "ensemble10_eval16_p50_us",
     ] {

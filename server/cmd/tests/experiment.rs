@@ -204,7 +204,7 @@ client = "{python} -m ts2c train Pendulum-v1 --url {{url}} --run {{run}} --seed 
 
 [[methods]]
 name = "ts2c"
-config = "{c}/remote-pendulum.toml"
+config = "{c}/gympendulum-ts2c.toml"
 "#,
         port = free_port(),
         python = Path::new(&python).display(),

@@ -381,6 +381,13 @@ impl<'a> Recorder<'a> {
         let test = score_of(&p.student);
         if p.due.step > self.rows.last().map_or(0, |r| r.step) {
             self.add_row(&p.stats, test, start, progress).await?;
+            // A remote task's teachers are its runs' policies saved early: one per evaluation.
+            let policy = fetch_policy(self.session, &self.keys).await?;
+            let path = self
+                .dir
+                .join("checkpoints")
+                .join(format!("policy-{}.safetensors", p.due.step));
+            std::fs::write(&path, &policy.safetensors).map_err(|e| ServiceError::io(&path, e))?;
         }
         let cleared = EvalDue::default();
         publish(

@@ -22,23 +22,38 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--seed", type=int, default=0, help="seed of the first training episode")
     train.add_argument("--steps", type=int, default=None, help="stop after this many steps (default: the run's end)")
     train.add_argument(
+        "--teacher",
+        choices=["run", "zero"],
+        default="run",
+        help="run: the run's own teacher (a policy the server hosts); zero: this client's teacher is the "
+        "zero action, sent with each state (for a run whose teacher is `client`, e.g. SAC training a teacher)",
+    )
+    train.add_argument(
         "--connect-timeout", type=float, default=120.0, help="seconds to wait for the server (it may be restoring)"
     )
     args = parser.parse_args(argv)
 
     import gymnasium as gym
+    import numpy as np
 
     from .gym import train as train_env
 
+    env = gym.make(args.env)
+    teacher = None
+    if args.teacher == "zero":
+        zero = np.zeros(env.action_space.shape, dtype=np.float32)
+        teacher = lambda obs: zero  # noqa: E731
+
     try:
         done = train_env(
-            gym.make(args.env),
+            env,
             args.url,
             args.run,
             args.steps,
             name=args.name,
             seed=args.seed,
             connect_timeout=args.connect_timeout,
+            teacher=teacher,
         )
     except Ts2cError as e:
         print(f"ts2c: {e}", file=sys.stderr)

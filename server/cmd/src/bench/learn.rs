@@ -43,7 +43,12 @@ pub(crate) fn sac_update_rate(
 pub(crate) fn run(threads: usize, budget: Duration) -> anyhow::Result<Vec<Figure>> {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut out = Vec::new();
-    for (name, obs_dim, act_dim) in [("sac_update_obs259", 259, 2), ("sac_update_pendulum", 3, 1)] {
+    for (name, obs_dim, act_dim) in [
+        ("sac_update_obs259", 259, 2),
+        ("sac_update_pendulum", 3, 1),
+        ("sac_update_hopper", 11, 3),
+        ("sac_update_walker2d", 17, 6),
+    ] {
         let value = sac_update_rate(&mut rng, obs_dim, act_dim, budget)?;
         out.push(Figure {
             bench: name.into(),
