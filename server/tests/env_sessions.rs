@@ -19,6 +19,11 @@ use ts2c_server::service::{
 };
 
 fn sessions(max_sessions: usize) -> EnvSessions {
+    sessions_and_policy(max_sessions).0
+}
+
+/// Sessions and the sender of the policies they propose with.
+fn sessions_and_policy(max_sessions: usize) -> (EnvSessions, watch::Sender<Option<StudentPolicy>>) {
     let arbiter = Arbiter::new(
         ArbiterConfig {
             obs_dim: 3,
@@ -46,11 +51,11 @@ fn sessions(max_sessions: usize) -> EnvSessions {
         &mut ChaCha8Rng::seed_from_u64(1),
     )
     .unwrap();
-    let (_tx, policy) = watch::channel(Some(StudentPolicy {
+    let (tx, policy) = watch::channel(Some(StudentPolicy {
         version: 3,
         actor: Arc::new(actor),
     }));
-    EnvSessions::new(
+    let sessions = EnvSessions::new(
         arbiter,
         policy,
         EnvSessionsConfig {
@@ -62,7 +67,8 @@ fn sessions(max_sessions: usize) -> EnvSessions {
         },
         None,
     )
-    .unwrap()
+    .unwrap();
+    (sessions, tx)
 }
 
 fn open(name: &str, num_envs: usize, mode: EnvMode) -> SessionOpen {
@@ -364,4 +370,27 @@ async fn teacher_sessions_apply_the_teachers_action_and_every_answer_carries_the
         .await
         .unwrap();
     assert_eq!(c.eval, EvalDue::default());
+}
+
+#[tokio::test]
+async fn a_repeated_tick_is_answered_as_it_was_even_after_a_new_policy() {
+    let (s, policy) = sessions_and_policy(4);
+    let o = open("gym", 1, EnvMode::Train);
+    let tick = Tick {
+        tick: 1,
+        items: vec![item(0, reset(0.0), Some(0.5))],
+    };
+    let first = s.tick(&o, tick.clone()).await.unwrap();
+    assert!(first.warmup);
+    let newer = policy.borrow().clone().map(|p| StudentPolicy {
+        version: 4,
+        actor: p.actor,
+    });
+    policy.send_replace(newer);
+    let again = s.tick(&o, tick).await.unwrap();
+    assert_eq!(
+        (again.answer, again.policy_version, again.warmup),
+        (first.answer, 3, true),
+        "the answer, its policy version and its warmup flag as first given"
+    );
 }

@@ -149,6 +149,9 @@ struct Entry {
     last_used: Instant,
     counters: WorkerCounters,
     last_report: Option<Instant>,
+    /// The policy version and warmup flag of the last tick's answer, which a
+    /// repeat of that tick gets again with it.
+    last_answered: (u64, bool),
 }
 
 /// How often a session's counters go to the recorder.
@@ -332,6 +335,7 @@ impl EnvSessions {
             last_used: Instant::now(),
             counters: WorkerCounters::default(),
             last_report: None,
+            last_answered: (0, false),
         }));
         sessions.insert(
             open.name.clone(),
@@ -365,11 +369,12 @@ impl EnvSessions {
         let eval = self.eval();
         let plan = match entry.session.plan(tick)? {
             Planned::Repeat(answer) => {
+                let (policy_version, warmup) = entry.last_answered;
                 return Ok(TickReply {
                     answer,
                     output: TickOutput::default(),
-                    policy_version: policy.version,
-                    warmup: false,
+                    policy_version,
+                    warmup,
                     worker_id,
                     eval,
                 });
@@ -399,6 +404,7 @@ impl EnvSessions {
             }
         };
         let (answer, output) = entry.session.apply(plan, &proposals, &decisions)?;
+        entry.last_answered = (policy.version, warmup);
         let steps = entry.session.steps();
         let counters = mode.trains().then(|| {
             let Entry {
