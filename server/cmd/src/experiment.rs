@@ -331,6 +331,15 @@ fn stop_client(r: &mut Running<'_>) {
     }
 }
 
+/// A log file opened for appending (a continued run's output follows its earlier one).
+fn append_to(path: &Path) -> anyhow::Result<std::fs::File> {
+    std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("opening {}", path.display()))
+}
+
 /// Starts `cell` as `ts2c train --config <run dir>/config.toml --resume`, its
 /// output appended to `train.log` in the run directory, and a remote task's
 /// client beside it (its output in `client.log`). A stopped run that
@@ -348,11 +357,7 @@ fn start<'a>(
     }
     let config = cell.write_config()?;
     let log_path = dir.join("train.log");
-    let log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&log_path)
-        .with_context(|| format!("opening {}", log_path.display()))?;
+    let log = append_to(&log_path)?;
     let mut cmd = Command::new(exe);
     cmd.arg("train")
         .arg("--config")
@@ -372,12 +377,7 @@ fn start<'a>(
             let Some((program, args)) = argv.split_first() else {
                 bail!("the experiment's client command is empty");
             };
-            let log_path = dir.join("client.log");
-            let log = std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&log_path)
-                .with_context(|| format!("opening {}", log_path.display()))?;
+            let log = append_to(&dir.join("client.log"))?;
             let mut cmd = Command::new(program);
             cmd.args(args)
                 .stdin(Stdio::null())
