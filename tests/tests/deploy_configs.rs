@@ -106,7 +106,7 @@ fn deploy_configs_parse_validate_and_match_their_names() {
             ]
             .map(|m| format!("{t}-{m}"))
         })
-        .chain(["gympendulum-ts2c".into(), "hopper-sac".into()])
+        .chain(["gympendulum-sac", "gympendulum-ts2c", "hopper-sac"].map(String::from))
         .collect();
     want.sort();
     assert_eq!(seen, want);

@@ -35,8 +35,9 @@
 //! A cell's config is the method's file, then `set` of the experiment, of the
 //! method, of the teacher and of the variant in that order (dotted paths, merged
 //! field by field), then its name, run directory, seed and `grpc = ""` (no
-//! listening socket, so cells can run side by side). Cells run seed by seed, so
-//! a sweep stopped half way has every setting at its first seeds.
+//! listening socket, so cells can run side by side; a remote task's cells keep
+//! their address, which their client dials, and run one at a time). Cells run
+//! seed by seed, so a sweep stopped half way has every setting at its first seeds.
 
 pub mod summary;
 
@@ -382,7 +383,9 @@ impl Experiment {
         let path = m.config.replace("{task}", &task.to_string());
         let mut table = config_file::read_table(Path::new(&path))?;
         let context = |e: ServiceError| invalid(format!("cell {name}: {e}"));
-        set_path(&mut table, "grpc", toml::Value::String(String::new())).map_err(context)?;
+        if task != Task::Remote {
+            set_path(&mut table, "grpc", toml::Value::String(String::new())).map_err(context)?;
+        }
         apply(&mut table, &f.set, task).map_err(context)?;
         apply(&mut table, &m.set, task).map_err(context)?;
         if let Some(t) = teacher {
