@@ -116,7 +116,11 @@ fn deploy_configs_parse_validate_and_match_their_names() {
 /// appendix's values (warmup 50k, horizon 2000, lr 1e-4, its thresholds).
 #[test]
 fn the_paper_profile_carries_the_appendix_values() {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/configs/paper");
+    // Its files name teachers from the repository root, as the other test here
+    // (the working directory is the process's: both set the same one).
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    std::env::set_current_dir(&root).expect("repository root");
+    let dir = root.join("deploy/configs/paper");
     let mut seen = Vec::new();
     for entry in std::fs::read_dir(&dir).expect("deploy/configs/paper") {
         let path = entry.expect("entry").path();
