@@ -50,6 +50,17 @@ pub struct LearnerConfig {
     pub seed: u64,
 }
 
+impl LearnerConfig {
+    /// Updates that `steps` stored transitions call for at the update-to-data
+    /// ratio (none before `learning_starts`).
+    pub fn updates_for(&self, steps: u64) -> u64 {
+        if steps < self.learning_starts {
+            return 0;
+        }
+        ((steps - self.learning_starts) as f64 * self.ratio).ceil() as u64
+    }
+}
+
 impl Default for LearnerConfig {
     fn default() -> Self {
         Self {
@@ -273,15 +284,12 @@ impl Learner {
 
     /// Updates owed to keep the update-to-data ratio.
     pub fn updates_owed(&self) -> u64 {
-        let data = self
-            .counters
-            .accepted
-            .saturating_sub(self.config.learning_starts);
-        if self.counters.accepted < self.config.learning_starts || self.store.is_empty() {
+        if self.store.is_empty() {
             return 0;
         }
-        let target = (data as f64 * self.config.ratio).ceil() as u64;
-        target.saturating_sub(self.counters.updates)
+        self.config
+            .updates_for(self.counters.accepted)
+            .saturating_sub(self.counters.updates)
     }
 
     /// Whether workers are further ahead of training than `max_ahead` steps.
@@ -403,6 +411,19 @@ impl RoleCheckpoint for Learner {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_runs_updates_are_those_its_steps_call_for_past_learning_starts() {
+        let cfg = LearnerConfig {
+            learning_starts: 1_000,
+            ratio: 0.5,
+            ..LearnerConfig::default()
+        };
+        assert_eq!(cfg.updates_for(999), 0);
+        assert_eq!(cfg.updates_for(1_000), 0);
+        assert_eq!(cfg.updates_for(1_003), 2, "rounded up");
+        assert_eq!(cfg.updates_for(3_000), 1_000);
+    }
 
     #[test]
     fn one_policy_version_names_one_set_of_weights() {

@@ -427,9 +427,17 @@ impl TrainConfig {
     /// # Errors
     /// [`ServiceError::InvalidArgument`] for a bad config.
     pub fn learner(&self) -> Result<Learner> {
+        Learner::new(self.learner_config()?)
+    }
+
+    /// The learner's settings of this run.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] for a bad config.
+    pub fn learner_config(&self) -> Result<LearnerConfig> {
         self.validate()?;
         let (obs_dim, act_dim) = self.dims();
-        Learner::new(LearnerConfig {
+        Ok(LearnerConfig {
             run_id: self.name.clone(),
             obs_dim,
             act_dim,

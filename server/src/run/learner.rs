@@ -66,6 +66,7 @@ pub async fn serve_learner(
         published: 0,
         next_checkpoint: cfg.checkpoint_every,
         finished: false,
+        updates_needed: cfg.learner_config()?.updates_for(cfg.expected_steps()),
         checkpoint_dir: checkpoint_dir.clone(),
     };
     tokio::pin!(shutdown);
@@ -98,6 +99,9 @@ struct LearnerTick {
     published: u64,
     next_checkpoint: u64,
     finished: bool,
+    /// The updates the run's expected steps call for: done once made (clients
+    /// that go on stepping, as remote ones do, owe more that do not count).
+    updates_needed: u64,
     checkpoint_dir: std::path::PathBuf,
 }
 
@@ -126,7 +130,10 @@ impl LearnerTick {
             handle.checkpoint(&self.checkpoint_dir).await?;
             tracing::info!(updates = stats.updates, dir = %self.checkpoint_dir.display(), "learner checkpoint");
         }
-        if !self.finished && stats.env_steps >= cfg.expected_steps() && stats.updates_owed == 0 {
+        if !self.finished
+            && stats.env_steps >= cfg.expected_steps()
+            && stats.updates >= self.updates_needed
+        {
             self.finished = true;
             handle.checkpoint(&self.checkpoint_dir).await?;
             tracing::info!(
