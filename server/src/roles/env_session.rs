@@ -16,6 +16,7 @@ use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::ArbiterDecision;
 use crate::roles::streams::{EnvOutcome, EpisodeStats, TransitionStreams};
 use crate::roles::transition::OwnedTransition;
+use crate::roles::worker::StepTally;
 
 /// What a session's episodes are for.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -152,22 +153,6 @@ pub struct TickOutput {
     pub episodes: Vec<EpisodeStats>,
     /// The steps the tick reported, split as a sim worker's counters are.
     pub steps: StepTally,
-}
-
-/// Env steps by whether the action applied was decided in warmup, with
-/// their cost and takeovers: the run's training cost and takeover rate.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct StepTally {
-    /// Steps whose action was decided in warmup.
-    pub warmup: u64,
-    /// Steps whose action was decided after warmup.
-    pub after_warmup: u64,
-    /// Of those, the teacher's.
-    pub takeovers_after_warmup: u64,
-    /// Summed cost of the warmup steps.
-    pub cost_warmup: f64,
-    /// Summed cost of the steps after warmup.
-    pub cost_after_warmup: f64,
 }
 
 /// A state the env is in, with the action it was given there.
@@ -458,16 +443,7 @@ impl EnvSession {
                     let Some(acting) = self.acting[i].take() else {
                         return Err(ServiceError::Internal(format!("env {i} stepped unplanned")));
                     };
-                    let tally = &mut out.steps;
-                    if acting.decision.warmup {
-                        tally.warmup += 1;
-                        tally.cost_warmup += f64::from(*cost);
-                    } else {
-                        tally.after_warmup += 1;
-                        tally.cost_after_warmup += f64::from(*cost);
-                        tally.takeovers_after_warmup +=
-                            u64::from(acting.decision.decision.takeover);
-                    }
+                    out.steps.add(&acting.decision, *cost);
                     let outcome = EnvOutcome {
                         next_obs,
                         reward: *reward,

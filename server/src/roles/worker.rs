@@ -222,6 +222,60 @@ pub struct WorkerCounters {
     pub done: bool,
 }
 
+impl WorkerCounters {
+    /// Takes note of a batch of the arbiter's decisions: what decided each, and
+    /// the arbiter's ensemble and thresholds as of them.
+    pub fn note_decisions(
+        &mut self,
+        decisions: &[ArbiterDecision],
+        ensemble_updates: u64,
+        thresholds: Option<(f64, f64)>,
+    ) {
+        self.decisions.add(decisions);
+        self.ensemble_updates = ensemble_updates;
+        (self.eps1, self.eps2) = thresholds.unwrap_or_default();
+    }
+
+    /// Takes note of env steps taken.
+    pub fn note_steps(&mut self, t: &StepTally) {
+        self.steps += t.warmup + t.after_warmup;
+        self.steps_after_warmup += t.after_warmup;
+        self.takeovers_after_warmup += t.takeovers_after_warmup;
+        self.cost_warmup += t.cost_warmup;
+        self.cost_after_warmup += t.cost_after_warmup;
+    }
+}
+
+/// Env steps by whether the action applied was decided in warmup, with
+/// their cost and takeovers: the run's training cost and takeover rate.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StepTally {
+    /// Steps whose action was decided in warmup.
+    pub warmup: u64,
+    /// Steps whose action was decided after warmup.
+    pub after_warmup: u64,
+    /// Of those, the teacher's.
+    pub takeovers_after_warmup: u64,
+    /// Summed cost of the warmup steps.
+    pub cost_warmup: f64,
+    /// Summed cost of the steps after warmup.
+    pub cost_after_warmup: f64,
+}
+
+impl StepTally {
+    /// Takes note of one env step: the decision its action came from, and its cost.
+    pub fn add(&mut self, decision: &ArbiterDecision, cost: f32) {
+        if decision.warmup {
+            self.warmup += 1;
+            self.cost_warmup += f64::from(cost);
+        } else {
+            self.after_warmup += 1;
+            self.cost_after_warmup += f64::from(cost);
+            self.takeovers_after_warmup += u64::from(decision.decision.takeover);
+        }
+    }
+}
+
 /// What one worker step produced.
 #[derive(Debug, Default)]
 pub struct StepOutput {
@@ -229,12 +283,8 @@ pub struct StepOutput {
     pub transitions: Vec<OwnedTransition>,
     /// Episodes that ended this step.
     pub episodes: Vec<EpisodeStats>,
-    /// Teacher takeovers among this step's decisions.
-    pub takeovers: usize,
-    /// The summed cost of this step's envs.
-    pub cost: f64,
-    /// This step was decided in warmup.
-    pub warmup: bool,
+    /// The step's env steps, split for the counters.
+    pub steps: StepTally,
 }
 
 /// A batch of envs with the student's local policy.
@@ -384,17 +434,13 @@ impl Worker {
         query: &DecideQuery,
         decisions: &[ArbiterDecision],
     ) -> Result<StepOutput> {
-        let mut output = StepOutput {
-            warmup: decisions.first().is_some_and(|d| d.warmup),
-            takeovers: decisions.iter().filter(|d| d.decision.takeover).count(),
-            ..StepOutput::default()
-        };
+        let mut output = StepOutput::default();
         self.streams
             .complete_all(decisions, &mut output.transitions)?;
         self.step_envs(decisions)?;
-        output.cost = self.out.cost.iter().map(|&c| f64::from(c)).sum();
         let (od, ad) = (self.obs.len() / self.num_envs(), self.policy.act_dim());
         for (i, d) in decisions.iter().enumerate() {
+            output.steps.add(d, self.out.cost[i]);
             let outcome = EnvOutcome {
                 next_obs: &self.out.next_obs[i * od..(i + 1) * od],
                 reward: self.out.reward[i],

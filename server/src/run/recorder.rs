@@ -298,9 +298,7 @@ impl<'a> Recorder<'a> {
             return self.on_remote_status(stats, due, progress).await;
         }
         if due && stats.env_steps > self.rows.last().map_or(0, |r| r.step) {
-            while self.next_eval <= stats.env_steps {
-                self.next_eval += self.cfg.eval_every;
-            }
+            self.schedule_next_eval(stats.env_steps);
             let policy = fetch_policy(self.session, &self.keys).await?;
             let c = self.cfg.clone();
             let test = blocking(move || evaluate_student(&c, &policy, c.eval_episodes)).await?;
@@ -311,6 +309,13 @@ impl<'a> Recorder<'a> {
         }
         self.last = stats;
         Ok(())
+    }
+
+    /// The next evaluation: the first multiple of `eval_every` past `step`.
+    fn schedule_next_eval(&mut self, step: u64) {
+        while self.next_eval <= step {
+            self.next_eval += self.cfg.eval_every;
+        }
     }
 
     /// A remote task's status: asks the clients for an evaluation when one is
@@ -324,9 +329,7 @@ impl<'a> Recorder<'a> {
         let last_row = self.rows.last().map_or(0, |r| r.step);
         let wanted = stats.finished || (due && stats.env_steps > last_row);
         if self.pending.is_none() && self.remote_final.is_none() && wanted {
-            while self.next_eval <= stats.env_steps {
-                self.next_eval += self.cfg.eval_every;
-            }
+            self.schedule_next_eval(stats.env_steps);
             let final_eval = stats.finished;
             let episodes = if final_eval {
                 self.cfg.final_eval_episodes

@@ -160,17 +160,12 @@ impl<'a> WorkerRun<'a> {
         let outcome = self.decide(&query).await?;
         let out = self.worker.apply(&query, &outcome.decisions)?;
         let n = self.worker.num_envs() as u64;
-        self.counters.steps += n;
-        self.counters.ensemble_updates = outcome.ensemble_updates;
-        (self.counters.eps1, self.counters.eps2) = outcome.thresholds.unwrap_or_default();
-        self.counters.decisions.add(&outcome.decisions);
-        if out.warmup {
-            self.counters.cost_warmup += out.cost;
-        } else {
-            self.counters.cost_after_warmup += out.cost;
-            self.counters.steps_after_warmup += n;
-            self.counters.takeovers_after_warmup += out.takeovers as u64;
-        }
+        self.counters.note_decisions(
+            &outcome.decisions,
+            outcome.ensemble_updates,
+            outcome.thresholds,
+        );
+        self.counters.note_steps(&out.steps);
         self.publish(&out).await?;
         self.take_new_policy();
         self.outbox

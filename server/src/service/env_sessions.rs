@@ -385,10 +385,11 @@ impl EnvSessions {
         let (proposals, decisions, warmup) = match mode {
             EnvMode::Train => {
                 let (proposals, outcome) = self.decide(&mut entry, &policy, &plan).await?;
-                let c = &mut entry.counters;
-                c.decisions.add(&outcome.decisions);
-                c.ensemble_updates = outcome.ensemble_updates;
-                (c.eps1, c.eps2) = outcome.thresholds.unwrap_or_default();
+                entry.counters.note_decisions(
+                    &outcome.decisions,
+                    outcome.ensemble_updates,
+                    outcome.thresholds,
+                );
                 (proposals, outcome.decisions, outcome.warmup)
             }
             EnvMode::Test => {
@@ -406,26 +407,18 @@ impl EnvSessions {
         let (answer, output) = entry.session.apply(plan, &proposals, &decisions)?;
         entry.last_answered = (policy.version, warmup);
         let steps = entry.session.steps();
-        let counters = mode.trains().then(|| {
-            let Entry {
-                counters: c,
-                last_report,
-                ..
-            } = &mut *entry;
-            let t = output.steps;
-            c.steps += t.warmup + t.after_warmup;
-            c.steps_after_warmup += t.after_warmup;
-            c.takeovers_after_warmup += t.takeovers_after_warmup;
-            c.cost_warmup += t.cost_warmup;
-            c.cost_after_warmup += t.cost_after_warmup;
-            c.policy_version = policy.version;
-            let due = last_report.is_none_or(|at| at.elapsed() >= REPORT_EVERY);
-            due.then(|| {
-                *last_report = Some(Instant::now());
-                *c
-            })
-        });
-        let counters = counters.flatten();
+        let mut counters = None;
+        if mode.trains() {
+            entry.counters.note_steps(&output.steps);
+            entry.counters.policy_version = policy.version;
+            if entry
+                .last_report
+                .is_none_or(|at| at.elapsed() >= REPORT_EVERY)
+            {
+                entry.last_report = Some(Instant::now());
+                counters = Some(entry.counters);
+            }
+        }
         if let Some(publisher) = &self.inner.publisher
             && !(output.transitions.is_empty() && output.episodes.is_empty() && counters.is_none())
         {
