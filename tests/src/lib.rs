@@ -105,7 +105,7 @@ pub async fn start_learner(
 ) -> (SocketAddr, LearnerHandle, oneshot::Sender<()>) {
     let learner = ts2c_server::roles::learner::Learner::new(config).expect("learner config");
     let handle =
-        LearnerHandle::spawn(learner, Duration::from_secs(30), None).expect("learner thread");
+        LearnerHandle::spawn(learner, Duration::from_secs(30), None, None).expect("learner thread");
     let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into())
         .await
         .expect("bind loopback");

@@ -477,3 +477,55 @@ async fn the_arbiter_process_hosts_remote_envs() {
     assert_eq!(stored, 100, "the client's 100 steps, each stored once");
     drop((l, a));
 }
+
+/// The fault found by injection: a learner killed with SIGKILL after a checkpoint
+/// and restarted refused every batch the worker re-sent, since the transitions it
+/// had acknowledged since that checkpoint were gone. With the journal of
+/// acknowledged transitions, a learner killed at 10 random points (during a
+/// restore, a replay, a checkpoint, between a store and its ack) and restarted
+/// each time finishes the run with every step stored exactly once.
+#[test]
+fn a_learner_killed_at_ten_random_points_loses_no_acknowledged_transition() {
+    use rand::{Rng, SeedableRng};
+
+    let tmp = tempfile::tempdir().unwrap();
+    let total = 2400;
+    let config = write_config(tmp.path(), "sigkill", total);
+    let ep = endpoints();
+    let mut l = learner(&config, &ep, tmp.path(), "learner-0");
+    let mut a = arbiter(&config, &ep, tmp.path());
+    let mut w = worker(&config, &ep, tmp.path());
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(17);
+    let started = Instant::now();
+    for kill in 1..=10 {
+        let after = Duration::from_millis(rng.random_range(300..2500));
+        std::thread::sleep(after);
+        assert!(
+            w.child.try_wait().unwrap().is_none(),
+            "the worker ended before kill {kill}"
+        );
+        l.child.kill().unwrap();
+        l.child.wait().unwrap();
+        eprintln!(
+            "kill {kill} after {after:?} ({:.1} s into the run)",
+            started.elapsed().as_secs_f64()
+        );
+        l = learner(&config, &ep, tmp.path(), &format!("learner-{kill}"));
+    }
+    let worker_out = w.expect_success(Duration::from_secs(300));
+    let report = l.expect_success(Duration::from_secs(60));
+    a.expect_success(Duration::from_secs(30));
+    eprintln!(
+        "finished {:.1} s after the first start; worker: {worker_out}; learner: {report}",
+        started.elapsed().as_secs_f64()
+    );
+    let (_, err) = l.output();
+    assert!(err.contains("resumed the learner from"), "{err}");
+    assert_eq!(field(&worker_out, "steps"), total as f64);
+    assert_eq!(
+        field(&report, "env_steps"),
+        total as f64,
+        "every step the worker produced stored exactly once across 10 SIGKILLs"
+    );
+    assert_run_dir_complete(&tmp.path().join("runs").join("sigkill"), 3);
+}

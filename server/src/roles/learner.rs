@@ -300,10 +300,14 @@ impl Learner {
     /// One gradient update on a uniform batch; returns true when the policy version moved.
     ///
     /// # Errors
-    /// [`ServiceError::Core`] when the update fails (a bug, not input).
+    /// [`ServiceError::Core`] when the update fails (a bug, not input);
+    /// [`ServiceError::Internal`] when a loss is not finite: training stops there,
+    /// before the weights reach a policy version or a checkpoint.
     pub fn update(&mut self) -> Result<bool> {
         self.store.sample(&mut self.rng, &mut self.batch)?;
-        self.last_stats = self.sac.update(&self.batch)?;
+        let stats = self.sac.update(&self.batch)?;
+        check_finite(&stats, self.counters.updates + 1)?;
+        self.last_stats = stats;
         self.counters.updates += 1;
         if self.counters.updates.is_multiple_of(self.config.sync_every) {
             self.counters.policy_version += 1;
@@ -328,6 +332,24 @@ impl Learner {
     /// None today (the bytes are made when the version moves); kept for the handle's signature.
     pub fn policy(&self) -> Result<(u64, Vec<u8>)> {
         Ok(self.published.clone())
+    }
+}
+
+/// Refuses an update whose losses are not finite (NaN weights would reach the
+/// workers' actions and the next checkpoint).
+fn check_finite(stats: &SacStats, update: u64) -> Result<()> {
+    let losses = [
+        ("critic", stats.critic_loss),
+        ("actor", stats.actor_loss),
+        ("alpha", stats.alpha_loss),
+        ("cost critic", stats.cost_critic_loss),
+    ];
+    match losses.iter().find(|(_, v)| !v.is_finite()) {
+        Some((name, v)) => Err(ServiceError::Internal(format!(
+            "update {update}: the {name} loss is {v}; training stops before these weights are \
+             published or checkpointed"
+        ))),
+        None => Ok(()),
     }
 }
 

@@ -14,8 +14,9 @@ use super::recorder::{Progress, check_fresh_run_dir};
 use crate::error::{Result, ServiceError};
 use crate::grpc::{self, Services};
 use crate::roles::checkpoint::RoleCheckpoint;
+use crate::roles::learner::Learner;
 use crate::roles::worker::WorkerCounters;
-use crate::service::{ArbiterHandle, LearnerHandle, TeacherLink};
+use crate::service::{AckJournal, ArbiterHandle, LearnerHandle, Limits, Replayed, TeacherLink};
 use crate::stop::Stop;
 
 /// A role's loop, running on the runtime.
@@ -89,14 +90,26 @@ pub fn start_learner(
 ) -> Result<LearnerRole> {
     let mut learner = cfg.learner()?;
     let dir = cfg.learner_checkpoint_dir();
-    let resumed = resume && learner.restore_if_present(&dir)?;
+    let restored = resume && learner.restore_if_present(&dir)?;
+    let (mut journal, replayed) = AckJournal::open(&dir, &cfg.name, learner_limits(&learner))?;
+    if !resume {
+        // A fresh run: nothing acknowledged before counts.
+        journal.clear()?;
+    }
+    let resumed = resume && (restored || !replayed.batches.is_empty());
     if resumed {
+        let again = replay_journal(&mut learner, replayed, journal.path())?;
         let c = learner.counters();
+        let from = if restored {
+            format!("resumed the learner from {}", dir.display())
+        } else {
+            format!("resumed the learner from its journal in {}", dir.display())
+        };
         progress(Progress::Line(&format!(
-            "resumed the learner from {} ({} env steps, {} updates)",
-            dir.display(),
+            "{from} ({} env steps, {} updates; {again} acknowledged transitions stored again from {})",
             c.accepted,
-            c.updates
+            c.updates,
+            journal.path().display()
         )));
     } else if resume && cfg.run_dir().join("metrics.csv").exists() {
         return Err(ServiceError::InvalidArgument(format!(
@@ -109,7 +122,7 @@ pub fn start_learner(
         check_fresh_run_dir(&cfg.run_dir())?;
     }
     let (stored_tx, stored_rx) = mpsc::channel(STORED_QUEUE);
-    let handle = LearnerHandle::spawn(learner, LEARNER_TIMEOUT, Some(stored_tx))?;
+    let handle = LearnerHandle::spawn(learner, LEARNER_TIMEOUT, Some(stored_tx), Some(journal))?;
     let task = {
         let (session, handle, stop, cfg) =
             (session.clone(), handle.clone(), stop.clone(), cfg.clone());
@@ -122,6 +135,37 @@ pub fn start_learner(
         task,
         resumed,
     })
+}
+
+/// What the learner's pushes must fit, for the records of its journal.
+fn learner_limits(learner: &Learner) -> Limits {
+    let cfg = learner.config();
+    Limits {
+        obs_dim: cfg.obs_dim,
+        act_dim: cfg.act_dim,
+        max_batch: cfg.max_push,
+    }
+}
+
+/// Stores again what the journal holds (what the checkpoint already has is
+/// dropped by its seqs); returns how many transitions were new.
+fn replay_journal(
+    learner: &mut Learner,
+    replayed: Replayed,
+    path: &std::path::Path,
+) -> Result<u64> {
+    if replayed.torn_bytes > 0 {
+        tracing::warn!(
+            bytes = replayed.torn_bytes,
+            journal = %path.display(),
+            "a record cut short by a crash (never acknowledged) is dropped"
+        );
+    }
+    let mut again = 0;
+    for batch in replayed.batches {
+        again += learner.push(batch)?.stored.len() as u64;
+    }
+    Ok(again)
 }
 
 /// Starts worker `index` of `cfg` on `session`; it runs its share of the steps.

@@ -6,6 +6,13 @@
 //! `max_ahead` steps behind, so workers that wait for their acks never run
 //! further ahead than that. Every stored transition, whatever path brought it,
 //! is handed on to the `stored` channel: the arbiter's ensemble learns from it.
+//!
+//! Durability: with an [`AckJournal`], what a push stored is in the journal and
+//! synced before it is acknowledged (one sync for all the pushes the thread
+//! took in one go), and a checkpoint empties the journal. A journal that
+//! cannot be written stops the learner: what it holds in memory is then ahead
+//! of what survives a crash, and a resent batch would be acknowledged as a
+//! duplicate without ever being durable.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -14,6 +21,7 @@ use std::time::Duration;
 use tokio::sync::{mpsc, oneshot};
 use ts2c_core::SacStats;
 
+use super::journal::AckJournal;
 use super::thread::{self, QUEUE_DEPTH};
 use super::{Limits, Refusals};
 use crate::error::Result;
@@ -67,7 +75,8 @@ pub struct LearnerHandle {
 impl LearnerHandle {
     /// Moves `learner` onto its own thread. Each request waits at most
     /// `timeout` (a push: including the back-pressure wait). Every batch it
-    /// stores goes to `stored`, when given (a full channel makes the thread wait).
+    /// stores goes to `stored`, when given (a full channel makes the thread
+    /// wait), and into `journal`, when given, before it is acknowledged.
     ///
     /// # Errors
     /// [`ServiceError::Internal`] when the thread cannot start.
@@ -75,6 +84,7 @@ impl LearnerHandle {
         learner: Learner,
         timeout: Duration,
         stored: Option<mpsc::Sender<Vec<OwnedTransition>>>,
+        journal: Option<AckJournal>,
     ) -> Result<Self> {
         let cfg = learner.config();
         let run_id: Arc<str> = cfg.run_id.as_str().into();
@@ -86,7 +96,9 @@ impl LearnerHandle {
         let (tx, rx) = mpsc::channel::<Job>(QUEUE_DEPTH);
         let refusals = Arc::new(Refusals::default());
         let counted = refusals.clone();
-        thread::spawn("ts2c-learner", move || serve(learner, rx, &counted, stored))?;
+        thread::spawn("ts2c-learner", move || {
+            serve(learner, rx, &counted, stored, journal);
+        })?;
         Ok(Self {
             tx,
             run_id,
@@ -183,17 +195,23 @@ fn status(learner: &Learner) -> LearnerStatus {
 type HeldAck = (oneshot::Sender<Result<PushAck>>, PushAck);
 
 /// The learner thread: trains while updates are owed, looking at the queue
-/// between updates; stops when every handle is gone or an update fails (a
-/// bug: handles then get UNAVAILABLE instead of a learner that spins).
+/// between updates; stops when every handle is gone, an update fails (a bug:
+/// handles then get UNAVAILABLE instead of a learner that spins) or the
+/// journal cannot be written.
 fn serve(
     mut learner: Learner,
     mut rx: mpsc::Receiver<Job>,
     refusals: &Refusals,
     stored: Option<mpsc::Sender<Vec<OwnedTransition>>>,
+    mut journal: Option<AckJournal>,
 ) {
     let mut held: Vec<HeldAck> = Vec::new();
+    // A job taken off the queue while gathering pushes for one journal sync.
+    let mut next: Option<Job> = None;
     loop {
-        let job = if learner.updates_owed() > 0 {
+        let job = if let Some(job) = next.take() {
+            Some(job)
+        } else if learner.updates_owed() > 0 {
             match rx.try_recv() {
                 Ok(job) => Some(job),
                 Err(mpsc::error::TryRecvError::Empty) => None,
@@ -207,14 +225,48 @@ fn serve(
         };
         match job {
             Some(Job::Push(batch, reply)) => {
-                let ack = push(&mut learner, batch, stored.as_ref());
-                match ack {
-                    Ok(ack) if learner.too_far_ahead() => held.push((reply, ack)),
-                    other => {
-                        if let Err(e) = &other {
-                            refusals.count(e);
+                let mut answers = vec![(
+                    reply,
+                    push(&mut learner, batch, stored.as_ref(), journal.as_mut()),
+                )];
+                // Group commit: every push already queued shares the one sync.
+                while let Ok(job) = rx.try_recv() {
+                    match job {
+                        Job::Push(batch, reply) => answers.push((
+                            reply,
+                            push(&mut learner, batch, stored.as_ref(), journal.as_mut()),
+                        )),
+                        other => {
+                            next = Some(other);
+                            break;
                         }
-                        let _ = reply.send(other);
+                    }
+                }
+                let synced = journal.as_mut().map_or(Ok(()), AckJournal::sync);
+                let failed = synced.as_ref().err().map(ToString::to_string).or_else(|| {
+                    answers.iter().find_map(|(_, a)| match a {
+                        Err(e @ crate::error::ServiceError::Io { .. }) => Some(e.to_string()),
+                        _ => None,
+                    })
+                });
+                if let Some(error) = failed {
+                    tracing::error!(%error, "the journal of acknowledged transitions cannot be written; the learner stops");
+                    for (reply, _) in answers {
+                        let _ = reply.send(Err(crate::error::ServiceError::Unavailable(format!(
+                            "the learner stopped: {error}"
+                        ))));
+                    }
+                    break;
+                }
+                for (reply, ack) in answers {
+                    match ack {
+                        Ok(ack) if learner.too_far_ahead() => held.push((reply, ack)),
+                        other => {
+                            if let Err(e) = &other {
+                                refusals.count(e);
+                            }
+                            let _ = reply.send(other);
+                        }
                     }
                 }
             }
@@ -222,7 +274,10 @@ fn serve(
                 let _ = reply.send(learner.policy());
             }
             Some(Job::Checkpoint(dir, reply)) => {
-                let _ = reply.send(learner.save(&dir));
+                let saved = learner
+                    .save(&dir)
+                    .and_then(|()| journal.as_mut().map_or(Ok(()), AckJournal::clear));
+                let _ = reply.send(saved);
             }
             Some(Job::Status(reply)) => {
                 let _ = reply.send(status(&learner));
@@ -244,17 +299,23 @@ fn serve(
     }
 }
 
-/// Stores `batch` and hands what was new to `stored`.
+/// Stores `batch`, writes what was new to `journal` (not yet synced) and hands it to `stored`.
 fn push(
     learner: &mut Learner,
     batch: Vec<OwnedTransition>,
     stored: Option<&mpsc::Sender<Vec<OwnedTransition>>>,
+    journal: Option<&mut AckJournal>,
 ) -> Result<PushAck> {
     let pushed = learner.push(batch)?;
     let ack = PushAck {
         accepted: pushed.stored.len() as u64,
         duplicates: pushed.duplicates,
     };
+    if let Some(journal) = journal
+        && !pushed.stored.is_empty()
+    {
+        journal.append(&pushed.stored)?;
+    }
     if let Some(tx) = stored
         && !pushed.stored.is_empty()
         && tx.blocking_send(pushed.stored).is_err()

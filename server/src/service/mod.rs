@@ -10,6 +10,7 @@
 
 mod arbiter;
 mod env_sessions;
+mod journal;
 mod learner;
 pub(crate) mod teacher_link;
 pub(crate) mod thread;
@@ -20,6 +21,7 @@ pub use arbiter::{ArbiterHandle, ArbiterStatus, DecideOutcome, ExternalTeacherCo
 pub use env_sessions::{
     EnvSessions, EnvSessionsConfig, EvalDue, Publication, SessionOpen, StudentPolicy, TickReply,
 };
+pub use journal::{AckJournal, JOURNAL_FILE, Replayed};
 pub use learner::{LearnerHandle, LearnerStatus, PushAck};
 pub use teacher_link::{TeacherAsk, TeacherCounters, TeacherLink};
 pub use thread::QUEUE_DEPTH;
