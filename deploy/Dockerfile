@@ -1,15 +1,14 @@
-# The `ts2c` binary in a slim image; every role of a run uses it.
-# Build from the repository root:  docker build -f deploy/Dockerfile -t ts2c .
-FROM rust:1.95-bookworm AS build
-WORKDIR /src
-COPY . .
-RUN cargo build --release --locked -p ts2c && cp target/release/ts2c /usr/local/bin/ts2c
-
-FROM debian:bookworm-slim
-COPY --from=build /usr/local/bin/ts2c /usr/local/bin/ts2c
-COPY deploy/configs /etc/ts2c/configs
-WORKDIR /data
-# Run directories (metrics, plots, checkpoints, report) land in /data/runs.
-VOLUME ["/data"]
-ENTRYPOINT ["ts2c"]
-CMD ["train", "--config", "/etc/ts2c/configs/driving-ts2c.toml"]
+# The `ts2c` binary, alone in an image built `FROM scratch`: nothing is pulled,
+# so the image builds on machines without registry access and, unchanged, on
+# any other. Its context is the folder `deploy/stage` fills (the binary, the
+# shared libraries it links, the configs and the teachers):
+#   deploy/stage && docker build -t ts2c deploy/image
+# The layout inside mirrors the repository: `deploy/configs/...` and
+# `teachers/...` resolve from the working directory /ts2c, and run directories
+# land in /ts2c/runs (a volume).
+FROM scratch
+COPY root/ /
+WORKDIR /ts2c
+VOLUME ["/ts2c/runs"]
+ENTRYPOINT ["/usr/local/bin/ts2c"]
+CMD ["train", "--config", "deploy/configs/pendulum-ts2c.toml"]

@@ -1,17 +1,19 @@
 # A run as three containers: learner (replay, SAC, recorder), arbiter
 # (teacher, Q-ensemble, rule) and one simulator worker, joined over zenoh with
-# explicit TCP endpoints (no multicast scouting). `cd deploy && docker compose up`.
-# Inside the compose network the roles listen on 0.0.0.0; only the gRPC ports
-# are published, and only on the host's loopback. Run directory: ./runs.
-# Another config: TS2C_CONFIG=/etc/ts2c/configs/pendulum-ts2c.toml docker compose up
-# More workers: set `workers = N` in the config and add services with --index 1..N-1.
+# explicit TCP endpoints (no multicast scouting) on the compose network. Only
+# the gRPC ports are published, and only on the host's loopback.
+#   deploy/stage && cd deploy && docker compose up      # (docker-compose up with Compose v1)
+# deploy/stage fills the image's build context (deploy/image); nothing is pulled.
+# Another run:  TS2C_CONFIG=deploy/configs/driving-ts2c.toml docker compose up
+# Overrides:    TS2C_SET="--set total_steps=5000 --set name=short" docker compose up
+# Run directories land in ./runs (TS2C_RUNS for another folder; a config placed
+# there is seen by the roles as runs/<file>). The roles resume from their
+# checkpoints when restarted, so `docker compose restart learner` continues.
 x-ts2c: &ts2c
-  build:
-    context: ..
-    dockerfile: deploy/Dockerfile
-  image: ts2c
+  build: ${TS2C_IMAGE_DIR:-./image}
+  image: ${TS2C_IMAGE:-ts2c}
   volumes:
-    - ./runs:/data/runs
+    - ${TS2C_RUNS:-./runs}:/ts2c/runs
   environment:
     RUST_LOG: info,zenoh=warn
   stop_signal: SIGTERM
@@ -21,25 +23,26 @@ services:
   learner:
     <<: *ts2c
     command: >-
-      learner --config ${TS2C_CONFIG:-/etc/ts2c/configs/driving-ts2c.toml}
+      learner --config ${TS2C_CONFIG:-deploy/configs/pendulum-ts2c.toml} ${TS2C_SET:-}
       --listen tcp/0.0.0.0:7447 --grpc 0.0.0.0:50052
     ports:
-      - "127.0.0.1:50052:50052"
+      - "127.0.0.1:${TS2C_LEARNER_PORT:-50052}:50052"
     restart: on-failure
 
   arbiter:
     <<: *ts2c
     command: >-
-      arbiter --config ${TS2C_CONFIG:-/etc/ts2c/configs/driving-ts2c.toml}
+      arbiter --config ${TS2C_CONFIG:-deploy/configs/pendulum-ts2c.toml} ${TS2C_SET:-}
       --listen tcp/0.0.0.0:7448 --connect tcp/learner:7447 --grpc 0.0.0.0:50051
     ports:
-      - "127.0.0.1:50051:50051"
+      - "127.0.0.1:${TS2C_ARBITER_PORT:-50051}:50051"
     depends_on: [learner]
+    restart: on-failure
 
   worker:
     <<: *ts2c
     command: >-
-      worker --config ${TS2C_CONFIG:-/etc/ts2c/configs/driving-ts2c.toml} --index 0
+      worker --config ${TS2C_CONFIG:-deploy/configs/pendulum-ts2c.toml} ${TS2C_SET:-} --index 0
       --connect tcp/learner:7447 --connect tcp/arbiter:7448
     depends_on: [learner, arbiter]
     restart: on-failure
