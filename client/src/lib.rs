@@ -41,10 +41,83 @@ pub type Result<T, E = ClientError> = std::result::Result<T, E>;
 /// # Cancel safety
 /// Cancel safe.
 pub async fn connect(url: &str, timeout: Duration) -> Result<Channel> {
-    let endpoint = Endpoint::from_shared(url.to_string())
+    connect_secured(url, timeout, &ClientSecurity::default()).await
+}
+
+/// What a client presents to a server configured with `[security]`: the CA
+/// that signed the server's certificate (TLS, for `https://` URLs), its own
+/// certificate when the server checks clients, and the bearer token.
+#[derive(Clone, Default)]
+pub struct ClientSecurity {
+    /// PEM CA bundle that signed the server's certificate.
+    pub ca_pem: Option<Vec<u8>>,
+    /// PEM certificate and key of this client (mutual TLS).
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+    /// Name the server's certificate must carry, when not the URL's host.
+    pub domain: Option<String>,
+    /// Bearer token sent with every call.
+    pub token: Option<String>,
+}
+
+impl std::fmt::Debug for ClientSecurity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ClientSecurity")
+            .field("ca", &self.ca_pem.is_some())
+            .field("identity", &self.identity.is_some())
+            .field("domain", &self.domain)
+            .field("token", &self.token.as_ref().map(|_| "<set>"))
+            .finish()
+    }
+}
+
+impl ClientSecurity {
+    /// `msg` as a request carrying the token, when there is one.
+    ///
+    /// # Errors
+    /// [`ClientError::BadAddress`] never; [`ClientError::Status`] (INVALID_ARGUMENT)
+    /// for a token that cannot be a header value.
+    pub fn request<T>(&self, msg: T) -> Result<tonic::Request<T>> {
+        let mut req = tonic::Request::new(msg);
+        if let Some(token) = &self.token {
+            let value = format!("Bearer {token}").parse().map_err(|_| {
+                tonic::Status::invalid_argument("the token is not a valid header value")
+            })?;
+            req.metadata_mut().insert("authorization", value);
+        }
+        Ok(req)
+    }
+}
+
+/// Connects a channel to `url` with `security`'s TLS settings (an `https://`
+/// URL, or any URL once a CA or an identity is given).
+///
+/// # Errors
+/// [`ClientError::BadAddress`] or [`ClientError::Transport`] (a certificate the CA did not sign among them).
+///
+/// # Cancel safety
+/// Cancel safe.
+pub async fn connect_secured(
+    url: &str,
+    timeout: Duration,
+    security: &ClientSecurity,
+) -> Result<Channel> {
+    let mut endpoint = Endpoint::from_shared(url.to_string())
         .map_err(|_| ClientError::BadAddress(url.to_string()))?
         .connect_timeout(timeout)
         .tcp_nodelay(true);
+    if security.ca_pem.is_some() || security.identity.is_some() || url.starts_with("https://") {
+        let mut tls = tonic::transport::ClientTlsConfig::new();
+        if let Some(ca) = &security.ca_pem {
+            tls = tls.ca_certificate(tonic::transport::Certificate::from_pem(ca));
+        }
+        if let Some((cert, key)) = &security.identity {
+            tls = tls.identity(tonic::transport::Identity::from_pem(cert, key));
+        }
+        if let Some(domain) = &security.domain {
+            tls = tls.domain_name(domain.clone());
+        }
+        endpoint = endpoint.tls_config(tls)?;
+    }
     Ok(endpoint.connect().await?)
 }
 
@@ -55,6 +128,7 @@ pub struct RemoteEnv {
     worker_id: String,
     arbiter: ArbiterClient<Channel>,
     learner: Option<LearnerClient<Channel>>,
+    security: ClientSecurity,
 }
 
 impl RemoteEnv {
@@ -65,7 +139,15 @@ impl RemoteEnv {
             worker_id: worker_id.into(),
             arbiter: ArbiterClient::new(arbiter),
             learner: learner.map(LearnerClient::new),
+            security: ClientSecurity::default(),
         }
+    }
+
+    /// Sends `security`'s token with every call (the channels carry its TLS).
+    #[must_use]
+    pub fn with_security(mut self, security: ClientSecurity) -> Self {
+        self.security = security;
+        self
     }
 
     /// Decides one batch of `(obs, student_action)` pairs (teacher actions optional),
@@ -83,7 +165,11 @@ impl RemoteEnv {
             items,
             env_steps: true,
         };
-        Ok(self.arbiter.decide(req).await?.into_inner())
+        Ok(self
+            .arbiter
+            .decide(self.security.request(req)?)
+            .await?
+            .into_inner())
     }
 
     /// Pushes transitions (tagged with this client's worker id) to the learner.
@@ -100,17 +186,18 @@ impl RemoteEnv {
         &mut self,
         mut transitions: Vec<pb::Transition>,
     ) -> Result<pb::PushTransitionsResponse> {
+        let req = self.security.request(())?;
         let Some(learner) = self.learner.as_mut() else {
             return Err(tonic::Status::failed_precondition("no learner channel").into());
         };
         for t in &mut transitions {
             t.worker_id.clone_from(&self.worker_id);
         }
-        let req = pb::PushTransitionsRequest {
+        let req = req.map(|()| pb::PushTransitionsRequest {
             run_id: self.run_id.clone(),
             transitions,
             ..Default::default()
-        };
+        });
         Ok(learner.push_transitions(req).await?.into_inner())
     }
 }
@@ -119,6 +206,7 @@ impl RemoteEnv {
 pub struct ExternalTeacher<F> {
     name: String,
     act: F,
+    security: ClientSecurity,
 }
 
 impl<F> ExternalTeacher<F>
@@ -130,7 +218,15 @@ where
         Self {
             name: name.into(),
             act,
+            security: ClientSecurity::default(),
         }
+    }
+
+    /// Connects with `security`'s TLS settings and token.
+    #[must_use]
+    pub fn with_security(mut self, security: ClientSecurity) -> Self {
+        self.security = security;
+        self
     }
 
     /// Serves one connection over `channel` until the arbiter closes it or `stop` resolves.
@@ -153,8 +249,11 @@ where
         })
         .await
         .map_err(|_| tonic::Status::internal("reply channel closed"))?;
+        let replies = self
+            .security
+            .request(tokio_stream::wrappers::ReceiverStream::new(rx))?;
         let mut queries = TeacherClient::new(channel)
-            .connect(tokio_stream::wrappers::ReceiverStream::new(rx))
+            .connect(replies)
             .await?
             .into_inner();
         tokio::pin!(stop);
@@ -185,7 +284,7 @@ where
         let mut backoff = Duration::from_millis(100);
         loop {
             let attempt = async {
-                let channel = connect(url, Duration::from_secs(5)).await?;
+                let channel = connect_secured(url, Duration::from_secs(5), &self.security).await?;
                 self.serve_once(channel, std::future::pending::<()>()).await
             };
             tokio::select! {

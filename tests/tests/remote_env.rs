@@ -96,7 +96,7 @@ async fn a_remote_clients_steps_are_stored_once_each_across_reconnects_and_refus
         env: Some(env_sessions),
         ..Services::arbiter(arbiter.handle.clone())
     };
-    let (addr, _grpc) = assembly::start_grpc(([127, 0, 0, 1], 0).into(), services, &stop)
+    let (addr, _grpc) = assembly::start_grpc(([127, 0, 0, 1], 0).into(), services, &cfg, &stop)
         .await
         .unwrap();
     let ch = channel(addr).await;

@@ -79,7 +79,9 @@ async fn transitions_pushed_over_grpc_train_the_arbiters_ensemble() {
         ..Services::arbiter(arbiter.handle.clone())
     };
     let addr = ([127, 0, 0, 1], 0).into();
-    let (addr, _grpc) = assembly::start_grpc(addr, services, &stop).await.unwrap();
+    let (addr, _grpc) = assembly::start_grpc(addr, services, &cfg, &stop)
+        .await
+        .unwrap();
     let ch = channel(addr).await;
     let pushed = LearnerClient::new(ch.clone())
         .push_transitions(transitions("grpc-push", 20))
@@ -190,6 +192,7 @@ async fn the_external_teachers_answers_drive_an_embedded_run() {
     let (addr, _grpc) = assembly::start_grpc(
         ([127, 0, 0, 1], 0).into(),
         Services::arbiter(arbiter.handle.clone()),
+        &cfg,
         &stop,
     )
     .await

@@ -105,13 +105,14 @@ fn say(role: &'static str) -> impl FnMut(Progress<'_>) {
 async fn serve_grpc(
     addr: Option<std::net::SocketAddr>,
     services: Services,
+    cfg: &ts2c_server::run::TrainConfig,
     stop: &ts2c_server::stop::Stop,
     role: &str,
 ) -> anyhow::Result<Option<assembly::RoleTask>> {
     let Some(addr) = addr else {
         return Ok(None);
     };
-    let (local, task) = assembly::start_grpc(addr, services, stop).await?;
+    let (local, task) = assembly::start_grpc(addr, services, cfg, stop).await?;
     eprintln!("[ts2c {role}] gRPC on {local}");
     Ok(Some(task))
 }
@@ -136,7 +137,7 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
             env,
             ..Services::arbiter(arbiter.handle.clone())
         };
-        let grpc = serve_grpc(args.grpc, services, &stop, "arbiter").await?;
+        let grpc = serve_grpc(args.grpc, services, &cfg, &stop, "arbiter").await?;
         eprintln!(
             "[ts2c arbiter] run {} on zenoh (listen {:?}, connect {:?})",
             cfg.name, args.role.listen, args.role.connect
@@ -174,7 +175,7 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
             learner: Some(learner.handle.clone()),
             ..Services::default()
         };
-        let grpc = serve_grpc(args.grpc, services, &stop, "learner").await?;
+        let grpc = serve_grpc(args.grpc, services, &cfg, &stop, "learner").await?;
         eprintln!(
             "[ts2c learner] run {} on zenoh (listen {:?}, connect {:?})",
             cfg.name, args.role.listen, args.role.connect

@@ -8,6 +8,7 @@
 mod arbiter;
 mod env;
 mod learner;
+mod security;
 mod teacher;
 
 use std::net::SocketAddr;
@@ -21,6 +22,7 @@ use ts2c_proto::v1::teacher_server::TeacherServer;
 pub use arbiter::ArbiterGrpc;
 pub use env::EnvGrpc;
 pub use learner::LearnerGrpc;
+pub use security::{GrpcSecurity, SecurityConfig, TokenCheck};
 pub use teacher::TeacherGrpc;
 
 use crate::error::{Result, ServiceError};
@@ -113,8 +115,7 @@ fn reflection(names: &[&'static str]) -> tonic_reflection::server::Builder<'stat
 }
 
 /// Serves `services` (plus grpc.health.v1 and server reflection) on `listener`
-/// until `shutdown` resolves. Every accepted connection has TCP_NODELAY set:
-/// without it a reply over about 256 bytes waits ~40 ms for the peer's delayed ACK.
+/// until `shutdown` resolves, without TLS or token ([`serve_secured`]).
 ///
 /// # Errors
 /// [`ServiceError::Transport`] when the server fails.
@@ -126,7 +127,31 @@ pub async fn serve(
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send,
 ) -> Result<()> {
+    serve_secured(services, &GrpcSecurity::default(), listener, shutdown).await
+}
+
+/// Serves `services` (plus grpc.health.v1 and server reflection) on `listener`
+/// until `shutdown` resolves, with `security`'s TLS and token check (the token
+/// on the `ts2c.v1` services only). Every accepted connection has TCP_NODELAY
+/// set: without it a reply over about 256 bytes waits ~40 ms for the peer's delayed ACK.
+///
+/// # Errors
+/// [`ServiceError::Transport`] when the TLS settings are refused or the server fails.
+///
+/// # Cancel safety
+/// Not cancel safe: resolve `shutdown` to stop the server gracefully.
+pub async fn serve_secured(
+    services: Services,
+    security: &GrpcSecurity,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send,
+) -> Result<()> {
+    use tonic::service::interceptor::InterceptedService;
+
     let names = services.names();
+    if let Ok(addr) = listener.local_addr() {
+        security.warn_if_open(addr);
+    }
     // Long-lived streams (Teacher.Connect, DecideStream) end when the server stops:
     // graceful shutdown waits for open streams, and a connected teacher never closes its own.
     let (end_streams, streams_end) = crate::stop::stop_signal();
@@ -150,28 +175,41 @@ pub async fn serve(
     if services.env.is_some() {
         reporter.set_serving::<EnvServer<EnvGrpc>>().await;
     }
+    let check = security.interceptor();
     let arbiter = services.arbiter.map(|handle| {
-        ArbiterServer::new(ArbiterGrpc::new(handle, streams_end.clone()))
+        let server = ArbiterServer::new(ArbiterGrpc::new(handle, streams_end.clone()))
             .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
-            .max_encoding_message_size(TRANSPORT_LIMIT_BYTES)
+            .max_encoding_message_size(TRANSPORT_LIMIT_BYTES);
+        InterceptedService::new(server, check.clone())
     });
     let learner = services.learner.map(|handle| {
-        LearnerServer::new(LearnerGrpc::new(handle))
+        let server = LearnerServer::new(LearnerGrpc::new(handle))
             .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
-            .max_encoding_message_size(TRANSPORT_LIMIT_BYTES)
+            .max_encoding_message_size(TRANSPORT_LIMIT_BYTES);
+        InterceptedService::new(server, check.clone())
     });
-    let teacher = services
-        .teacher
-        .map(|link| TeacherServer::new(TeacherGrpc::new(link, streams_end.clone())));
+    let teacher = services.teacher.map(|link| {
+        InterceptedService::new(
+            TeacherServer::new(TeacherGrpc::new(link, streams_end.clone())),
+            check.clone(),
+        )
+    });
     let env = services.env.map(|sessions| {
-        EnvServer::new(EnvGrpc::new(sessions, streams_end.clone()))
+        let server = EnvServer::new(EnvGrpc::new(sessions, streams_end.clone()))
             .max_decoding_message_size(TRANSPORT_LIMIT_BYTES)
-            .max_encoding_message_size(TRANSPORT_LIMIT_BYTES)
+            .max_encoding_message_size(TRANSPORT_LIMIT_BYTES);
+        InterceptedService::new(server, check.clone())
     });
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = security.tls() {
+        builder = builder
+            .tls_config(tls.clone())
+            .map_err(|e| ServiceError::InvalidArgument(format!("TLS settings: {e}")))?;
+    }
     // No per-request timeout: Teacher.Connect and DecideStream are long-lived
     // streams; unary calls are bounded by the services' own deadlines.
-    tonic::transport::Server::builder()
+    builder
         .add_service(health)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)

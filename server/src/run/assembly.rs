@@ -178,18 +178,24 @@ pub fn start_worker(
     tokio::spawn(async move { super::worker::run_worker(&session, &cfg, index).await })
 }
 
-/// Serves `services` over gRPC on `addr` until `stop`; returns the bound address.
+/// Serves `services` over gRPC on `addr` until `stop`, with the TLS and token
+/// of `cfg.security`; returns the bound address.
 ///
 /// # Errors
-/// [`ServiceError::Transport`] when `addr` cannot be bound.
+/// [`ServiceError::Transport`] when `addr` cannot be bound; the security's
+/// errors when its files or variable cannot be read.
 pub async fn start_grpc(
     addr: SocketAddr,
     services: Services,
+    cfg: &TrainConfig,
     stop: &Stop,
 ) -> Result<(SocketAddr, RoleTask)> {
+    let security = grpc::GrpcSecurity::load(&cfg.security)?;
     let (listener, local) = grpc::bind(addr).await?;
     let stop = stop.clone();
-    let task = tokio::spawn(async move { grpc::serve(services, listener, stop.wait()).await });
+    let task = tokio::spawn(async move {
+        grpc::serve_secured(services, &security, listener, stop.wait()).await
+    });
     Ok((local, task))
 }
 

@@ -149,6 +149,8 @@ pub struct TrainConfig {
     /// gRPC address of the embedded run (arbiter and learner, for remote clients
     /// and external teachers); empty: no listening socket. Default `127.0.0.1:50051`.
     pub grpc: String,
+    /// TLS and the bearer token of this run's gRPC servers (none by default: loopback only).
+    pub security: crate::grpc::SecurityConfig,
     /// How long the arbiter waits for an external teacher's answer (ms). Default 50.
     pub teacher_deadline_ms: u64,
     /// Action that drives when the external teacher is late or gone, e.g. `[0.0, -1.0]`
@@ -206,6 +208,7 @@ impl Default for TrainConfig {
             },
             bc: BcConfig::default(),
             grpc: "127.0.0.1:50051".into(),
+            security: crate::grpc::SecurityConfig::default(),
             teacher_deadline_ms: 50,
             teacher_fallback: Vec::new(),
             human_teacher: false,

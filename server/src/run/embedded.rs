@@ -53,7 +53,7 @@ pub async fn train(
                 env: Some(env),
                 ..Services::arbiter(arbiter.handle.clone())
             };
-            let (local, task) = assembly::start_grpc(addr, services, &stop).await?;
+            let (local, task) = assembly::start_grpc(addr, services, cfg, &stop).await?;
             progress(Progress::Line(&format!(
                 "gRPC on {local}: Arbiter, Learner, Teacher.Connect, Env.Run"
             )));
