@@ -48,6 +48,7 @@ class Server:
         settings: dict | None = None,
         binary: str | None = None,
         config: str = "deploy/configs/pendulum-ts2c.toml",
+        env: dict | None = None,
     ):
         self.run_id = name
         self.port = free_port()
@@ -72,11 +73,24 @@ class Server:
         args = [binary or ts2c_binary(), "train", "--config", str(ROOT / config)]
         for key, value in settings.items():
             args += ["--set", f"{key}={value}"]
-        self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, cwd=ROOT)
-        self._wait_ready()
+        self.proc = subprocess.Popen(
+            args, stdout=self.log, stderr=subprocess.STDOUT, cwd=ROOT, env={**os.environ, **(env or {})}
+        )
+        self._wait_ready(tls="security.tls_cert" in settings)
 
-    def _wait_ready(self, limit: float = 120.0) -> None:
+    def _wait_ready(self, limit: float = 120.0, tls: bool = False) -> None:
         deadline = time.monotonic() + limit
+        if tls:
+            # A plain-text probe cannot talk to a TLS port: wait for it to accept.
+            while time.monotonic() < deadline:
+                if self.proc.poll() is not None:
+                    raise RuntimeError(f"ts2c train exited with {self.proc.returncode}:\n{self.output()}")
+                try:
+                    socket.create_connection(("127.0.0.1", self.port), timeout=1.0).close()
+                    return
+                except OSError:
+                    time.sleep(0.2)
+            raise RuntimeError(f"ts2c train did not listen within {limit} s:\n{self.output()}")
         channel = grpc.insecure_channel(self.url)
         stub = pb_grpc.LearnerStub(channel)
         while time.monotonic() < deadline:
@@ -86,7 +100,11 @@ class Server:
                 stub.Stats(pb.StatsRequest(run_id=self.run_id), timeout=1.0)
                 channel.close()
                 return
-            except grpc.RpcError:
+            except grpc.RpcError as e:
+                # A server with a token or TLS answers, if only to refuse: it is up.
+                if e.code() == grpc.StatusCode.UNAUTHENTICATED:
+                    channel.close()
+                    return
                 time.sleep(0.2)
         channel.close()
         raise RuntimeError(f"ts2c train did not serve gRPC within {limit} s:\n{self.output()}")

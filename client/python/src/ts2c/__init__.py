@@ -22,6 +22,7 @@ or, the same loop: ``ts2c.train(env, url, run_id, steps)``. An external teacher
 ``ts2c.serve_teacher(fn, url)``.
 """
 
+from .credentials import Credentials
 from .errors import (
     FailedPrecondition,
     InvalidArgument,
@@ -29,6 +30,7 @@ from .errors import (
     OutOfOrder,
     ResourceExhausted,
     Ts2cError,
+    Unauthenticated,
     Unavailable,
 )
 from .gym import Episodes, episodes, evaluate, run, train
@@ -38,6 +40,7 @@ from .teacher import ServedTeacher, serve_teacher
 
 __all__ = [
     "Action",
+    "Credentials",
     "Episodes",
     "EvalDue",
     "FailedPrecondition",
@@ -51,6 +54,7 @@ __all__ = [
     "ServedTeacher",
     "Session",
     "Ts2cError",
+    "Unauthenticated",
     "Unavailable",
     "episodes",
     "evaluate",

@@ -31,7 +31,21 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument(
         "--connect-timeout", type=float, default=120.0, help="seconds to wait for the server (it may be restoring)"
     )
+    train.add_argument("--token-file", help="file holding the server's bearer token ([security])")
+    train.add_argument("--token-env", help="environment variable holding that token instead")
+    train.add_argument("--ca-cert", help="PEM CA that signed the server's certificate (TLS)")
+    train.add_argument("--client-cert", help="PEM certificate of this client (mutual TLS)")
+    train.add_argument("--client-key", help="PEM key of --client-cert")
     args = parser.parse_args(argv)
+    from .credentials import Credentials
+
+    try:
+        credentials = Credentials.from_files(
+            args.token_file, args.token_env, args.ca_cert, args.client_cert, args.client_key
+        )
+    except (OSError, ValueError) as e:
+        print(f"ts2c: {e}", file=sys.stderr)
+        return 2
 
     import gymnasium as gym
     import numpy as np
@@ -53,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
             name=args.name,
             seed=args.seed,
             connect_timeout=args.connect_timeout,
+            credentials=credentials,
             teacher=teacher,
         )
     except Ts2cError as e:

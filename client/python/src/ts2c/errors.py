@@ -60,9 +60,23 @@ class Unavailable(Ts2cError):
     code = grpc.StatusCode.UNAVAILABLE
 
 
+class Unauthenticated(Ts2cError):
+    """The server requires a bearer token (``[security]``) and got none, or another one."""
+
+    code = grpc.StatusCode.UNAUTHENTICATED
+
+
 _BY_CODE = {
     cls.code: cls
-    for cls in (InvalidArgument, NotFound, FailedPrecondition, OutOfOrder, ResourceExhausted, Unavailable)
+    for cls in (
+        InvalidArgument,
+        NotFound,
+        FailedPrecondition,
+        OutOfOrder,
+        ResourceExhausted,
+        Unavailable,
+        Unauthenticated,
+    )
 }
 
 

@@ -8,6 +8,7 @@ from typing import Callable
 
 import numpy as np
 
+from .credentials import Credentials
 from .session import Action, EvalDue, Session
 
 #: ``teacher(obs) -> action in [-1, 1]``: a client's own teacher.
@@ -73,14 +74,15 @@ def evaluate(
     seed: int | None = None,
     cost_key: str = "cost",
     teacher: TeacherFn | None = None,
+    credentials: Credentials | None = None,
 ) -> None:
     """Runs the evaluation ``due`` asks for on ``eval_env``: the student's test
     episodes in session ``<name>-test``, then the teacher's in ``<name>-teacher``."""
     if due.episodes:
-        with Session(url, run_id, f"{name}-test", mode="test") as s:
+        with Session(url, run_id, f"{name}-test", mode="test", credentials=credentials) as s:
             episodes(eval_env, s, due.episodes, seed=seed, cost_key=cost_key)
     if due.teacher_episodes:
-        with Session(url, run_id, f"{name}-teacher", mode="teacher") as s:
+        with Session(url, run_id, f"{name}-teacher", mode="teacher", credentials=credentials) as s:
             episodes(eval_env, s, due.teacher_episodes, seed=seed, cost_key=cost_key, teacher=teacher)
 
 
@@ -126,7 +128,17 @@ def run(
         if due.step and due.step not in done.evaluations:
             if eval_env is None:
                 eval_env = _eval_env_of(env)
-            evaluate(eval_env, url or session.url, session.run_id, session.name, due, eval_seed, cost_key, teacher)
+            evaluate(
+                eval_env,
+                url or session.url,
+                session.run_id,
+                session.name,
+                due,
+                eval_seed,
+                cost_key,
+                teacher,
+                session.credentials,
+            )
             done.evaluations.append(due.step)
             if due.final_eval:
                 done.finished = True
@@ -161,11 +173,13 @@ def train(
     steps: int | None = None,
     name: str = "gym",
     connect_timeout: float = 30.0,
+    credentials: Credentials | None = None,
     **kwargs,
 ) -> Episodes:
     """Trains run ``run_id`` at ``url`` on ``env`` through the session ``name``
     (resumed if the server holds it): ``steps`` env steps, or until the run's
     final evaluation is in (``steps=None``, for a remote task), running the
-    evaluations it asks for on the way (see :func:`run`)."""
-    with Session(url, run_id, name, connect_timeout=connect_timeout) as session:
+    evaluations it asks for on the way (see :func:`run`); ``credentials`` for a
+    server with ``[security]``."""
+    with Session(url, run_id, name, connect_timeout=connect_timeout, credentials=credentials) as session:
         return run(env, session, steps, url=url, **kwargs)

@@ -12,7 +12,7 @@ import grpc
 import numpy as np
 
 from .errors import from_rpc_error
-from .session import _target
+from .credentials import Credentials, make_channel
 from .v1 import ts2c_pb2 as pb
 from .v1 import ts2c_pb2_grpc as pb_grpc
 
@@ -92,11 +92,18 @@ class LocalPolicy:
     fetched again when older than ``refresh_s`` seconds (only newer versions
     travel)."""
 
-    def __init__(self, url: str, run_id: str, refresh_s: float = 5.0, timeout: float = 10.0):
+    def __init__(
+        self,
+        url: str,
+        run_id: str,
+        refresh_s: float = 5.0,
+        timeout: float = 10.0,
+        credentials: Credentials | None = None,
+    ):
         self.run_id = run_id
         self.refresh_s = refresh_s
         self.timeout = timeout
-        self._channel = grpc.insecure_channel(_target(url))
+        self._channel = make_channel(url, credentials)
         self._stub = pb_grpc.LearnerStub(self._channel)
         self.version = 0
         self.policy: Policy | None = None

@@ -20,6 +20,7 @@ from typing import Iterable, Iterator, Sequence
 import grpc
 import numpy as np
 
+from .credentials import Credentials, make_channel
 from .errors import Ts2cError, Unavailable, from_rpc_error
 from .v1 import ts2c_pb2 as pb
 from .v1 import ts2c_pb2_grpc as pb_grpc
@@ -112,13 +113,6 @@ def _floats(values: Iterable[float]) -> list[float]:
     return [float(v) for v in np.asarray(values, dtype=np.float32).ravel()]
 
 
-def _target(url: str) -> str:
-    for prefix in ("http://", "grpc://"):
-        if url.startswith(prefix):
-            return url[len(prefix) :]
-    return url
-
-
 @dataclass
 class _Stream:
     requests: "queue.Queue[pb.EnvRequest | None]"
@@ -133,7 +127,8 @@ class Session:
     (the hosted policy teacher's action, or the ``teacher_action`` the client
     sends). ``connect_timeout`` bounds the wait for the
     server; ``reconnects`` how often a broken stream is reopened per call
-    (waiting 0.1 s, doubling to 5 s, in between).
+    (waiting 0.1 s, doubling to 5 s, in between); ``credentials`` the TLS
+    material and token of a server with ``[security]``.
     """
 
     def __init__(
@@ -145,6 +140,7 @@ class Session:
         mode: str = "train",
         connect_timeout: float = 30.0,
         reconnects: int = 8,
+        credentials: Credentials | None = None,
     ):
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {sorted(_MODES)}, not {mode!r}")
@@ -154,7 +150,9 @@ class Session:
         self.num_envs = num_envs
         self.mode = mode
         self.reconnects = reconnects
-        self._channel = grpc.insecure_channel(_target(url))
+        #: What the session's channel presents (evaluation sessions reuse it).
+        self.credentials = credentials
+        self._channel = make_channel(url, credentials)
         try:
             grpc.channel_ready_future(self._channel).result(timeout=connect_timeout)
         except grpc.FutureTimeoutError as e:

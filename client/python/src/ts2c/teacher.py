@@ -13,7 +13,7 @@ from typing import Callable
 import grpc
 import numpy as np
 
-from .session import _target
+from .credentials import Credentials, make_channel
 from .v1 import ts2c_pb2 as pb
 from .v1 import ts2c_pb2_grpc as pb_grpc
 
@@ -24,10 +24,10 @@ class ServedTeacher:
     """A teacher serving in a background thread until :meth:`stop`; it dials
     again (0.1 s doubling to 5 s) when its stream is lost."""
 
-    def __init__(self, fn: TeacherFn, url: str, name: str):
+    def __init__(self, fn: TeacherFn, url: str, name: str, credentials: Credentials | None = None):
         self._fn = fn
         self._name = name
-        self._channel = grpc.insecure_channel(_target(url))
+        self._channel = make_channel(url, credentials)
         self._stub = pb_grpc.TeacherStub(self._channel)
         self._stopped = threading.Event()
         self._call = None
@@ -75,7 +75,9 @@ class ServedTeacher:
         self._channel.close()
 
 
-def serve_teacher(fn: TeacherFn, url: str, name: str = "python-teacher") -> ServedTeacher:
+def serve_teacher(
+    fn: TeacherFn, url: str, name: str = "python-teacher", credentials: Credentials | None = None
+) -> ServedTeacher:
     """Serves ``fn`` as the external teacher of the run at ``url`` (in a
     background thread) and returns the handle that stops it."""
-    return ServedTeacher(fn, url, name)
+    return ServedTeacher(fn, url, name, credentials)
