@@ -1,7 +1,7 @@
-# A run as three containers: learner (replay, SAC, recorder), arbiter
-# (teacher, Q-ensemble, rule) and one simulator worker, joined over zenoh with
-# explicit TCP endpoints (no multicast scouting) on the compose network. Only
-# the gRPC ports are published, and only on the host's loopback.
+# A run as containers: a zenoh router, the learner (replay, SAC, recorder), the
+# arbiter (teacher, Q-ensemble, rule) and one simulator worker, each role
+# dialing the router by name (no multicast scouting) on the compose network.
+# Only the gRPC ports are published, and only on the host's loopback.
 #   deploy/stage && cd deploy && docker compose up      # (docker-compose up with Compose v1)
 # deploy/stage fills the image's build context (deploy/image); nothing is pulled.
 # Another run:  TS2C_CONFIG=deploy/configs/driving-ts2c.toml docker compose up
@@ -20,29 +20,36 @@ x-ts2c: &ts2c
   stop_grace_period: 60s
 
 services:
+  # Every role dials the router only (`--router`), as roles on several hosts would.
+  router:
+    <<: *ts2c
+    command: router --listen tcp/0.0.0.0:7447
+    restart: on-failure
+
   learner:
     <<: *ts2c
     command: >-
       learner --config ${TS2C_CONFIG:-deploy/configs/pendulum-ts2c.toml} ${TS2C_SET:-}
-      --listen tcp/0.0.0.0:7447 --grpc 0.0.0.0:50052
+      --router tcp/router:7447 --grpc 0.0.0.0:50052
     ports:
       - "127.0.0.1:${TS2C_LEARNER_PORT:-50052}:50052"
+    depends_on: [router]
     restart: on-failure
 
   arbiter:
     <<: *ts2c
     command: >-
       arbiter --config ${TS2C_CONFIG:-deploy/configs/pendulum-ts2c.toml} ${TS2C_SET:-}
-      --listen tcp/0.0.0.0:7448 --connect tcp/learner:7447 --grpc 0.0.0.0:50051
+      --router tcp/router:7447 --grpc 0.0.0.0:50051
     ports:
       - "127.0.0.1:${TS2C_ARBITER_PORT:-50051}:50051"
-    depends_on: [learner]
+    depends_on: [router, learner]
     restart: on-failure
 
   worker:
     <<: *ts2c
     command: >-
       worker --config ${TS2C_CONFIG:-deploy/configs/pendulum-ts2c.toml} ${TS2C_SET:-} --index 0
-      --connect tcp/learner:7447 --connect tcp/arbiter:7448
-    depends_on: [learner, arbiter]
+      --router tcp/router:7447
+    depends_on: [router, learner, arbiter]
     restart: on-failure

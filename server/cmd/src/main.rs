@@ -43,6 +43,8 @@ enum Command {
     Learner(roles::LearnerArgs),
     /// Run one of a run's simulator workers as its own process.
     Worker(roles::WorkerArgs),
+    /// Run a zenoh router the roles of a run on several hosts all dial (one endpoint each).
+    Router(roles::RouterArgs),
     /// Run an external teacher that dials into an arbiter (`ts2c teacher serve`), or train one (`ts2c teacher train`).
     Teacher(teacher::TeacherArgs),
 }
@@ -71,6 +73,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Command::Arbiter(args) => roles::arbiter(&args)?,
         Command::Learner(args) => roles::learner(&args)?,
         Command::Worker(args) => roles::worker(&args)?,
+        Command::Router(args) => roles::router(&args)?,
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -27,9 +27,22 @@ pub(crate) struct RoleArgs {
     /// peers do not relay, so connect to every role you exchange data with).
     #[arg(long, value_name = "ENDPOINT")]
     connect: Vec<String>,
+    /// A `ts2c router` to reach every other role through, instead of `--listen` and
+    /// `--connect` (repeatable: routers that are meshed with each other).
+    #[arg(long, value_name = "ENDPOINT", conflicts_with_all = ["listen", "connect"])]
+    router: Vec<String>,
 }
 
 impl RoleArgs {
+    /// How the role joins zenoh, for its first line.
+    fn joined(&self) -> String {
+        if self.router.is_empty() {
+            format!("listen {:?}, connect {:?}", self.listen, self.connect)
+        } else {
+            format!("router {:?}", self.router)
+        }
+    }
+
     /// The run config; the roles run the guarded method only (PPO, BC and the
     /// teacher alone run in one process, `ts2c train`).
     fn load(&self) -> anyhow::Result<ts2c_server::run::TrainConfig> {
@@ -71,6 +84,34 @@ pub(crate) struct LearnerArgs {
     fresh: bool,
 }
 
+/// Arguments of `ts2c router`.
+#[derive(Args)]
+pub(crate) struct RouterArgs {
+    /// zenoh endpoint to listen on, e.g. `tcp/0.0.0.0:7447` (repeatable); the roles
+    /// then `--connect` here only.
+    #[arg(long, value_name = "ENDPOINT", required = true)]
+    listen: Vec<String>,
+}
+
+/// Runs a zenoh router until SIGINT/SIGTERM: roles on several hosts dial it
+/// (one endpoint each) instead of dialing each other, and it forwards their keys.
+pub(crate) fn router(args: &RouterArgs) -> anyhow::Result<()> {
+    cli::runtime()?.block_on(async {
+        let router = ts2c_server::zenoh::open_router(&args.listen)
+            .await
+            .with_context(|| format!("opening the zenoh router on {:?}", args.listen))?;
+        eprintln!(
+            "[ts2c router] zenoh router {} on {:?}",
+            router.zid(),
+            args.listen
+        );
+        cli::shutdown_signal().await;
+        let _ = router.close().await;
+        eprintln!("[ts2c router] stopped");
+        anyhow::Ok(())
+    })
+}
+
 /// Arguments of `ts2c worker`.
 #[derive(Args)]
 pub(crate) struct WorkerArgs {
@@ -82,6 +123,11 @@ pub(crate) struct WorkerArgs {
 }
 
 async fn session(role: &RoleArgs) -> anyhow::Result<zenoh::Session> {
+    if !role.router.is_empty() {
+        return ts2c_server::zenoh::open_client(&role.router)
+            .await
+            .with_context(|| format!("reaching the zenoh router at {:?}", role.router));
+    }
     ts2c_server::zenoh::open_session(&role.listen, &role.connect)
         .await
         .with_context(|| {
@@ -139,8 +185,9 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
         };
         let grpc = serve_grpc(args.grpc, services, &cfg, &stop, "arbiter").await?;
         eprintln!(
-            "[ts2c arbiter] run {} on zenoh (listen {:?}, connect {:?})",
-            cfg.name, args.role.listen, args.role.connect
+            "[ts2c arbiter] run {} on zenoh ({})",
+            cfg.name,
+            args.role.joined()
         );
         // The loop ends by itself when the learner reports the run finished.
         let mut task = arbiter.task;
@@ -177,8 +224,9 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
         };
         let grpc = serve_grpc(args.grpc, services, &cfg, &stop, "learner").await?;
         eprintln!(
-            "[ts2c learner] run {} on zenoh (listen {:?}, connect {:?})",
-            cfg.name, args.role.listen, args.role.connect
+            "[ts2c learner] run {} on zenoh ({})",
+            cfg.name,
+            args.role.joined()
         );
         let bar = crate::train::progress_bar();
         let recorded = tokio::select! {
@@ -218,8 +266,10 @@ pub(crate) fn worker(args: &WorkerArgs) -> anyhow::Result<()> {
     cli::runtime()?.block_on(async {
         let session = session(&args.role).await?;
         eprintln!(
-            "[ts2c worker] run {} worker {} on zenoh (connect {:?})",
-            cfg.name, args.index, args.role.connect
+            "[ts2c worker] run {} worker {} on zenoh ({})",
+            cfg.name,
+            args.index,
+            args.role.joined()
         );
         let task = assembly::start_worker(&session, &cfg, args.index);
         let abort = task.abort_handle();

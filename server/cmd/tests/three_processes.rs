@@ -529,3 +529,52 @@ fn a_learner_killed_at_ten_random_points_loses_no_acknowledged_transition() {
     );
     assert_run_dir_complete(&tmp.path().join("runs").join("sigkill"), 3);
 }
+
+/// The multi-host layout on one machine: a `ts2c router` and three roles that
+/// each dial only the router (`--router`: no role listens), so every key crosses it.
+#[test]
+fn three_processes_meet_at_a_zenoh_router() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = write_config(tmp.path(), "routed", 1200);
+    let router_at = format!(
+        "tcp/127.0.0.1:{}",
+        ts2c_server::zenoh::free_loopback_port().unwrap()
+    );
+    let bin = env!("CARGO_BIN_EXE_ts2c");
+    let mut router = RoleProcess::start(
+        bin,
+        "router",
+        &["router".into(), "--listen".into(), router_at.clone()],
+        tmp.path(),
+    );
+    let only_router = ["--router", router_at.as_str()];
+    let mut l = RoleProcess::start(
+        bin,
+        "learner",
+        &args("learner", &config, &only_router),
+        tmp.path(),
+    );
+    let mut a = RoleProcess::start(
+        bin,
+        "arbiter",
+        &args("arbiter", &config, &only_router),
+        tmp.path(),
+    );
+    let mut w = RoleProcess::start(
+        bin,
+        "worker",
+        &args("worker", &config, &only_router),
+        tmp.path(),
+    );
+    let worker_out = w.expect_success(Duration::from_secs(240));
+    let report = l.expect_success(Duration::from_secs(60));
+    a.expect_success(Duration::from_secs(30));
+    assert_eq!(field(&worker_out, "steps"), 1200.0);
+    assert_eq!(field(&report, "env_steps"), 1200.0);
+    assert!(field(&worker_out, "policy_version") > 0.0);
+    assert_run_dir_complete(&tmp.path().join("runs").join("routed"), 2);
+    router.terminate();
+    router.expect_success(Duration::from_secs(30));
+    let (_, err) = router.output();
+    assert!(err.contains("zenoh router"), "{err}");
+}

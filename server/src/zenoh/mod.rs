@@ -14,4 +14,7 @@ pub mod session;
 
 pub use decide::{DecideClient, serve_decide};
 pub use keys::Keys;
-pub use session::{free_loopback_port, open_loopback_pair, open_session, session_config};
+pub use session::{
+    client_config, free_loopback_port, open_client, open_loopback_pair, open_router, open_session,
+    router_config, session_config,
+};

@@ -1,5 +1,7 @@
 //! zenoh sessions as every role opens them: peer mode, multicast and gossip
-//! scouting off, only the explicit endpoints given (`tcp/127.0.0.1:PORT`).
+//! scouting off, only the explicit endpoints given (`tcp/127.0.0.1:PORT`);
+//! and the router (`ts2c router`) that roles on several hosts may all dial
+//! instead of dialing each other, since peers do not relay.
 
 use crate::error::{Result, ServiceError};
 
@@ -22,6 +24,57 @@ pub fn session_config(listen: &[String], connect: &[String]) -> Result<zenoh::Co
     set(&mut config, "listen/endpoints", list(listen))?;
     set(&mut config, "connect/endpoints", list(connect))?;
     Ok(config)
+}
+
+/// A router-mode config with multicast scouting off, listening on `listen`:
+/// it forwards every key between the sessions that connect to it.
+///
+/// # Errors
+/// [`ServiceError::Transport`] when an endpoint is malformed.
+pub fn router_config(listen: &[String]) -> Result<zenoh::Config> {
+    let mut config = session_config(listen, &[])?;
+    config
+        .insert_json5("mode", "\"router\"")
+        .map_err(|e| ServiceError::Transport(format!("zenoh config mode = router: {e}")))?;
+    Ok(config)
+}
+
+/// A client-mode config dialing `routers`: the session reaches every other
+/// session of the run through them (peers would expect to dial each other).
+///
+/// # Errors
+/// [`ServiceError::Transport`] when an endpoint is malformed.
+pub fn client_config(routers: &[String]) -> Result<zenoh::Config> {
+    let mut config = session_config(&[], routers)?;
+    config
+        .insert_json5("mode", "\"client\"")
+        .map_err(|e| ServiceError::Transport(format!("zenoh config mode = client: {e}")))?;
+    Ok(config)
+}
+
+/// Opens a client session of [`client_config`].
+///
+/// # Errors
+/// [`ServiceError::Transport`] when no router answers or an endpoint is malformed.
+pub async fn open_client(routers: &[String]) -> Result<zenoh::Session> {
+    zenoh::open(client_config(routers)?)
+        .await
+        .map_err(|e| ServiceError::Transport(format!("opening zenoh client session: {e}")))
+}
+
+/// Opens a router with [`router_config`].
+///
+/// # Errors
+/// [`ServiceError::Transport`] when it cannot be opened (e.g. the port is taken).
+pub async fn open_router(listen: &[String]) -> Result<zenoh::Session> {
+    if listen.is_empty() {
+        return Err(ServiceError::InvalidArgument(
+            "a router listens somewhere: give --listen tcp/HOST:PORT".into(),
+        ));
+    }
+    zenoh::open(router_config(listen)?)
+        .await
+        .map_err(|e| ServiceError::Transport(format!("opening zenoh router: {e}")))
 }
 
 /// Opens a session with [`session_config`].
