@@ -31,6 +31,9 @@ pub(crate) struct RoleArgs {
     /// `--connect` (repeatable: routers that are meshed with each other).
     #[arg(long, value_name = "ENDPOINT", conflicts_with_all = ["listen", "connect"])]
     router: Vec<String>,
+    /// Serve Prometheus text at `http://ADDR/metrics` (overrides `metrics` of the config).
+    #[arg(long, value_name = "ADDR")]
+    metrics: Option<String>,
 }
 
 impl RoleArgs {
@@ -46,7 +49,10 @@ impl RoleArgs {
     /// The run config; the roles run the guarded method only (PPO, BC and the
     /// teacher alone run in one process, `ts2c train`).
     fn load(&self) -> anyhow::Result<ts2c_server::run::TrainConfig> {
-        let cfg = self.config.load()?;
+        let mut cfg = self.config.load()?;
+        if let Some(addr) = &self.metrics {
+            cfg.metrics.clone_from(addr);
+        }
         anyhow::ensure!(
             cfg.method == ts2c_server::run::Method::Guarded,
             "method {:?} has no roles: run it with `ts2c train --config ...`",
@@ -147,6 +153,25 @@ fn say(role: &'static str) -> impl FnMut(Progress<'_>) {
     }
 }
 
+/// Serves `/metrics` when the config has an address (the role's own handles, and the
+/// run's worker counters heard on zenoh).
+async fn serve_metrics(
+    session: &zenoh::Session,
+    cfg: &ts2c_server::run::TrainConfig,
+    sources: ts2c_server::run::prometheus::MetricsSources,
+    stop: &ts2c_server::stop::Stop,
+    role: &str,
+) -> anyhow::Result<()> {
+    if cfg.metrics.is_empty() {
+        return Ok(());
+    }
+    let (local, _task) = assembly::start_metrics(&cfg.metrics, session, sources, stop)
+        .await
+        .context("starting the metrics endpoint")?;
+    eprintln!("[ts2c {role}] metrics on http://{local}/metrics");
+    Ok(())
+}
+
 /// Serves `services` over gRPC on `addr` until `stop`, when an address is given.
 async fn serve_grpc(
     addr: Option<std::net::SocketAddr>,
@@ -184,6 +209,12 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
             ..Services::arbiter(arbiter.handle.clone())
         };
         let grpc = serve_grpc(args.grpc, services, &cfg, &stop, "arbiter").await?;
+        let sources = ts2c_server::run::prometheus::MetricsSources {
+            run: cfg.name.clone(),
+            arbiter: Some(arbiter.handle.clone()),
+            learner: None,
+        };
+        serve_metrics(&session, &cfg, sources, &stop, "arbiter").await?;
         eprintln!(
             "[ts2c arbiter] run {} on zenoh ({})",
             cfg.name,
@@ -223,6 +254,12 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
             ..Services::default()
         };
         let grpc = serve_grpc(args.grpc, services, &cfg, &stop, "learner").await?;
+        let sources = ts2c_server::run::prometheus::MetricsSources {
+            run: cfg.name.clone(),
+            arbiter: None,
+            learner: Some(learner.handle.clone()),
+        };
+        serve_metrics(&session, &cfg, sources, &stop, "learner").await?;
         eprintln!(
             "[ts2c learner] run {} on zenoh ({})",
             cfg.name,
@@ -271,6 +308,13 @@ pub(crate) fn worker(args: &WorkerArgs) -> anyhow::Result<()> {
             args.index,
             args.role.joined()
         );
+        let (stop_metrics, stopped) = stop_signal();
+        let sources = ts2c_server::run::prometheus::MetricsSources {
+            run: cfg.name.clone(),
+            arbiter: None,
+            learner: None,
+        };
+        serve_metrics(&session, &cfg, sources, &stopped, "worker").await?;
         let task = assembly::start_worker(&session, &cfg, args.index);
         let abort = task.abort_handle();
         let done = tokio::select! {
@@ -280,6 +324,7 @@ pub(crate) fn worker(args: &WorkerArgs) -> anyhow::Result<()> {
                 None
             }
         };
+        stop_metrics.stop();
         let _ = session.close().await;
         match done {
             Some(c) => println!("{}", serde_json::to_string(&c)?),

@@ -213,6 +213,23 @@ pub fn grpc_address(cfg: &TrainConfig) -> Result<Option<SocketAddr>> {
         .map_err(|e| ServiceError::InvalidArgument(format!("grpc address {:?}: {e}", cfg.grpc)))
 }
 
+/// Serves `/metrics` for the roles in `sources` on `addr` (see [`super::prometheus`]).
+///
+/// # Errors
+/// [`ServiceError::InvalidArgument`] for an address that does not parse;
+/// [`ServiceError::Transport`] when it cannot be bound.
+pub async fn start_metrics(
+    addr: &str,
+    session: &zenoh::Session,
+    sources: super::prometheus::MetricsSources,
+    stop: &Stop,
+) -> Result<(SocketAddr, RoleTask)> {
+    let addr: SocketAddr = addr
+        .parse()
+        .map_err(|e| ServiceError::InvalidArgument(format!("metrics address {addr:?}: {e}")))?;
+    super::prometheus::start_metrics(addr, session, sources, stop).await
+}
+
 /// Waits for a role's task; a cancelled task (an aborted worker) is no error.
 ///
 /// # Errors

@@ -151,6 +151,9 @@ pub struct TrainConfig {
     pub grpc: String,
     /// TLS and the bearer token of this run's gRPC servers (none by default: loopback only).
     pub security: crate::grpc::SecurityConfig,
+    /// Address of the Prometheus `/metrics` endpoint (e.g. `127.0.0.1:9464`); empty: none.
+    /// Default empty.
+    pub metrics: String,
     /// How long the arbiter waits for an external teacher's answer (ms). Default 50.
     pub teacher_deadline_ms: u64,
     /// Action that drives when the external teacher is late or gone, e.g. `[0.0, -1.0]`
@@ -209,6 +212,7 @@ impl Default for TrainConfig {
             bc: BcConfig::default(),
             grpc: "127.0.0.1:50051".into(),
             security: crate::grpc::SecurityConfig::default(),
+            metrics: String::new(),
             teacher_deadline_ms: 50,
             teacher_fallback: Vec::new(),
             human_teacher: false,

@@ -60,6 +60,18 @@ pub async fn train(
             Some(task)
         }
     };
+    if !cfg.metrics.is_empty() {
+        let sources = super::prometheus::MetricsSources {
+            run: cfg.name.clone(),
+            arbiter: Some(arbiter.handle.clone()),
+            learner: Some(learner.handle.clone()),
+        };
+        let (local, _task) =
+            assembly::start_metrics(&cfg.metrics, &session, sources, &stop).await?;
+        progress(Progress::Line(&format!(
+            "metrics on http://{local}/metrics"
+        )));
+    }
     let workers: Vec<_> = (0..cfg.workers)
         .map(|i| assembly::start_worker(&session, cfg, i))
         .collect();

@@ -14,6 +14,7 @@ pub mod config_file;
 pub mod embedded;
 pub mod evaluate;
 pub mod learner;
+pub mod prometheus;
 pub mod recorder;
 pub mod remote_envs;
 pub mod report;

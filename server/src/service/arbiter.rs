@@ -145,6 +145,11 @@ impl ArbiterHandle {
         self.external.as_ref().map(|(link, _)| link)
     }
 
+    /// Requests waiting in the arbiter's queue (of [`QUEUE_DEPTH`]), for operators.
+    pub fn queue_depth(&self) -> usize {
+        self.tx.max_capacity() - self.tx.capacity()
+    }
+
     /// Run id served.
     pub fn run_id(&self) -> &str {
         &self.run_id

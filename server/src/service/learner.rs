@@ -108,6 +108,11 @@ impl LearnerHandle {
         })
     }
 
+    /// Requests waiting in the learner's queue (of [`QUEUE_DEPTH`]), for operators.
+    pub fn queue_depth(&self) -> usize {
+        self.tx.max_capacity() - self.tx.capacity()
+    }
+
     /// Run id served.
     pub fn run_id(&self) -> &str {
         &self.run_id

@@ -1,0 +1,119 @@
+//! The operators' `/metrics` endpoint on a running embedded Pendulum run:
+//! scraped over HTTP while the run goes on, it reports the arbiter's, the
+//! learner's and the worker's counters in Prometheus text, and they move.
+
+use std::io::{Read, Write};
+use std::time::{Duration, Instant};
+
+use ts2c_core::{EnsembleConfig, RuleConfig, SacConfig};
+use ts2c_server::run::{Task, TrainConfig, train};
+
+/// `GET /metrics` on `port`: the body, or `None` when nothing listens yet.
+fn scrape(port: u16) -> Option<String> {
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(10))).ok()?;
+    write!(
+        s,
+        "GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
+    )
+    .ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+    Some(text.split_once("\r\n\r\n")?.1.to_string())
+}
+
+/// The value of the sample whose line starts with `prefix` (name and labels).
+fn value(text: &str, prefix: &str) -> f64 {
+    text.lines()
+        .find(|l| l.starts_with(prefix))
+        .and_then(|l| l.rsplit(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no sample {prefix} in\n{text}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_are_scraped_from_a_running_run() {
+    let runs = tempfile::tempdir().unwrap();
+    let port = ts2c_server::zenoh::free_loopback_port().unwrap();
+    let cfg = TrainConfig {
+        name: "scraped".into(),
+        runs_dir: runs.path().to_path_buf(),
+        task: Task::Pendulum,
+        teacher: "pendulum-mediocre".into(),
+        rule: RuleConfig::ts2c(),
+        total_steps: 3000,
+        num_envs: 2,
+        warmup_steps: 400,
+        sac: SacConfig {
+            hidden: vec![32, 32],
+            batch_size: 64,
+            ..SacConfig::default()
+        },
+        ensemble: EnsembleConfig {
+            members: 3,
+            hidden: vec![32],
+            batch_size: 64,
+            ..EnsembleConfig::default()
+        },
+        learning_starts: Some(200),
+        max_ahead: 64,
+        sync_every: 50,
+        eval_every: 1000,
+        eval_episodes: 1,
+        final_eval_episodes: 2,
+        grpc: String::new(),
+        metrics: format!("127.0.0.1:{port}"),
+        ..TrainConfig::default()
+    };
+    let run = tokio::spawn(async move { train(&cfg, false, std::future::pending(), |_| {}).await });
+    let start = Instant::now();
+    // Past warmup: the worker's first report is in and the student trains.
+    let first = loop {
+        let text = tokio::task::spawn_blocking(move || scrape(port))
+            .await
+            .unwrap();
+        if let Some(text) = text
+            && text.contains("ts2c_worker_steps_total")
+            && value(&text, "ts2c_learner_updates_total") > 0.0
+        {
+            break text;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no worker counters"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    for name in [
+        "ts2c_arbiter_decided_total",
+        "ts2c_arbiter_takeovers_total",
+        "ts2c_learner_stored_total",
+        "ts2c_learner_replay_transitions",
+        "ts2c_learner_policy_version",
+        "ts2c_queue_depth{role=\"arbiter\"",
+        "ts2c_refusals_total{code=\"INVALID_ARGUMENT\",role=\"arbiter\"",
+        "ts2c_teacher_queries_total{outcome=\"late\"",
+        "ts2c_worker_decisions_total{branch=\"warmup\"",
+    ] {
+        assert!(first.contains(name), "{name} missing:\n{first}");
+    }
+    assert!(first.contains("# TYPE ts2c_learner_stored_total counter"));
+    assert!(first.contains("run=\"scraped\""));
+    assert!(value(&first, "ts2c_worker_decisions_total{branch=\"warmup\"") > 0.0);
+    assert!(
+        value(&first, "ts2c_arbiter_decided_total") >= value(&first, "ts2c_learner_stored_total")
+    );
+    let stored = value(&first, "ts2c_learner_stored_total");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let later = tokio::task::spawn_blocking(move || scrape(port))
+        .await
+        .unwrap()
+        .expect("still served");
+    assert!(
+        value(&later, "ts2c_learner_stored_total") > stored,
+        "the counters move while the run goes on"
+    );
+    let report = run.await.unwrap().expect("run");
+    assert_eq!(report.env_steps, 3000);
+}
