@@ -61,10 +61,11 @@ fn run(cmd: &mut Command) -> Output {
     out
 }
 
-/// The image of this test binary's `ts2c`, staged and built once.
-fn image() -> &'static str {
-    static IMAGE: OnceLock<(tempfile::TempDir, String)> = OnceLock::new();
-    let (_, tag) = IMAGE.get_or_init(|| {
+/// The image of this test binary's `ts2c`, staged and built once: its tag and
+/// its build context (compose checks that the context exists even with `--no-build`).
+fn image() -> &'static (String, PathBuf) {
+    static IMAGE: OnceLock<(tempfile::TempDir, (String, PathBuf))> = OnceLock::new();
+    let (_, image) = IMAGE.get_or_init(|| {
         let dir = tempfile::tempdir().expect("stage dir");
         let context = dir.path().join("image");
         run(Command::new(repo().join("deploy/stage"))
@@ -74,9 +75,9 @@ fn image() -> &'static str {
         run(Command::new("docker")
             .args(["build", "--quiet", "-t", &tag])
             .arg(&context));
-        (dir, tag)
+        (dir, (tag, context))
     });
-    tag
+    image
 }
 
 /// One compose project of the repository's `deploy/compose.yaml`, brought down when dropped.
@@ -98,7 +99,8 @@ impl Stack {
                 .to_string()
         };
         let env = vec![
-            ("TS2C_IMAGE".into(), image().to_string()),
+            ("TS2C_IMAGE".into(), image().0.clone()),
+            ("TS2C_IMAGE_DIR".into(), image().1.display().to_string()),
             ("TS2C_RUNS".into(), runs.path().display().to_string()),
             ("TS2C_CONFIG".into(), format!("runs/{name}.toml")),
             ("TS2C_LEARNER_PORT".into(), port()),
