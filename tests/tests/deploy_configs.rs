@@ -106,7 +106,17 @@ fn deploy_configs_parse_validate_and_match_their_names() {
             ]
             .map(|m| format!("{t}-{m}"))
         })
-        .chain(["gympendulum-sac", "gympendulum-ts2c", "hopper-sac"].map(String::from))
+        .chain(
+            [
+                "gympendulum-sac",
+                "gympendulum-ts2c",
+                "hopper-egpo",
+                "hopper-importance",
+                "hopper-sac",
+                "hopper-ts2c",
+            ]
+            .map(String::from),
+        )
         .collect();
     want.sort();
     assert_eq!(seen, want);

@@ -33,7 +33,7 @@ from .errors import (
     Unauthenticated,
     Unavailable,
 )
-from .gym import Episodes, episodes, evaluate, run, train
+from .gym import Episodes, episodes, evaluate, run, score, train
 from .policy import LocalPolicy, Policy
 from .session import Action, EvalDue, Report, Session
 from .teacher import ServedTeacher, serve_teacher
@@ -59,6 +59,7 @@ __all__ = [
     "episodes",
     "evaluate",
     "run",
+    "score",
     "serve_teacher",
     "train",
 ]

@@ -1,6 +1,8 @@
 """``python -m ts2c train ENV_ID --url URL --run RUN``: a gymnasium env joins a
 ts2c run (a remote task, or beside a native one's workers) and trains it until
-its final evaluation is in, running the evaluations it asks for."""
+its final evaluation is in, running the evaluations it asks for.
+``python -m ts2c eval ENV_ID --policy FILE``: scores a saved policy (a teacher)
+on the env here, with no server."""
 
 from __future__ import annotations
 
@@ -36,7 +38,14 @@ def main(argv: list[str] | None = None) -> int:
     train.add_argument("--ca-cert", help="PEM CA that signed the server's certificate (TLS)")
     train.add_argument("--client-cert", help="PEM certificate of this client (mutual TLS)")
     train.add_argument("--client-key", help="PEM key of --client-cert")
+    score = sub.add_parser("eval", help="score a saved policy on a gymnasium env, here")
+    score.add_argument("env", help="gymnasium env id, e.g. Hopper-v5")
+    score.add_argument("--policy", required=True, help="a policy safetensors file (a run's checkpoints/policy-*.safetensors)")
+    score.add_argument("--episodes", type=int, default=10)
+    score.add_argument("--seed", type=int, default=1_000_000, help="seed of the first episode (then +1 each)")
     args = parser.parse_args(argv)
+    if args.command == "eval":
+        return _eval(args)
     from .credentials import Credentials
 
     try:
@@ -80,6 +89,36 @@ def main(argv: list[str] | None = None) -> int:
         "finished": done.finished,
     }
     print(json.dumps(summary))
+    return 0
+
+
+def _eval(args) -> int:
+    import gymnasium as gym
+    import numpy as np
+
+    from .gym import score
+    from .policy import Policy
+
+    try:
+        with open(args.policy, "rb") as f:
+            policy = Policy.from_safetensors(f.read())
+    except (OSError, ValueError, KeyError) as e:
+        print(f"ts2c: {args.policy}: {e}", file=sys.stderr)
+        return 2
+    returns = score(gym.make(args.env), policy, args.episodes, args.seed)
+    print(
+        json.dumps(
+            {
+                "env": args.env,
+                "policy": args.policy,
+                "episodes": len(returns),
+                "seed": args.seed,
+                "mean": float(np.mean(returns)),
+                "std": float(np.std(returns)),
+                "returns": returns,
+            }
+        )
+    )
     return 0
 
 

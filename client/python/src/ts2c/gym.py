@@ -9,6 +9,7 @@ from typing import Callable
 import numpy as np
 
 from .credentials import Credentials
+from .policy import Policy
 from .session import Action, EvalDue, Session
 
 #: ``teacher(obs) -> action in [-1, 1]``: a client's own teacher.
@@ -61,6 +62,24 @@ def episodes(
             action = session.step(
                 obs, reward, terminated, truncated, cost=cost, teacher_action=None if ended else act(obs)
             )
+        returns.append(ret)
+    return returns
+
+
+def score(env, policy: Policy, n: int, seed: int = 1_000_000) -> list[float]:
+    """Runs ``n`` episodes of ``env`` with ``policy``'s deterministic action,
+    here, without a server (episode ``k`` seeded ``seed + k``, as the runs'
+    evaluations are); their returns. Scores a saved policy, e.g. a teacher."""
+    low, high = _bounds(env)
+    returns = []
+    for k in range(n):
+        obs, _ = env.reset(seed=seed + k)
+        ret, done = 0.0, False
+        while not done:
+            action = policy.deterministic(np.asarray(obs, dtype=np.float32)[None, :])[0]
+            obs, reward, terminated, truncated, _ = env.step(low + (action + 1.0) * 0.5 * (high - low))
+            ret += float(reward)
+            done = terminated or truncated
         returns.append(ret)
     return returns
 
