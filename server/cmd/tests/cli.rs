@@ -246,6 +246,41 @@ fn bench_prints_the_contract_fields() {
     assert_eq!(sim[1]["bench"], "driving_reset_ms");
 }
 
+#[test]
+fn bench_load_prints_its_contract_fields() {
+    let load = json_lines(&ts2c(&[
+        "bench",
+        "load",
+        "--json",
+        "--clients",
+        "2",
+        "--seconds",
+        "0.2",
+    ]));
+    let names: Vec<&str> = load.iter().map(|l| l["bench"].as_str().unwrap()).collect();
+    for want in [
+        "load_c2_decisions_per_s",
+        "load_c2_p50_us",
+        "load_c2_p99_us",
+        "load_c2_refused",
+        "load_c2_failed",
+        "load_c2_rss_before_mib",
+        "load_c2_rss_after_mib",
+        "train_steps_per_s_alone",
+        "train_steps_per_s_c2",
+        "train_under_c2_ratio",
+    ] {
+        assert!(names.contains(&want), "{want} missing from {names:?}");
+    }
+    let value = |name: &str| {
+        load[names.iter().position(|n| *n == name).unwrap()]["value"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(value("load_c2_decisions_per_s") > 0.0 && value("load_c2_failed") == 0.0);
+    assert!(value("train_steps_per_s_alone") > 0.0);
+}
+
 /// `key = value` for every leaf of `table`, keys dotted.
 fn flatten(prefix: &str, table: &toml::Table, out: &mut Vec<(String, toml::Value)>) {
     for (k, v) in table {

@@ -32,7 +32,13 @@ impl ArbiterGrpc {
 async fn decide(handle: &ArbiterHandle, req: &pb::DecideRequest) -> Result<pb::DecideResponse> {
     wire::check_size(req.encoded_len()).inspect_err(|e| handle.refusals().count(e))?;
     let query = wire::decide::checked_query(req, handle)?;
-    Ok(wire::decide::response(handle.decide(query).await?))
+    // Steps of the run's envs (a remote env) go first; other calls get the outside share.
+    let outcome = if req.env_steps {
+        handle.decide(query).await?
+    } else {
+        handle.decide_outside(query).await?
+    };
+    Ok(wire::decide::response(outcome))
 }
 
 type DecideStreamOut = Pin<Box<dyn Stream<Item = Result<pb::DecideResponse, Status>> + Send>>;

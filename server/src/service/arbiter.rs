@@ -2,6 +2,7 @@
 //! bounded queue, shared by the gRPC and zenoh front ends, with an optional
 //! external teacher that answers within a deadline or is replaced by a fallback.
 
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -60,11 +61,25 @@ pub struct ExternalTeacherConfig {
 
 /// Requests the arbiter thread serves.
 enum Job {
-    Decide(DecideQuery, ReplyFn),
+    Decide(DecideQuery, ReplyFn, Lane),
     Observe(Vec<OwnedTransition>),
     Checkpoint(PathBuf, oneshot::Sender<Result<()>>),
     Counters(oneshot::Sender<ArbiterCounters>),
 }
+
+/// Whose decision a job is: the run's own envs' (workers, env sessions, remote
+/// envs stepping the run) go first; outside calls (probes, other programs) are
+/// served when none of those waits, and only [`OUTSIDE_SHARE`] at a time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Lane {
+    Run,
+    Outside,
+}
+
+/// Outside decisions (`Decide` with `env_steps = false`) in flight at once;
+/// beyond them a call is refused with RESOURCE_EXHAUSTED at once, so outside
+/// traffic neither queues without bound nor crowds out the run's own envs.
+pub const OUTSIDE_SHARE: usize = 16;
 
 /// A cloneable handle to a running arbiter.
 #[derive(Clone)]
@@ -81,6 +96,8 @@ pub struct ArbiterHandle {
     learning: Arc<AtomicBool>,
     /// The arbiter hosts a teacher of its own.
     hosted: bool,
+    /// Permits of outside decisions in flight ([`OUTSIDE_SHARE`]).
+    outside: Arc<tokio::sync::Semaphore>,
 }
 
 impl ArbiterHandle {
@@ -114,6 +131,7 @@ impl ArbiterHandle {
             runtime: tokio::runtime::Handle::try_current().ok(),
             learning,
             hosted,
+            outside: Arc::new(tokio::sync::Semaphore::new(OUTSIDE_SHARE)),
         })
     }
 
@@ -245,7 +263,7 @@ impl ArbiterHandle {
             }
             return;
         }
-        let refused = match self.tx.try_send(Job::Decide(q, reply)) {
+        let refused = match self.tx.try_send(Job::Decide(q, reply, Lane::Run)) {
             Ok(()) => return,
             Err(mpsc::error::TrySendError::Full(job)) => (
                 job,
@@ -257,7 +275,7 @@ impl ArbiterHandle {
                 (job, ServiceError::Unavailable("arbiter stopped".into()))
             }
         };
-        if let (Job::Decide(_, reply), e) = refused {
+        if let (Job::Decide(_, reply, _), e) = refused {
             reply(Err(e));
         }
     }
@@ -271,7 +289,30 @@ impl ArbiterHandle {
     ///
     /// # Cancel safety
     /// Cancelling drops the reply; the arbiter still decides the batch.
-    pub async fn decide(&self, mut q: DecideQuery) -> Result<DecideOutcome> {
+    pub async fn decide(&self, q: DecideQuery) -> Result<DecideOutcome> {
+        self.decide_in(q, Lane::Run).await
+    }
+
+    /// Decides a query from outside the run (not one of its env steps): served
+    /// after the run's own decisions, at most [`OUTSIDE_SHARE`] at a time.
+    ///
+    /// # Errors
+    /// [`ServiceError::ResourceExhausted`] at once when [`OUTSIDE_SHARE`] outside
+    /// calls are in flight; otherwise as [`ArbiterHandle::decide`].
+    ///
+    /// # Cancel safety
+    /// As [`ArbiterHandle::decide`].
+    pub async fn decide_outside(&self, q: DecideQuery) -> Result<DecideOutcome> {
+        let Ok(_permit) = self.outside.try_acquire() else {
+            return Err(ServiceError::ResourceExhausted(format!(
+                "arbiter busy: {OUTSIDE_SHARE} outside Decide calls in flight (the run's own \
+                 envs go first); retry later"
+            )));
+        };
+        self.decide_in(q, Lane::Outside).await
+    }
+
+    async fn decide_in(&self, mut q: DecideQuery, lane: Lane) -> Result<DecideOutcome> {
         if let Some((link, cfg)) = &self.external
             && self.asks_external(&q)
         {
@@ -288,7 +329,7 @@ impl ArbiterHandle {
         let reply: ReplyFn = Box::new(move |r| {
             let _ = tx.send(r);
         });
-        self.call(Job::Decide(q, reply), rx).await?
+        self.call(Job::Decide(q, reply, lane), rx).await?
     }
 }
 
@@ -304,12 +345,29 @@ impl ArbiterHandle {
     }
 }
 
-/// The arbiter thread: serves jobs until every handle is gone.
+/// The next job for the arbiter thread: the first of the run's own jobs queued
+/// now; else the oldest outside decision held back; else the next to arrive.
+/// Outside decisions found on the way are held in `outside` (at most
+/// [`OUTSIDE_SHARE`]: their callers hold permits). `None` once every handle is gone.
+fn next_job(rx: &mut mpsc::Receiver<Job>, outside: &mut VecDeque<Job>) -> Option<Job> {
+    loop {
+        match rx.try_recv() {
+            Ok(job @ Job::Decide(_, _, Lane::Outside)) => outside.push_back(job),
+            Ok(job) => return Some(job),
+            Err(mpsc::error::TryRecvError::Empty) => break,
+            Err(mpsc::error::TryRecvError::Disconnected) => return outside.pop_front(),
+        }
+    }
+    outside.pop_front().or_else(|| rx.blocking_recv())
+}
+
+/// The arbiter thread: serves jobs until every handle is gone, the run's own first.
 fn serve(mut arbiter: Arbiter, mut rx: mpsc::Receiver<Job>, run: &str, learning: &AtomicBool) {
-    while let Some(job) = rx.blocking_recv() {
+    let mut outside = VecDeque::with_capacity(OUTSIDE_SHARE);
+    while let Some(job) = next_job(&mut rx, &mut outside) {
         match job {
-            Job::Decide(q, reply) => {
-                let span = tracing::debug_span!("decide", run = %run, items = q.batch);
+            Job::Decide(q, reply, lane) => {
+                let span = tracing::debug_span!("decide", run = %run, items = q.batch, outside = lane == Lane::Outside);
                 let _enter = span.enter();
                 let warmup = arbiter.in_warmup();
                 let outcome = arbiter.decide(&q).map(|decisions| DecideOutcome {

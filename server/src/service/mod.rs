@@ -17,7 +17,9 @@ pub(crate) mod thread;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
-pub use arbiter::{ArbiterHandle, ArbiterStatus, DecideOutcome, ExternalTeacherConfig, ReplyFn};
+pub use arbiter::{
+    ArbiterHandle, ArbiterStatus, DecideOutcome, ExternalTeacherConfig, OUTSIDE_SHARE, ReplyFn,
+};
 pub use env_sessions::{
     EnvSessions, EnvSessionsConfig, EvalDue, Publication, SessionOpen, StudentPolicy, TickReply,
 };

@@ -1,4 +1,4 @@
-//! `ts2c bench learn|sim|decide`: speed of the learning core, the scenes and the services.
+//! `ts2c bench learn|sim|decide|load`: speed of the learning core, the scenes and the services.
 //!
 //! Each figure is measured at every requested thread count in the same run, so
 //! ratios between them are meaningful on a shared, noisy machine.
@@ -11,6 +11,7 @@ use serde::Serialize;
 
 mod decide;
 mod learn;
+mod load;
 mod sim;
 
 /// Arguments of `ts2c bench`.
@@ -27,6 +28,9 @@ pub(crate) struct BenchArgs {
     /// Seconds of timed work per figure.
     #[arg(long, default_value_t = 3.0)]
     seconds: f64,
+    /// `load`: concurrent gRPC clients to measure at (comma separated).
+    #[arg(long, value_delimiter = ',', default_value = "1,8,64,256")]
+    clients: Vec<usize>,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -37,6 +41,8 @@ enum Suite {
     Sim,
     /// Arbiter decisions over zenoh and gRPC on loopback.
     Decide,
+    /// Concurrent gRPC clients calling `Decide` against one arbiter.
+    Load,
 }
 
 /// One reported figure; the field names are a contract (`ts2c bench ... --json`).
@@ -55,6 +61,7 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
         Suite::Sim => return print_figures(&sim::run(budget)?, args.json),
         // The arbiter uses the default pool (both cores for the ensemble).
         Suite::Decide => return print_figures(&decide::run(budget)?, args.json),
+        Suite::Load => return print_figures(&load::run(&args.clients, budget)?, args.json),
         Suite::Learn => {}
     }
     for &threads in &args.threads {
