@@ -338,9 +338,18 @@ impl<T: Real> ReplayStore<T> {
     /// [`Error::Io`] when unreadable, [`Error::Format`] when malformed or of another dtype.
     pub fn load(path: &Path, capacity: usize) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        let bad = |msg: String| Error::Format(format!("{}: {msg}", path.display()));
+        Self::from_bytes(&bytes, capacity, &path.display().to_string())
+    }
+
+    /// Restores the bytes of a file written by [`ReplayStore::save`] (named
+    /// `what` in errors) into a store of `capacity`.
+    ///
+    /// # Errors
+    /// [`Error::Format`] when malformed or of another dtype.
+    pub fn from_bytes(bytes: &[u8], capacity: usize, what: &str) -> Result<Self> {
+        let bad = |msg: String| Error::Format(format!("{what}: {msg}"));
         let (_, header) =
-            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+            safetensors::SafeTensors::read_metadata(bytes).map_err(|e| bad(e.to_string()))?;
         let meta = header.metadata().clone().unwrap_or_default();
         if meta.get("format").map(String::as_str) != Some("ts2c-replay-v1") {
             return Err(bad("not a ts2c replay file".into()));
@@ -351,7 +360,7 @@ impl<T: Real> ReplayStore<T> {
                 .ok_or_else(|| bad(format!("metadata {k} missing")))
         };
         let (od, ad) = (num("obs_dim")?, num("act_dim")?);
-        let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(e.to_string()))?;
+        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| bad(e.to_string()))?;
         let mut store = Self::new(od, ad, capacity)?;
         let read =
             |name: &str, dtype: Dtype, width: usize, elem: usize| -> Result<(usize, Vec<u8>)> {

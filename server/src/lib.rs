@@ -27,6 +27,7 @@
 
 pub mod error;
 pub mod experiment;
+pub mod fuzzing;
 pub mod grpc;
 pub mod plot;
 pub mod roles;

@@ -162,7 +162,7 @@ impl AckJournal {
 
 /// Decodes the intact records at the start of `bytes`; returns them and the
 /// length of the intact prefix.
-fn records(
+pub(crate) fn records(
     bytes: &[u8],
     path: &Path,
     run_id: &str,

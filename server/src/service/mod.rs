@@ -10,7 +10,7 @@
 
 mod arbiter;
 mod env_sessions;
-mod journal;
+pub(crate) mod journal;
 mod learner;
 pub(crate) mod teacher_link;
 pub(crate) mod thread;

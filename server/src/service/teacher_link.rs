@@ -113,9 +113,7 @@ impl TeacherLink {
         };
         match tokio::time::timeout(deadline, rx).await {
             Ok(Ok(action)) => {
-                let valid = action.len() == batch * act_dim
-                    && action.iter().all(|a| a.is_finite() && a.abs() <= 1.0);
-                if valid {
+                if valid_answer(&action, batch, act_dim) {
                     self.tally.answered.fetch_add(1, Ordering::Relaxed);
                     Some(action)
                 } else {
@@ -186,4 +184,9 @@ impl TeacherLink {
             *guard = None;
         }
     }
+}
+
+/// Whether a teacher's answer can drive: `batch * act_dim` finite actions in [-1, 1].
+pub(crate) fn valid_answer(action: &[f32], batch: usize, act_dim: usize) -> bool {
+    action.len() == batch * act_dim && action.iter().all(|a| a.is_finite() && a.abs() <= 1.0)
 }

@@ -1,0 +1,4 @@
+//! `ts2c_server::fuzzing::policy_safetensors` under libFuzzer.
+#![no_main]
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| ts2c_server::fuzzing::policy_safetensors(data));
