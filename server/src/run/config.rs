@@ -125,6 +125,12 @@ pub struct TrainConfig {
     /// A worker publishes its unacknowledged transitions again after this many
     /// seconds without an ack (a restarted learner drops what it already has). Default 30.
     pub resend_after_s: f64,
+    /// A worker slot that stores nothing for this many seconds before its share is in
+    /// is reported missing (0: never). Default 300.
+    pub worker_timeout_s: f64,
+    /// What the run does about a missing worker: `wait` for it (reporting it again
+    /// every `worker_timeout_s`) or `finish` without the rest of its share. Default wait.
+    pub on_missing_worker: MissingWorker,
     /// Evaluate the student every this many env steps. Default 10,000.
     pub eval_every: u64,
     /// Evaluation episodes (driving: held-out seeds from 100). Default 10.
@@ -198,6 +204,8 @@ impl Default for TrainConfig {
             sync_every: 100,
             checkpoint_every: 10_000,
             resend_after_s: 30.0,
+            worker_timeout_s: 300.0,
+            on_missing_worker: MissingWorker::Wait,
             eval_every: 10_000,
             eval_episodes: 10,
             final_eval_episodes: 50,
@@ -345,6 +353,12 @@ impl TrainConfig {
                 self.resend_after_s
             ));
         }
+        if !(self.worker_timeout_s.is_finite() && self.worker_timeout_s >= 0.0) {
+            return bad(format!(
+                "worker_timeout_s {} must be 0 (never) or positive",
+                self.worker_timeout_s
+            ));
+        }
         if self.total_steps == 0 || self.eval_every == 0 {
             return bad("total_steps and eval_every must be at least 1".into());
         }
@@ -481,6 +495,17 @@ impl TrainConfig {
         Ok(Worker::new(&id, env, actor, version, seed)?
             .with_student_samples(self.rule.student_samples()))
     }
+}
+
+/// What a run does about a worker slot that stopped storing before its share was in.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MissingWorker {
+    /// Wait for it (a restarted worker takes the rest of its share), saying so.
+    #[default]
+    Wait,
+    /// Finish without the rest of its share once the others are in.
+    Finish,
 }
 
 /// The start of every id worker number `index` has had (`worker-<index>-`, then

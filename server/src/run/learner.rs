@@ -68,6 +68,7 @@ pub async fn serve_learner(
         finished: false,
         updates_needed: cfg.learner_config()?.updates_for(cfg.expected_steps()),
         checkpoint_dir: checkpoint_dir.clone(),
+        slots: SlotWatch::new(cfg),
     };
     tokio::pin!(shutdown);
     let result = loop {
@@ -103,6 +104,8 @@ struct LearnerTick {
     /// that go on stepping, as remote ones do, owe more that do not count).
     updates_needed: u64,
     checkpoint_dir: std::path::PathBuf,
+    /// Worker slots that stopped storing.
+    slots: SlotWatch,
 }
 
 impl LearnerTick {
@@ -130,10 +133,14 @@ impl LearnerTick {
             handle.checkpoint(&self.checkpoint_dir).await?;
             tracing::info!(updates = stats.updates, dir = %self.checkpoint_dir.display(), "learner checkpoint");
         }
-        if !self.finished
-            && stats.env_steps >= cfg.expected_steps()
-            && stats.updates >= self.updates_needed
-        {
+        let given_up = self.slots.watch(&status.stored_by_worker, cfg);
+        let expected = cfg.expected_steps().saturating_sub(given_up);
+        let updates_needed = if given_up > 0 {
+            cfg.learner_config()?.updates_for(expected)
+        } else {
+            self.updates_needed
+        };
+        if !self.finished && stats.env_steps >= expected && stats.updates >= updates_needed {
             self.finished = true;
             handle.checkpoint(&self.checkpoint_dir).await?;
             tracing::info!(
@@ -144,6 +151,93 @@ impl LearnerTick {
         }
         stats.finished = self.finished;
         publish(session, &keys.learner_status(), &stats).await
+    }
+}
+
+/// Watches each worker slot's stored steps: a slot that stores nothing for
+/// `worker_timeout_s` before its share is in is reported, again every
+/// `worker_timeout_s` while it stays away; with `on_missing_worker = "finish"`
+/// the rest of its share is given up, so the run finishes without it.
+struct SlotWatch {
+    /// Per slot: stored steps last seen and when they last moved.
+    seen: Vec<(u64, std::time::Instant)>,
+    /// Per slot: when it was last reported missing.
+    reported: Vec<Option<std::time::Instant>>,
+    /// Per slot: the steps of its share given up (`finish`).
+    given_up: Vec<u64>,
+}
+
+impl SlotWatch {
+    fn new(cfg: &TrainConfig) -> Self {
+        let now = std::time::Instant::now();
+        Self {
+            seen: vec![(0, now); cfg.workers],
+            reported: vec![None; cfg.workers],
+            given_up: vec![0; cfg.workers],
+        }
+    }
+
+    /// Updates the slots from `stored_by_worker`; returns the steps given up so far.
+    fn watch(
+        &mut self,
+        stored_by_worker: &std::collections::BTreeMap<String, u64>,
+        cfg: &TrainConfig,
+    ) -> u64 {
+        if cfg.worker_timeout_s <= 0.0 {
+            return 0;
+        }
+        let timeout = Duration::from_secs_f64(cfg.worker_timeout_s);
+        let now = std::time::Instant::now();
+        let share = cfg.worker_steps();
+        for (index, (last, since)) in self.seen.iter_mut().enumerate() {
+            let slot = super::config::worker_slot(index);
+            let stored: u64 = stored_by_worker
+                .iter()
+                .filter(|(id, _)| id.starts_with(&slot))
+                .map(|(_, n)| n)
+                .sum();
+            if stored != *last {
+                (*last, *since) = (stored, now);
+                if self.given_up[index] > 0 {
+                    // Back after all: it stores the rest of its share again.
+                    self.given_up[index] = 0;
+                    tracing::warn!(worker = index, stored, "a worker given up on is back");
+                }
+                continue;
+            }
+            let away = now.duration_since(*since);
+            let due = self.reported[index].is_none_or(|at| now.duration_since(at) >= timeout);
+            if stored >= share || away < timeout || !due {
+                continue;
+            }
+            self.reported[index] = Some(now);
+            match cfg.on_missing_worker {
+                super::config::MissingWorker::Wait => tracing::warn!(
+                    worker = index,
+                    stored,
+                    share,
+                    away_s = away.as_secs(),
+                    "worker slot {index} has stored nothing for {} s ({stored} of its {share} \
+                     steps); the run waits for it (start `ts2c worker --index {index}`, or set \
+                     on_missing_worker = \"finish\")",
+                    away.as_secs()
+                ),
+                super::config::MissingWorker::Finish => {
+                    self.given_up[index] = share - stored;
+                    tracing::warn!(
+                        worker = index,
+                        stored,
+                        share,
+                        "worker slot {index} has stored nothing for {} s ({stored} of its \
+                         {share} steps); the run finishes without the other {} \
+                         (on_missing_worker = \"finish\")",
+                        away.as_secs(),
+                        share - stored
+                    );
+                }
+            }
+        }
+        self.given_up.iter().sum()
     }
 }
 

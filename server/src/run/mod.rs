@@ -20,7 +20,7 @@ pub mod remote_envs;
 pub mod report;
 pub mod worker;
 
-pub use config::{Method, Task, TrainConfig};
+pub use config::{Method, MissingWorker, Task, TrainConfig};
 pub use embedded::train;
 pub use recorder::Progress;
 pub use report::RunReport;
