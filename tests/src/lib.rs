@@ -275,3 +275,38 @@ impl Drop for RoleProcess {
         }
     }
 }
+
+/// A small embedded Pendulum TS2C run for the integration tests: the mediocre
+/// rule teacher, two envs, nets of 32, a 400-step warmup, 3000 steps, no gRPC;
+/// a test sets what it is about with struct update syntax.
+pub fn small_pendulum_run(name: &str, runs_dir: &std::path::Path) -> ts2c_server::run::TrainConfig {
+    ts2c_server::run::TrainConfig {
+        name: name.into(),
+        runs_dir: runs_dir.to_path_buf(),
+        task: ts2c_server::run::Task::Pendulum,
+        teacher: "pendulum-mediocre".into(),
+        rule: ts2c_core::RuleConfig::ts2c(),
+        total_steps: 3000,
+        num_envs: 2,
+        warmup_steps: 400,
+        sac: ts2c_core::SacConfig {
+            hidden: vec![32, 32],
+            batch_size: 64,
+            ..ts2c_core::SacConfig::default()
+        },
+        ensemble: ts2c_core::EnsembleConfig {
+            members: 3,
+            hidden: vec![32],
+            batch_size: 64,
+            ..ts2c_core::EnsembleConfig::default()
+        },
+        learning_starts: Some(200),
+        max_ahead: 64,
+        sync_every: 50,
+        eval_every: 1000,
+        eval_episodes: 1,
+        final_eval_episodes: 2,
+        grpc: String::new(),
+        ..ts2c_server::run::TrainConfig::default()
+    }
+}

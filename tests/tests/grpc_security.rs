@@ -12,11 +12,10 @@ use rcgen::{
     BasicConstraints, CertificateParams, CertifiedIssuer, DnType, IsCa, KeyPair, date_time_ymd,
 };
 use ts2c_client::ClientSecurity;
-use ts2c_core::{EnsembleConfig, RuleConfig, SacConfig};
 use ts2c_proto::v1 as pb;
 use ts2c_proto::v1::learner_client::LearnerClient;
 use ts2c_server::grpc::SecurityConfig;
-use ts2c_server::run::{Task, TrainConfig, train};
+use ts2c_server::run::{TrainConfig, train};
 
 /// A CA and the PEM of its certificate.
 struct Ca {
@@ -57,34 +56,9 @@ fn write(dir: &Path, name: &str, bytes: &[u8]) -> std::path::PathBuf {
 
 fn run_config(dir: &Path, grpc: String, security: SecurityConfig) -> TrainConfig {
     TrainConfig {
-        name: "secured".into(),
-        runs_dir: dir.join("runs"),
-        task: Task::Pendulum,
-        teacher: "pendulum-mediocre".into(),
-        rule: RuleConfig::ts2c(),
-        total_steps: 3000,
-        num_envs: 2,
-        warmup_steps: 400,
-        sac: SacConfig {
-            hidden: vec![32, 32],
-            batch_size: 64,
-            ..SacConfig::default()
-        },
-        ensemble: EnsembleConfig {
-            members: 3,
-            hidden: vec![32],
-            batch_size: 64,
-            ..EnsembleConfig::default()
-        },
-        learning_starts: Some(200),
-        max_ahead: 64,
-        sync_every: 50,
-        eval_every: 1000,
-        eval_episodes: 1,
-        final_eval_episodes: 2,
         grpc,
         security,
-        ..TrainConfig::default()
+        ..ts2c_tests::small_pendulum_run("secured", &dir.join("runs"))
     }
 }
 

@@ -5,8 +5,7 @@
 use std::io::{Read, Write};
 use std::time::{Duration, Instant};
 
-use ts2c_core::{EnsembleConfig, RuleConfig, SacConfig};
-use ts2c_server::run::{Task, TrainConfig, train};
+use ts2c_server::run::{TrainConfig, train};
 
 /// `GET /metrics` on `port`: the body, or `None` when nothing listens yet.
 fn scrape(port: u16) -> Option<String> {
@@ -37,34 +36,8 @@ async fn metrics_are_scraped_from_a_running_run() {
     let runs = tempfile::tempdir().unwrap();
     let port = ts2c_server::zenoh::free_loopback_port().unwrap();
     let cfg = TrainConfig {
-        name: "scraped".into(),
-        runs_dir: runs.path().to_path_buf(),
-        task: Task::Pendulum,
-        teacher: "pendulum-mediocre".into(),
-        rule: RuleConfig::ts2c(),
-        total_steps: 3000,
-        num_envs: 2,
-        warmup_steps: 400,
-        sac: SacConfig {
-            hidden: vec![32, 32],
-            batch_size: 64,
-            ..SacConfig::default()
-        },
-        ensemble: EnsembleConfig {
-            members: 3,
-            hidden: vec![32],
-            batch_size: 64,
-            ..EnsembleConfig::default()
-        },
-        learning_starts: Some(200),
-        max_ahead: 64,
-        sync_every: 50,
-        eval_every: 1000,
-        eval_episodes: 1,
-        final_eval_episodes: 2,
-        grpc: String::new(),
         metrics: format!("127.0.0.1:{port}"),
-        ..TrainConfig::default()
+        ..ts2c_tests::small_pendulum_run("scraped", runs.path())
     };
     let run = tokio::spawn(async move { train(&cfg, false, std::future::pending(), |_| {}).await });
     let start = Instant::now();

@@ -16,7 +16,8 @@ use ts2c_server::zenoh::{DecideClient, open_loopback_pair, serve_decide};
 
 use super::{Figure, percentile};
 
-const OBS: usize = 259;
+/// The driving run's widths.
+pub(crate) const OBS: usize = 259;
 const ACT: usize = 2;
 
 fn request(n: usize) -> pb::DecideRequest {
@@ -88,8 +89,9 @@ pub(crate) fn run(budget: Duration) -> anyhow::Result<Vec<Figure>> {
     Ok(out)
 }
 
-/// Every decide path, one after another in this process, against one arbiter.
-async fn measure(budget: Duration) -> anyhow::Result<Vec<Figure>> {
+/// The arbiter the service benchmarks decide with: run `bench`, TS2C over the
+/// default ensemble of 10 critics on obs 259 / act 2, past warmup.
+pub(crate) fn bench_arbiter() -> anyhow::Result<ArbiterHandle> {
     let config = ArbiterConfig {
         run_id: "bench".into(),
         obs_dim: OBS,
@@ -100,7 +102,15 @@ async fn measure(budget: Duration) -> anyhow::Result<Vec<Figure>> {
         replay_capacity: 1,
         ..ArbiterConfig::default()
     };
-    let handle = ArbiterHandle::spawn(Arbiter::new(config, None)?, Duration::from_secs(5))?;
+    Ok(ArbiterHandle::spawn(
+        Arbiter::new(config, None)?,
+        Duration::from_secs(5),
+    )?)
+}
+
+/// Every decide path, one after another in this process, against one arbiter.
+async fn measure(budget: Duration) -> anyhow::Result<Vec<Figure>> {
+    let handle = bench_arbiter()?;
     let mut out = ensemble_alone(budget).await?;
     let query = ts2c_server::wire::decide::query(&request(16), "bench", handle.limits())?;
     let lat = latencies(budget, || async {

@@ -13,16 +13,13 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use ts2c_core::{EnsembleConfig, RuleConfig};
+use ts2c_core::RuleConfig;
 use ts2c_proto::v1 as pb;
 use ts2c_proto::v1::arbiter_client::ArbiterClient;
-use ts2c_server::roles::arbiter::{Arbiter, ArbiterConfig};
-use ts2c_server::service::ArbiterHandle;
 
 use super::{Figure, percentile};
 
-const OBS: usize = 259;
-const ACT: usize = 2;
+use super::decide::OBS;
 
 /// Runs every client count of `clients` for `budget` each.
 pub(crate) fn run(clients: &[usize], budget: Duration) -> anyhow::Result<Vec<Figure>> {
@@ -33,13 +30,6 @@ pub(crate) fn run(clients: &[usize], budget: Duration) -> anyhow::Result<Vec<Fig
     let after_warmup = (budget.as_secs_f64() * 400.0).max(300.0) as u64;
     let alone = rt.block_on(train_under_load(0, after_warmup))?;
     let loaded = rt.block_on(train_under_load(most, after_warmup))?;
-    let threads = rayon::current_num_threads();
-    let figure = |bench: String, value: f64, unit: &'static str| Figure {
-        bench,
-        value,
-        unit,
-        threads,
-    };
     out.push(figure("train_steps_per_s_alone".into(), alone, "steps/s"));
     out.push(figure(
         format!("train_steps_per_s_c{most}"),
@@ -119,6 +109,16 @@ async fn train_under_load(clients: usize, after_warmup: u64) -> anyhow::Result<f
     Ok(report.steps_per_s_after_warmup)
 }
 
+/// One figure of this benchmark, at the pool's thread count.
+fn figure(bench: String, value: f64, unit: &'static str) -> Figure {
+    Figure {
+        bench,
+        value,
+        unit,
+        threads: rayon::current_num_threads(),
+    }
+}
+
 fn request(client: usize) -> pb::DecideRequest {
     pb::DecideRequest {
         run_id: "bench".into(),
@@ -159,17 +159,7 @@ struct Tally {
 }
 
 async fn measure(clients: &[usize], budget: Duration) -> anyhow::Result<Vec<Figure>> {
-    let config = ArbiterConfig {
-        run_id: "bench".into(),
-        obs_dim: OBS,
-        act_dim: ACT,
-        rule: RuleConfig::ts2c(),
-        ensemble: EnsembleConfig::default(),
-        warmup_steps: 0,
-        replay_capacity: 1,
-        ..ArbiterConfig::default()
-    };
-    let handle = ArbiterHandle::spawn(Arbiter::new(config, None)?, Duration::from_secs(5))?;
+    let handle = super::decide::bench_arbiter()?;
     let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into()).await?;
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let services = ts2c_server::grpc::Services::arbiter(handle.clone());
@@ -180,13 +170,6 @@ async fn measure(clients: &[usize], budget: Duration) -> anyhow::Result<Vec<Figu
         .await
     });
     let url = format!("http://{addr}");
-    let threads = rayon::current_num_threads();
-    let figure = |bench: String, value: f64, unit: &'static str| Figure {
-        bench,
-        value,
-        unit,
-        threads,
-    };
     let mut out = Vec::new();
     for &n in clients {
         let mut channels = Vec::with_capacity(n);
