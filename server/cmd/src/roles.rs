@@ -266,13 +266,27 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
             args.role.joined()
         );
         let bar = crate::train::progress_bar();
+        // The learner's loop ends only when told to: if it ends first, it failed (a full
+        // disk, a failed update), and the process exits with its error instead of waiting.
+        let mut task = learner.task;
         let recorded = tokio::select! {
             r = recorder::run_recorder(&session, &cfg, learner.resumed, |p| crate::train::show(&bar, p)) => Some(r),
+            r = &mut task => {
+                bar.finish_and_clear();
+                stop_all.stop();
+                let _ = session.close().await;
+                let e = match r {
+                    Ok(Err(e)) => anyhow::Error::new(e),
+                    Ok(Ok(())) => anyhow::anyhow!("its loop ended"),
+                    Err(e) => anyhow::anyhow!("its task: {e}"),
+                };
+                return Err(e.context("the learner stopped before the run's end"));
+            }
             () = cli::shutdown_signal() => None,
         };
         bar.finish_and_clear();
         stop_all.stop();
-        joined(learner.task).await.context("learner")?;
+        joined(task).await.context("learner")?;
         if let Some(task) = grpc {
             let _ = joined(task).await;
         }

@@ -686,3 +686,92 @@ fn a_missing_worker_is_reported_and_the_run_waits_for_it_or_finishes_without_it(
         a.expect_success(Duration::from_secs(60));
     }
 }
+
+/// Mounts a tmpfs of `kib` KiB at `dir` (root only); `None` when this machine refuses.
+fn mount_tmpfs(dir: &Path, kib: u64) -> Option<()> {
+    std::fs::create_dir_all(dir).ok()?;
+    let out = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", &format!("size={kib}k"), "tmpfs"])
+        .arg(dir)
+        .output()
+        .ok()?;
+    out.status.success().then_some(())
+}
+
+fn remount_tmpfs(dir: &Path, kib: u64) {
+    let out = std::process::Command::new("mount")
+        .args(["-o", &format!("remount,size={kib}k")])
+        .arg(dir)
+        .output()
+        .expect("mount");
+    assert!(out.status.success(), "{out:?}");
+}
+
+/// Unmounts the tmpfs when the test ends, however it ends.
+struct Mounted(std::path::PathBuf);
+
+impl Drop for Mounted {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg(&self.0).output();
+    }
+}
+
+/// The fault found by injection: at a full disk the learner silently stopped
+/// storing and training while its status still answered, and the acknowledged
+/// transitions were lost. Now the learner's checkpoint directory on a tmpfs too
+/// small for the run: the learner stops at once with the error; given room and
+/// started again, it finishes the run with every step stored once. Needs root
+/// (mount); elsewhere it says so and passes.
+#[test]
+fn a_full_disk_stops_the_learner_with_the_error_and_a_restart_finishes_the_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = write_config(tmp.path(), "full-disk", 1600);
+    let dir = tmp.path().join("runs/full-disk/checkpoints/learner");
+    if mount_tmpfs(&dir, 192).is_none() {
+        eprintln!("skipped: cannot mount a tmpfs here (needs root)");
+        return;
+    }
+    let _mounted = Mounted(dir.clone());
+    let ep = endpoints();
+    let mut l = learner(&config, &ep, tmp.path(), "learner-1");
+    let mut a = arbiter(&config, &ep, tmp.path());
+    let mut w = worker(&config, &ep, tmp.path());
+    let start = Instant::now();
+    let status = loop {
+        if let Some(status) = l.child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "the learner never noticed the full disk:\n{}\n{:?}",
+            l.output().1,
+            std::fs::read_dir(&dir).map(|d| d
+                .map(|e| e.map(|e| (e.file_name(), e.metadata().map(|m| m.len()).unwrap_or(0))))
+                .collect::<Vec<_>>())
+        );
+        assert!(
+            w.child.try_wait().unwrap().is_none(),
+            "the run ended before the disk filled"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let (_, err) = l.output();
+    assert!(!status.success(), "the learner stops with an error: {err}");
+    assert!(err.contains("No space left on device"), "{err}");
+    eprintln!(
+        "the learner stopped {:.1} s into the run: {}",
+        start.elapsed().as_secs_f64(),
+        err.lines().last().unwrap_or_default()
+    );
+    remount_tmpfs(&dir, 65536);
+    let mut l2 = learner(&config, &ep, tmp.path(), "learner-2");
+    let worker_out = w.expect_success(Duration::from_secs(240));
+    let report = l2.expect_success(Duration::from_secs(60));
+    a.expect_success(Duration::from_secs(30));
+    assert_eq!(field(&worker_out, "steps"), 1600.0);
+    assert_eq!(
+        field(&report, "env_steps"),
+        1600.0,
+        "every step stored once across the full disk"
+    );
+}

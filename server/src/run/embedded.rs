@@ -75,16 +75,30 @@ pub async fn train(
     let workers: Vec<_> = (0..cfg.workers)
         .map(|i| assembly::start_worker(&session, cfg, i))
         .collect();
+    // The learner's loop ends only when told to: if it ends first, it failed (a full
+    // disk, a failed update), and the run stops with its error instead of waiting.
+    let mut learner_task = learner.task;
+    let mut learner_failed = None;
     let recorded = tokio::select! {
         r = recorder::run_recorder(&session, cfg, learner.resumed, &mut progress) => r,
+        r = &mut learner_task => {
+            let e = match r {
+                Ok(Err(e)) => e.to_string(),
+                Ok(Ok(())) => "its loop ended".to_string(),
+                Err(e) => format!("its task: {e}"),
+            };
+            learner_failed = Some(e.clone());
+            Err(ServiceError::Unavailable(format!("the learner stopped before the run's end: {e}")))
+        }
         () = shutdown => Err(ServiceError::Unavailable(format!(
             "interrupted; the learner checkpoints into {}",
             cfg.learner_checkpoint_dir().display()
         ))),
     };
     stop_all.stop();
+    let learner_task = learner_failed.is_none().then_some(learner_task);
     let first_error =
-        join_roles(workers, arbiter.task, learner.task, grpc, recorded.is_err()).await;
+        join_roles(workers, arbiter.task, learner_task, grpc, recorded.is_err()).await;
     let _ = session.close().await;
     match (recorded, first_error) {
         (Ok(report), None) => Ok(report),
@@ -154,7 +168,7 @@ fn show(progress: &mut impl FnMut(Progress<'_>), p: OwnedProgress) {
 async fn join_roles(
     workers: Vec<RoleTask<WorkerCounters>>,
     arbiter: RoleTask,
-    learner: RoleTask,
+    learner: Option<RoleTask>,
     grpc: Option<RoleTask>,
     failed: bool,
 ) -> Option<String> {
@@ -172,7 +186,8 @@ async fn join_roles(
             first_error.get_or_insert(e);
         }
     }
-    for (name, task) in [("arbiter", arbiter), ("learner", learner)] {
+    for (name, task) in [("arbiter", Some(arbiter)), ("learner", learner)] {
+        let Some(task) = task else { continue };
         if let Err(e) = joined(task).await {
             first_error.get_or_insert(format!("{name}: {e}"));
         }
