@@ -226,7 +226,7 @@ impl Checkpoint {
         let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
         let tensors = self.tensors.iter().map(|(k, t)| (k.as_str(), t));
         safetensors::serialize_to_file(tensors, Some(meta), &tmp)
-            .map_err(|e| Error::Format(format!("writing {}: {e}", tmp.display())))?;
+            .map_err(|e| write_error(&tmp, e))?;
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
     }
 
@@ -312,5 +312,14 @@ impl Checkpoint {
         rng.set_stream(self.meta(&format!("{prefix}.stream"))?);
         rng.set_word_pos(self.meta(&format!("{prefix}.word_pos"))?);
         Ok(rng)
+    }
+}
+
+/// A failed safetensors write as the error it is: an I/O error (a full disk, a
+/// read-only directory) names the file as such; anything else is a format error.
+pub(crate) fn write_error(path: &Path, e: safetensors::SafeTensorError) -> Error {
+    match e {
+        safetensors::SafeTensorError::IoError(io) => Error::io(path, io),
+        e => Error::Format(format!("writing {}: {e}", path.display())),
     }
 }

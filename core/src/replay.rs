@@ -301,7 +301,7 @@ impl<T: Real> ReplayStore<T> {
         ]);
         let tmp = path.with_extension("tmp");
         safetensors::serialize_to_file(columns.iter().map(|c| (c.name, c)), Some(meta), &tmp)
-            .map_err(|e| Error::Format(format!("writing {}: {e}", tmp.display())))?;
+            .map_err(|e| crate::checkpoint::write_error(&tmp, e))?;
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
     }
 
