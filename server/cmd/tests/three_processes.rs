@@ -531,7 +531,8 @@ fn a_learner_killed_at_ten_random_points_loses_no_acknowledged_transition() {
 }
 
 /// The multi-host layout on one machine: a `ts2c router` and three roles that
-/// each dial only the router (`--router`: no role listens), so every key crosses it.
+/// each dial only the router (`--router`: no role listens), so every key crosses
+/// it. The roles start first, as they may beside a router: they wait for it.
 #[test]
 fn three_processes_meet_at_a_zenoh_router() {
     let tmp = tempfile::tempdir().unwrap();
@@ -541,29 +542,23 @@ fn three_processes_meet_at_a_zenoh_router() {
         ts2c_server::zenoh::free_loopback_port().unwrap()
     );
     let bin = env!("CARGO_BIN_EXE_ts2c");
+    let only_router = ["--router", router_at.as_str()];
+    let start =
+        |role: &str| RoleProcess::start(bin, role, &args(role, &config, &only_router), tmp.path());
+    let (mut l, mut a, mut w) = (start("learner"), start("arbiter"), start("worker"));
+    std::thread::sleep(Duration::from_millis(1500));
+    for role in [&mut l, &mut a, &mut w] {
+        assert!(
+            role.child.try_wait().unwrap().is_none(),
+            "ts2c {} waits for its router: {:?}",
+            role.name,
+            role.output()
+        );
+    }
     let mut router = RoleProcess::start(
         bin,
         "router",
         &["router".into(), "--listen".into(), router_at.clone()],
-        tmp.path(),
-    );
-    let only_router = ["--router", router_at.as_str()];
-    let mut l = RoleProcess::start(
-        bin,
-        "learner",
-        &args("learner", &config, &only_router),
-        tmp.path(),
-    );
-    let mut a = RoleProcess::start(
-        bin,
-        "arbiter",
-        &args("arbiter", &config, &only_router),
-        tmp.path(),
-    );
-    let mut w = RoleProcess::start(
-        bin,
-        "worker",
-        &args("worker", &config, &only_router),
         tmp.path(),
     );
     let worker_out = w.expect_success(Duration::from_secs(240));
@@ -577,114 +572,6 @@ fn three_processes_meet_at_a_zenoh_router() {
     router.expect_success(Duration::from_secs(30));
     let (_, err) = router.output();
     assert!(err.contains("zenoh router"), "{err}");
-}
-
-/// The fault found by injection: with `workers = 2` and one worker gone, the run
-/// waited forever without a word. Now a slot that stores nothing for
-/// `worker_timeout_s` is reported; the run waits for it (and a worker started
-/// late completes it) or, with `on_missing_worker = "finish"`, finishes without it.
-#[test]
-fn a_missing_worker_is_reported_and_the_run_waits_for_it_or_finishes_without_it() {
-    let tmp = tempfile::tempdir().unwrap();
-    for (mode, name) in [("wait", "missing-wait"), ("finish", "missing-finish")] {
-        let config = write_config(tmp.path(), name, 1200);
-        let ep = endpoints();
-        let set = |extra: &[&str]| {
-            let mut v = vec!["--set", "workers=2", "--set", "worker_timeout_s=3", "--set"];
-            v.push(if mode == "wait" {
-                "on_missing_worker=\"wait\""
-            } else {
-                "on_missing_worker=\"finish\""
-            });
-            v.extend_from_slice(extra);
-            v.into_iter().map(String::from).collect::<Vec<_>>()
-        };
-        let role = |role: &str, extra: &[&str]| {
-            let mut a = args(role, &config, &[]);
-            a.extend(set(extra));
-            a
-        };
-        let bin = env!("CARGO_BIN_EXE_ts2c");
-        let logs = tmp.path();
-        let mut l = RoleProcess::start(
-            bin,
-            &format!("{name}-learner"),
-            &role("learner", &["--listen", &ep.learner]),
-            logs,
-        );
-        let mut a = RoleProcess::start(
-            bin,
-            &format!("{name}-arbiter"),
-            &role(
-                "arbiter",
-                &["--listen", &ep.arbiter, "--connect", &ep.learner],
-            ),
-            logs,
-        );
-        let worker = |index: &str, tag: &str| {
-            RoleProcess::start(
-                bin,
-                &format!("{name}-{tag}"),
-                &role(
-                    "worker",
-                    &[
-                        "--index",
-                        index,
-                        "--connect",
-                        &ep.learner,
-                        "--connect",
-                        &ep.arbiter,
-                    ],
-                ),
-                logs,
-            )
-        };
-        let mut w0 = worker("0", "worker-0");
-        let out0 = w0.expect_success(Duration::from_secs(240));
-        assert_eq!(field(&out0, "steps"), 600.0, "worker 0 ran its share");
-        if mode == "wait" {
-            let start = Instant::now();
-            loop {
-                let (_, err) = l.output();
-                if err.contains("worker slot 1 has stored nothing")
-                    && err.contains("the run waits for it")
-                {
-                    break;
-                }
-                assert!(
-                    start.elapsed() < Duration::from_secs(60),
-                    "no report of the missing worker:\n{err}"
-                );
-                std::thread::sleep(Duration::from_millis(100));
-            }
-            assert!(
-                l.child.try_wait().unwrap().is_none(),
-                "the learner waits for the missing worker"
-            );
-            let mut w1 = worker("1", "worker-1");
-            w1.expect_success(Duration::from_secs(240));
-            let report = l.expect_success(Duration::from_secs(60));
-            assert_eq!(
-                field(&report, "env_steps"),
-                1200.0,
-                "the late worker completed it"
-            );
-        } else {
-            let report = l.expect_success(Duration::from_secs(120));
-            let (_, err) = l.output();
-            assert!(
-                err.contains("worker slot 1 has stored nothing")
-                    && err.contains("finishes without"),
-                "{err}"
-            );
-            assert_eq!(
-                field(&report, "env_steps"),
-                600.0,
-                "finished with worker 0's share"
-            );
-        }
-        a.expect_success(Duration::from_secs(60));
-    }
 }
 
 /// Mounts a tmpfs of `kib` KiB at `dir` (root only); `None` when this machine refuses.

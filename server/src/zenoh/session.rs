@@ -46,16 +46,20 @@ pub fn router_config(listen: &[String]) -> Result<zenoh::Config> {
 /// [`ServiceError::Transport`] when an endpoint is malformed.
 pub fn client_config(routers: &[String]) -> Result<zenoh::Config> {
     let mut config = session_config(&[], routers)?;
-    config
-        .insert_json5("mode", "\"client\"")
-        .map_err(|e| ServiceError::Transport(format!("zenoh config mode = client: {e}")))?;
+    // A client waits for its router (retrying 1 s, doubling to 4 s) rather than failing
+    // when it starts first, as a role started beside the router often does.
+    for (key, value) in [("mode", "\"client\""), ("connect/timeout_ms", "-1")] {
+        config
+            .insert_json5(key, value)
+            .map_err(|e| ServiceError::Transport(format!("zenoh config {key} = {value}: {e}")))?;
+    }
     Ok(config)
 }
 
-/// Opens a client session of [`client_config`].
+/// Opens a client session of [`client_config`]; waits until a router answers.
 ///
 /// # Errors
-/// [`ServiceError::Transport`] when no router answers or an endpoint is malformed.
+/// [`ServiceError::Transport`] when an endpoint is malformed.
 pub async fn open_client(routers: &[String]) -> Result<zenoh::Session> {
     zenoh::open(client_config(routers)?)
         .await
