@@ -271,16 +271,11 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
         let mut task = learner.task;
         let recorded = tokio::select! {
             r = recorder::run_recorder(&session, &cfg, learner.resumed, |p| crate::train::show(&bar, p)) => Some(r),
-            r = &mut task => {
+            e = assembly::stopped_early(&mut task, "learner") => {
                 bar.finish_and_clear();
                 stop_all.stop();
                 let _ = session.close().await;
-                let e = match r {
-                    Ok(Err(e)) => anyhow::Error::new(e),
-                    Ok(Ok(())) => anyhow::anyhow!("its loop ended"),
-                    Err(e) => anyhow::anyhow!("its task: {e}"),
-                };
-                return Err(e.context("the learner stopped before the run's end"));
+                return Err(e.into());
             }
             () = cli::shutdown_signal() => None,
         };

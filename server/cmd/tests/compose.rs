@@ -115,14 +115,19 @@ impl Stack {
         }
     }
 
-    fn compose(&self, args: &[&str]) -> Output {
+    /// The compose command of this project with `args`.
+    fn command(&self, args: &[&str]) -> Command {
         let mut cmd = Command::new(self.tool[0]);
         cmd.args(&self.tool[1..])
             .args(["-p", &self.project, "-f"])
             .arg(repo().join("deploy/compose.yaml"))
             .args(args)
             .envs(self.env.iter().map(|(k, v)| (k, v)));
-        run(&mut cmd)
+        cmd
+    }
+
+    fn compose(&self, args: &[&str]) -> Output {
+        run(&mut self.command(args))
     }
 
     /// The container id of `service`.
@@ -170,13 +175,9 @@ impl Stack {
 
 impl Drop for Stack {
     fn drop(&mut self) {
-        let mut cmd = Command::new(self.tool[0]);
-        cmd.args(&self.tool[1..])
-            .args(["-p", &self.project, "-f"])
-            .arg(repo().join("deploy/compose.yaml"))
-            .args(["down", "--volumes", "--timeout", "5"])
-            .envs(self.env.iter().map(|(k, v)| (k, v)));
-        let _ = cmd.output();
+        let _ = self
+            .command(&["down", "--volumes", "--timeout", "5"])
+            .output();
         // Files the containers (root) wrote: let the temp dir go.
         let _ = Command::new("chmod")
             .args(["-R", "a+rwX"])

@@ -16,7 +16,9 @@ use crate::grpc::{self, Services};
 use crate::roles::checkpoint::RoleCheckpoint;
 use crate::roles::learner::Learner;
 use crate::roles::worker::WorkerCounters;
-use crate::service::{AckJournal, ArbiterHandle, LearnerHandle, Limits, Replayed, TeacherLink};
+use crate::service::{
+    AckJournal, ArbiterHandle, LearnerHandle, Replayed, TeacherLink, learner_limits,
+};
 use crate::stop::Stop;
 
 /// A role's loop, running on the runtime.
@@ -91,7 +93,8 @@ pub fn start_learner(
     let mut learner = cfg.learner()?;
     let dir = cfg.learner_checkpoint_dir();
     let restored = resume && learner.restore_if_present(&dir)?;
-    let (mut journal, replayed) = AckJournal::open(&dir, &cfg.name, learner_limits(&learner))?;
+    let (mut journal, replayed) =
+        AckJournal::open(&dir, &cfg.name, learner_limits(learner.config()))?;
     if !resume {
         // A fresh run: nothing acknowledged before counts.
         journal.clear()?;
@@ -135,16 +138,6 @@ pub fn start_learner(
         task,
         resumed,
     })
-}
-
-/// What the learner's pushes must fit, for the records of its journal.
-fn learner_limits(learner: &Learner) -> Limits {
-    let cfg = learner.config();
-    Limits {
-        obs_dim: cfg.obs_dim,
-        act_dim: cfg.act_dim,
-        max_batch: cfg.max_push,
-    }
 }
 
 /// Stores again what the journal holds (what the checkpoint already has is
@@ -228,6 +221,17 @@ pub async fn start_metrics(
         .parse()
         .map_err(|e| ServiceError::InvalidArgument(format!("metrics address {addr:?}: {e}")))?;
     super::prometheus::start_metrics(addr, session, sources, stop).await
+}
+
+/// Waits for the loop of `role`, which ends only when told to stop: when it
+/// ends first, it failed (a full disk, a failed update); why, as an error.
+pub async fn stopped_early(task: &mut RoleTask, role: &str) -> ServiceError {
+    let why = match task.await {
+        Ok(Err(e)) => e.to_string(),
+        Ok(Ok(())) => "its loop ended".to_string(),
+        Err(e) => format!("its task: {e}"),
+    };
+    ServiceError::Unavailable(format!("the {role} stopped before the run's end: {why}"))
 }
 
 /// Waits for a role's task; a cancelled task (an aborted worker) is no error.

@@ -78,17 +78,12 @@ pub async fn train(
     // The learner's loop ends only when told to: if it ends first, it failed (a full
     // disk, a failed update), and the run stops with its error instead of waiting.
     let mut learner_task = learner.task;
-    let mut learner_failed = None;
+    let mut learner_failed = false;
     let recorded = tokio::select! {
         r = recorder::run_recorder(&session, cfg, learner.resumed, &mut progress) => r,
-        r = &mut learner_task => {
-            let e = match r {
-                Ok(Err(e)) => e.to_string(),
-                Ok(Ok(())) => "its loop ended".to_string(),
-                Err(e) => format!("its task: {e}"),
-            };
-            learner_failed = Some(e.clone());
-            Err(ServiceError::Unavailable(format!("the learner stopped before the run's end: {e}")))
+        e = assembly::stopped_early(&mut learner_task, "learner") => {
+            learner_failed = true;
+            Err(e)
         }
         () = shutdown => Err(ServiceError::Unavailable(format!(
             "interrupted; the learner checkpoints into {}",
@@ -96,7 +91,7 @@ pub async fn train(
         ))),
     };
     stop_all.stop();
-    let learner_task = learner_failed.is_none().then_some(learner_task);
+    let learner_task = (!learner_failed).then_some(learner_task);
     let first_error =
         join_roles(workers, arbiter.task, learner_task, grpc, recorded.is_err()).await;
     let _ = session.close().await;

@@ -62,6 +62,15 @@ enum Job {
     Checkpoint(PathBuf, oneshot::Sender<Result<()>>),
 }
 
+/// What pushes to a learner of `cfg` must fit (and the records of its journal).
+pub fn limits(cfg: &crate::roles::learner::LearnerConfig) -> Limits {
+    Limits {
+        obs_dim: cfg.obs_dim,
+        act_dim: cfg.act_dim,
+        max_batch: cfg.max_push,
+    }
+}
+
 /// A cloneable handle to a running learner.
 #[derive(Clone)]
 pub struct LearnerHandle {
@@ -88,11 +97,7 @@ impl LearnerHandle {
     ) -> Result<Self> {
         let cfg = learner.config();
         let run_id: Arc<str> = cfg.run_id.as_str().into();
-        let limits = Limits {
-            obs_dim: cfg.obs_dim,
-            act_dim: cfg.act_dim,
-            max_batch: cfg.max_push,
-        };
+        let limits = limits(cfg);
         let (tx, rx) = mpsc::channel::<Job>(QUEUE_DEPTH);
         let refusals = Arc::new(Refusals::default());
         let counted = refusals.clone();

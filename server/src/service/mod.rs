@@ -24,7 +24,7 @@ pub use env_sessions::{
     EnvSessions, EnvSessionsConfig, EvalDue, Publication, SessionOpen, StudentPolicy, TickReply,
 };
 pub use journal::{AckJournal, JOURNAL_FILE, Replayed};
-pub use learner::{LearnerHandle, LearnerStatus, PushAck};
+pub use learner::{LearnerHandle, LearnerStatus, PushAck, limits as learner_limits};
 pub use teacher_link::{TeacherAsk, TeacherCounters, TeacherLink};
 pub use thread::QUEUE_DEPTH;
 

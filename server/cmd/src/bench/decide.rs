@@ -237,8 +237,15 @@ async fn zenoh_echo(
     Ok(figures(&format!("zenoh_echo_b{n}"), &lat, true))
 }
 
-/// gRPC over a loopback connection: unary at batch 1 and 16, and `DecideStream` at 16.
-async fn over_grpc(handle: &ArbiterHandle, budget: Duration) -> anyhow::Result<Vec<Figure>> {
+/// `handle` served over gRPC on a free loopback port: its address, what stops
+/// it, and the server's task.
+pub(crate) async fn serve_over_grpc(
+    handle: &ArbiterHandle,
+) -> anyhow::Result<(
+    std::net::SocketAddr,
+    tokio::sync::oneshot::Sender<()>,
+    tokio::task::JoinHandle<ts2c_server::error::Result<()>>,
+)> {
     let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into()).await?;
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let services = ts2c_server::grpc::Services::arbiter(handle.clone());
@@ -248,6 +255,12 @@ async fn over_grpc(handle: &ArbiterHandle, budget: Duration) -> anyhow::Result<V
         })
         .await
     });
+    Ok((addr, stop, grpc))
+}
+
+/// gRPC over a loopback connection: unary at batch 1 and 16, and `DecideStream` at 16.
+async fn over_grpc(handle: &ArbiterHandle, budget: Duration) -> anyhow::Result<Vec<Figure>> {
+    let (addr, stop, grpc) = serve_over_grpc(handle).await?;
     let channel = ts2c_client::connect(&format!("http://{addr}"), Duration::from_secs(5))
         .await
         .context("connecting to the gRPC arbiter")?;

@@ -160,15 +160,7 @@ struct Tally {
 
 async fn measure(clients: &[usize], budget: Duration) -> anyhow::Result<Vec<Figure>> {
     let handle = super::decide::bench_arbiter()?;
-    let (listener, addr) = ts2c_server::grpc::bind(([127, 0, 0, 1], 0).into()).await?;
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let services = ts2c_server::grpc::Services::arbiter(handle.clone());
-    let grpc = tokio::spawn(async move {
-        ts2c_server::grpc::serve(services, listener, async {
-            let _ = stopped.await;
-        })
-        .await
-    });
+    let (addr, stop, grpc) = super::decide::serve_over_grpc(&handle).await?;
     let url = format!("http://{addr}");
     let mut out = Vec::new();
     for &n in clients {
