@@ -3,6 +3,8 @@
 //! Everything here binds 127.0.0.1 with port 0, so tests run in parallel and
 //! never reach another address.
 
+pub mod certs;
+
 use std::net::SocketAddr;
 use std::time::Duration;
 

@@ -8,51 +8,12 @@
 use std::path::Path;
 use std::time::Duration;
 
-use rcgen::{
-    BasicConstraints, CertificateParams, CertifiedIssuer, DnType, IsCa, KeyPair, date_time_ymd,
-};
 use ts2c_client::ClientSecurity;
 use ts2c_proto::v1 as pb;
 use ts2c_proto::v1::learner_client::LearnerClient;
 use ts2c_server::grpc::SecurityConfig;
 use ts2c_server::run::{TrainConfig, train};
-
-/// A CA and the PEM of its certificate.
-struct Ca {
-    issuer: CertifiedIssuer<'static, KeyPair>,
-}
-
-impl Ca {
-    fn new(name: &str) -> Self {
-        let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
-        params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-        params.distinguished_name.push(DnType::CommonName, name);
-        let issuer = CertifiedIssuer::self_signed(params, KeyPair::generate().unwrap()).unwrap();
-        Self { issuer }
-    }
-
-    fn pem(&self) -> Vec<u8> {
-        self.issuer.pem().into_bytes()
-    }
-
-    /// A leaf certificate for `names`, valid until `until` (year), as (cert PEM, key PEM).
-    fn leaf(&self, names: &[&str], until: i32) -> (Vec<u8>, Vec<u8>) {
-        let mut params =
-            CertificateParams::new(names.iter().map(ToString::to_string).collect::<Vec<_>>())
-                .unwrap();
-        params.not_before = date_time_ymd(2020, 1, 1);
-        params.not_after = date_time_ymd(until, 1, 1);
-        let key = KeyPair::generate().unwrap();
-        let cert = params.signed_by(&key, &self.issuer).unwrap();
-        (cert.pem().into_bytes(), key.serialize_pem().into_bytes())
-    }
-}
-
-fn write(dir: &Path, name: &str, bytes: &[u8]) -> std::path::PathBuf {
-    let path = dir.join(name);
-    std::fs::write(&path, bytes).unwrap();
-    path
-}
+use ts2c_tests::certs::{TestCa as Ca, write};
 
 fn run_config(dir: &Path, grpc: String, security: SecurityConfig) -> TrainConfig {
     TrainConfig {

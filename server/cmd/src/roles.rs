@@ -34,6 +34,53 @@ pub(crate) struct RoleArgs {
     /// Serve Prometheus text at `http://ADDR/metrics` (overrides `metrics` of the config).
     #[arg(long, value_name = "ADDR")]
     metrics: Option<String>,
+    #[command(flatten)]
+    security: ZenohSecurityArgs,
+}
+
+/// TLS and user/password of the zenoh links, for roles and routers on several
+/// hosts (zenoh's own `tls/` links and `usrpwd` authentication).
+#[derive(Args)]
+pub(crate) struct ZenohSecurityArgs {
+    /// CA certificate (PEM) the other side's certificate must chain to (with `tls/` endpoints).
+    #[arg(long, value_name = "PEM")]
+    zenoh_tls_ca: Option<std::path::PathBuf>,
+    /// This process's certificate (PEM): a router's, or a client's under `--zenoh-mtls`.
+    #[arg(long, value_name = "PEM", requires = "zenoh_tls_key")]
+    zenoh_tls_cert: Option<std::path::PathBuf>,
+    /// The private key (PEM) of `--zenoh-tls-cert`.
+    #[arg(long, value_name = "PEM", requires = "zenoh_tls_cert")]
+    zenoh_tls_key: Option<std::path::PathBuf>,
+    /// Listeners require a client certificate signed by `--zenoh-tls-ca`.
+    #[arg(long)]
+    zenoh_mtls: bool,
+    /// The zenoh user to authenticate as (its password from a file or a variable).
+    #[arg(long, value_name = "USER")]
+    zenoh_user: Option<String>,
+    /// File whose first line is the zenoh user's password.
+    #[arg(long, value_name = "FILE", conflicts_with = "zenoh_password_env")]
+    zenoh_password_file: Option<std::path::PathBuf>,
+    /// Environment variable holding the zenoh user's password.
+    #[arg(long, value_name = "VAR")]
+    zenoh_password_env: Option<String>,
+    /// The users a listener accepts: `user:password` lines (a router's, usually).
+    #[arg(long, value_name = "FILE")]
+    zenoh_users_file: Option<std::path::PathBuf>,
+}
+
+impl ZenohSecurityArgs {
+    fn security(&self) -> ts2c_server::zenoh::ZenohSecurity {
+        ts2c_server::zenoh::ZenohSecurity {
+            tls_ca: self.zenoh_tls_ca.clone(),
+            tls_cert: self.zenoh_tls_cert.clone(),
+            tls_key: self.zenoh_tls_key.clone(),
+            mtls: self.zenoh_mtls,
+            user: self.zenoh_user.clone(),
+            password_file: self.zenoh_password_file.clone(),
+            password_env: self.zenoh_password_env.clone(),
+            users_file: self.zenoh_users_file.clone(),
+        }
+    }
 }
 
 impl RoleArgs {
@@ -97,13 +144,15 @@ pub(crate) struct RouterArgs {
     /// then `--connect` here only.
     #[arg(long, value_name = "ENDPOINT", required = true)]
     listen: Vec<String>,
+    #[command(flatten)]
+    security: ZenohSecurityArgs,
 }
 
 /// Runs a zenoh router until SIGINT/SIGTERM: roles on several hosts dial it
 /// (one endpoint each) instead of dialing each other, and it forwards their keys.
 pub(crate) fn router(args: &RouterArgs) -> anyhow::Result<()> {
     cli::runtime()?.block_on(async {
-        let router = ts2c_server::zenoh::open_router(&args.listen)
+        let router = ts2c_server::zenoh::open_router(&args.listen, &args.security.security())
             .await
             .with_context(|| format!("opening the zenoh router on {:?}", args.listen))?;
         eprintln!(
@@ -123,18 +172,40 @@ pub(crate) fn router(args: &RouterArgs) -> anyhow::Result<()> {
 pub(crate) struct WorkerArgs {
     #[command(flatten)]
     role: RoleArgs,
-    /// This worker's number among the run's `workers` (sets its id `worker-N-...` and its seeds).
-    #[arg(long, default_value_t = 0)]
-    index: usize,
+    /// This worker's number among the run's `workers` (sets its id `worker-N-...` and its
+    /// seeds), or `auto`: the learner grants a free slot (replicas of one command line,
+    /// `docker compose up --scale worker=N`; with every slot taken it waits as a spare).
+    #[arg(long, default_value = "0", value_name = "N|auto")]
+    index: WorkerIndex,
+}
+
+/// A worker's slot: given, or granted by the learner.
+#[derive(Clone, Copy, Debug)]
+enum WorkerIndex {
+    Given(usize),
+    Auto,
+}
+
+impl std::str::FromStr for WorkerIndex {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s == "auto" {
+            return Ok(Self::Auto);
+        }
+        s.parse()
+            .map(Self::Given)
+            .map_err(|_| format!("{s:?} is neither a slot number nor `auto`"))
+    }
 }
 
 async fn session(role: &RoleArgs) -> anyhow::Result<zenoh::Session> {
     if !role.router.is_empty() {
-        return ts2c_server::zenoh::open_client(&role.router)
+        return ts2c_server::zenoh::open_client(&role.router, &role.security.security())
             .await
             .with_context(|| format!("reaching the zenoh router at {:?}", role.router));
     }
-    ts2c_server::zenoh::open_session(&role.listen, &role.connect)
+    ts2c_server::zenoh::open_peer(&role.listen, &role.connect, &role.security.security())
         .await
         .with_context(|| {
             format!(
@@ -303,18 +374,35 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
 
 pub(crate) fn worker(args: &WorkerArgs) -> anyhow::Result<()> {
     let cfg = args.role.load()?;
-    anyhow::ensure!(
-        args.index < cfg.workers,
-        "--index {} but the run has workers = {}",
-        args.index,
-        cfg.workers
-    );
+    if let WorkerIndex::Given(index) = args.index {
+        anyhow::ensure!(
+            index < cfg.workers,
+            "--index {index} but the run has workers = {}",
+            cfg.workers
+        );
+    }
     cli::runtime()?.block_on(async {
         let session = session(&args.role).await?;
+        let index = match args.index {
+            WorkerIndex::Given(index) => index,
+            WorkerIndex::Auto => {
+                let granted = tokio::select! {
+                    g = ts2c_server::run::slots::claim_slot(&session, &cfg) => {
+                        g.context("asking the learner for a worker slot")?
+                    }
+                    () = cli::shutdown_signal() => None,
+                };
+                let Some(index) = granted else {
+                    eprintln!("[ts2c worker] stopped before a slot was free (the run finished, or a signal)");
+                    let _ = session.close().await;
+                    return anyhow::Ok(());
+                };
+                index
+            }
+        };
         eprintln!(
-            "[ts2c worker] run {} worker {} on zenoh ({})",
+            "[ts2c worker] run {} worker {index} on zenoh ({})",
             cfg.name,
-            args.index,
             args.role.joined()
         );
         let (stop_metrics, stopped) = stop_signal();
@@ -324,7 +412,7 @@ pub(crate) fn worker(args: &WorkerArgs) -> anyhow::Result<()> {
             learner: None,
         };
         serve_metrics(&session, &cfg, sources, &stopped, "worker").await?;
-        let task = assembly::start_worker(&session, &cfg, args.index);
+        let task = assembly::start_worker(&session, &cfg, index);
         let abort = task.abort_handle();
         let done = tokio::select! {
             r = joined(task) => r.context("worker")?,

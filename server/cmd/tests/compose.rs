@@ -1,6 +1,7 @@
 //! `docker compose up` for real: the image built `FROM scratch` by
-//! `deploy/stage` (no registry), the learner, the arbiter and a worker as
-//! containers, a short Pendulum run to its end; then the learner killed
+//! `deploy/stage` (no registry), the learner, the arbiter and two workers
+//! (`--scale worker=2`, each granted its slot by the learner) as containers,
+//! a short Pendulum run to its end; then the learner killed
 //! (`docker kill`) and started again and the worker cut off the network for
 //! 20 s, with every step stored exactly once.
 //!
@@ -130,12 +131,22 @@ impl Stack {
         run(&mut self.command(args))
     }
 
-    /// The container id of `service`.
-    fn container(&self, service: &str) -> String {
+    /// The container ids of `service` (one per replica).
+    fn containers(&self, service: &str) -> Vec<String> {
         let out = self.compose(&["ps", "-q", service]);
-        let id = String::from_utf8_lossy(&out.stdout).trim().to_string();
-        assert!(!id.is_empty(), "no container for {service}");
-        id
+        let ids: Vec<String> = String::from_utf8_lossy(&out.stdout)
+            .split_whitespace()
+            .map(String::from)
+            .collect();
+        assert!(!ids.is_empty(), "no container for {service}");
+        ids
+    }
+
+    /// The container id of `service`, which has one replica.
+    fn container(&self, service: &str) -> String {
+        let ids = self.containers(service);
+        assert_eq!(ids.len(), 1, "{service} has {} replicas", ids.len());
+        ids[0].clone()
     }
 
     fn logs(&self) -> String {
@@ -145,14 +156,18 @@ impl Stack {
 
     /// Waits for `service`'s container to exit; returns its exit code.
     fn wait(&self, service: &str, limit: Duration) -> i64 {
-        let id = self.container(service);
+        self.wait_for(&self.container(service), service, limit)
+    }
+
+    /// Waits for container `id` of `service` to exit; returns its exit code.
+    fn wait_for(&self, id: &str, service: &str, limit: Duration) -> i64 {
         let start = Instant::now();
         loop {
             let out = run(Command::new("docker").args([
                 "inspect",
                 "-f",
                 "{{.State.Status}} {{.State.ExitCode}} {{.RestartCount}}",
-                &id,
+                id,
             ]));
             let state = String::from_utf8_lossy(&out.stdout).trim().to_string();
             let mut parts = state.split(' ');
@@ -186,11 +201,12 @@ impl Drop for Stack {
     }
 }
 
-/// A short Pendulum TS2C run: 2000 steps, warmup 500, small nets.
-fn config(name: &str, total_steps: u64) -> String {
+/// A short Pendulum TS2C run of `workers` workers: warmup 500, small nets.
+fn config(name: &str, total_steps: u64, workers: usize) -> String {
     format!(
         r#"
 name = "{name}"
+workers = {workers}
 task = "pendulum"
 teacher = "pendulum-mediocre"
 total_steps = {total_steps}
@@ -249,19 +265,27 @@ fn report(stack: &Stack, name: &str) -> serde_json::Value {
 }
 
 #[test]
-fn compose_up_trains_a_pendulum_run_in_three_containers() {
+fn compose_up_trains_a_pendulum_run_with_two_scaled_workers() {
     let Some(tool) = compose_or_skip() else {
         return;
     };
     let name = "compose-up";
     let total = 2000;
-    let stack = Stack::new(tool, name, &config(name, total));
+    let stack = Stack::new(tool, name, &config(name, total, 2));
     let started = Instant::now();
-    stack.compose(&["up", "-d", "--no-build"]);
+    stack.compose(&["up", "-d", "--no-build", "--scale", "worker=2"]);
     let code = stack.wait("learner", Duration::from_secs(600));
     assert_eq!(code, 0, "the learner failed\n{}", stack.logs());
-    assert_eq!(stack.wait("worker", Duration::from_secs(60)), 0);
+    let workers = stack.containers("worker");
+    assert_eq!(workers.len(), 2);
+    for id in &workers {
+        assert_eq!(stack.wait_for(id, "worker", Duration::from_secs(60)), 0);
+    }
     assert_eq!(stack.wait("arbiter", Duration::from_secs(60)), 0);
+    let logs = stack.logs();
+    for slot in ["worker 0 on zenoh", "worker 1 on zenoh"] {
+        assert!(logs.contains(slot), "no replica ran as {slot}\n{logs}");
+    }
     let report = report(&stack, name);
     eprintln!(
         "compose run of {total} steps in {:.1} s: {report}",
@@ -277,7 +301,7 @@ fn a_killed_learner_and_a_cut_off_worker_lose_and_duplicate_nothing() {
     };
     let name = "compose-faults";
     let total = 4000;
-    let stack = Stack::new(tool, name, &config(name, total));
+    let stack = Stack::new(tool, name, &config(name, total, 1));
     let started = Instant::now();
     stack.compose(&["up", "-d", "--no-build"]);
     let csv = stack.run_dir(name).join("metrics.csv");

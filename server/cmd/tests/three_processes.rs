@@ -536,15 +536,80 @@ fn a_learner_killed_at_ten_random_points_loses_no_acknowledged_transition() {
 #[test]
 fn three_processes_meet_at_a_zenoh_router() {
     let tmp = tempfile::tempdir().unwrap();
-    let config = write_config(tmp.path(), "routed", 1200);
     let router_at = format!(
         "tcp/127.0.0.1:{}",
         ts2c_server::zenoh::free_loopback_port().unwrap()
     );
+    run_through_router(tmp.path(), "routed", &router_at, &[], &[]);
+}
+
+/// As between hosts: the router takes TLS links only, checks each role's
+/// client certificate (mTLS) against the CA and its zenoh user and password
+/// (a users file); the roles check the router's certificate. All of it is
+/// zenoh's own (its `tls/` links and `usrpwd`), set from the flags. What it
+/// refuses is in `tests/tests/zenoh_security.rs`.
+#[test]
+fn three_processes_meet_at_a_tls_router_that_checks_certificates_and_users() {
+    use ts2c_tests::certs::{TestCa, write};
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let ca = TestCa::new("ts2c zenoh CA");
+    let (router_cert, router_key) = ca.leaf(&["127.0.0.1", "localhost"], 2100);
+    let (role_cert, role_key) = ca.leaf(&["ts2c-role"], 2100);
+    let path = |name: &str, bytes: &[u8]| write(dir, name, bytes).display().to_string();
+    let ca = path("ca.pem", &ca.pem());
+    let users = path("users", b"role:s3cret\n");
+    let password = path("password", b"s3cret\n");
+    let (router_cert, router_key) = (
+        path("router.pem", &router_cert),
+        path("router.key", &router_key),
+    );
+    let (role_cert, role_key) = (path("role.pem", &role_cert), path("role.key", &role_key));
+    let router_flags = [
+        "--zenoh-tls-ca",
+        &ca,
+        "--zenoh-tls-cert",
+        &router_cert,
+        "--zenoh-tls-key",
+        &router_key,
+        "--zenoh-mtls",
+        "--zenoh-users-file",
+        &users,
+    ];
+    let role_flags = [
+        "--zenoh-tls-ca",
+        &ca,
+        "--zenoh-tls-cert",
+        &role_cert,
+        "--zenoh-tls-key",
+        &role_key,
+        "--zenoh-mtls",
+        "--zenoh-user",
+        "role",
+        "--zenoh-password-file",
+        &password,
+    ];
+    let router_at = format!(
+        "tls/127.0.0.1:{}",
+        ts2c_server::zenoh::free_loopback_port().unwrap()
+    );
+    run_through_router(dir, "routed-tls", &router_at, &router_flags, &role_flags);
+}
+
+/// Starts the three roles dialing only `router_at` (each with `role_flags`),
+/// checks that they wait for it, starts the router (with `router_flags`) and
+/// checks that the run finishes with its steps stored once.
+fn run_through_router(
+    dir: &Path,
+    name: &str,
+    router_at: &str,
+    router_flags: &[&str],
+    role_flags: &[&str],
+) {
+    let config = write_config(dir, name, 1200);
     let bin = env!("CARGO_BIN_EXE_ts2c");
-    let only_router = ["--router", router_at.as_str()];
-    let start =
-        |role: &str| RoleProcess::start(bin, role, &args(role, &config, &only_router), tmp.path());
+    let role_args = [&["--router", router_at][..], role_flags].concat();
+    let start = |role: &str| RoleProcess::start(bin, role, &args(role, &config, &role_args), dir);
     let (mut l, mut a, mut w) = (start("learner"), start("arbiter"), start("worker"));
     std::thread::sleep(Duration::from_millis(1500));
     for role in [&mut l, &mut a, &mut w] {
@@ -555,19 +620,19 @@ fn three_processes_meet_at_a_zenoh_router() {
             role.output()
         );
     }
-    let mut router = RoleProcess::start(
-        bin,
-        "router",
-        &["router".into(), "--listen".into(), router_at.clone()],
-        tmp.path(),
-    );
+    let router_args: Vec<String> = ["router", "--listen", router_at]
+        .iter()
+        .chain(router_flags)
+        .map(ToString::to_string)
+        .collect();
+    let mut router = RoleProcess::start(bin, "router", &router_args, dir);
     let worker_out = w.expect_success(Duration::from_secs(240));
     let report = l.expect_success(Duration::from_secs(60));
     a.expect_success(Duration::from_secs(30));
     assert_eq!(field(&worker_out, "steps"), 1200.0);
     assert_eq!(field(&report, "env_steps"), 1200.0);
     assert!(field(&worker_out, "policy_version") > 0.0);
-    assert_run_dir_complete(&tmp.path().join("runs").join("routed"), 2);
+    assert_run_dir_complete(&dir.join("runs").join(name), 2);
     router.terminate();
     router.expect_success(Duration::from_secs(30));
     let (_, err) = router.output();
@@ -585,9 +650,10 @@ fn mount_tmpfs(dir: &Path, kib: u64) -> Option<()> {
     out.status.success().then_some(())
 }
 
-fn remount_tmpfs(dir: &Path, kib: u64) {
+/// Mounts the tmpfs at `dir` again with `options` (`size=...k`, `ro`).
+fn remount_tmpfs(dir: &Path, options: &str) {
     let out = std::process::Command::new("mount")
-        .args(["-o", &format!("remount,size={kib}k")])
+        .args(["-o", &format!("remount,{options}")])
         .arg(dir)
         .output()
         .expect("mount");
@@ -650,7 +716,7 @@ fn a_full_disk_stops_the_learner_with_the_error_and_a_restart_finishes_the_run()
         start.elapsed().as_secs_f64(),
         err.lines().last().unwrap_or_default()
     );
-    remount_tmpfs(&dir, 65536);
+    remount_tmpfs(&dir, "size=65536k");
     let mut l2 = learner(&config, &ep, tmp.path(), "learner-2");
     let worker_out = w.expect_success(Duration::from_secs(240));
     let report = l2.expect_success(Duration::from_secs(60));
@@ -661,4 +727,152 @@ fn a_full_disk_stops_the_learner_with_the_error_and_a_restart_finishes_the_run()
         1600.0,
         "every step stored once across the full disk"
     );
+}
+
+/// The fault found by injection: with a read-only run directory the learner
+/// stopped at once, the arbiter only at its first checkpoint (60 s) and the
+/// worker after waiting for it (120 s). Now each role checks at its start that
+/// it can write its checkpoints: learner and arbiter stop at once, naming the
+/// directory (the worker writes nothing; it waits for its peers as after any
+/// peer's restart). Needs root (mount); elsewhere it says so and passes.
+#[test]
+fn a_read_only_run_directory_stops_the_learner_and_the_arbiter_at_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = write_config(tmp.path(), "read-only", 1600);
+    let dir = tmp.path().join("runs/read-only");
+    if mount_tmpfs(&dir, 1024).is_none() {
+        eprintln!("skipped: cannot mount a tmpfs here (needs root)");
+        return;
+    }
+    let _mounted = Mounted(dir.clone());
+    remount_tmpfs(&dir, "ro");
+    let ep = endpoints();
+    let start = Instant::now();
+    let mut roles = [
+        learner(&config, &ep, tmp.path(), "learner"),
+        arbiter(&config, &ep, tmp.path()),
+    ];
+    for role in &mut roles {
+        let status = loop {
+            if let Some(status) = role.child.try_wait().unwrap() {
+                break status;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(30),
+                "a role did not notice the read-only run directory:\n{}",
+                role.output().1
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let (_, err) = role.output();
+        assert!(!status.success(), "{err}");
+        assert!(err.contains("Read-only file system"), "{err}");
+        assert!(err.contains("runs/read-only/checkpoints/"), "{err}");
+        eprintln!(
+            "stopped {:.2} s after the start: {}",
+            start.elapsed().as_secs_f64(),
+            err.lines().last().unwrap_or_default()
+        );
+    }
+}
+
+/// `docker compose up --scale worker=N` starts N copies of one command line:
+/// workers with `--index auto` ask the learner for a slot. Two slots, three
+/// workers: two run and the third waits as a spare; a running one killed,
+/// the spare takes its slot up with the rest of that slot's share, and the
+/// run finishes with its steps stored once.
+#[test]
+fn workers_without_a_number_take_free_slots_and_a_spare_replaces_a_dead_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = write_config(tmp.path(), "auto-slots", 2400);
+    let ep = endpoints();
+    let start = |role: &str, name: &str, extra: &[&str]| {
+        let extra = [&["--set", "workers=2"][..], extra].concat();
+        RoleProcess::start(
+            env!("CARGO_BIN_EXE_ts2c"),
+            name,
+            &args(role, &config, &extra),
+            tmp.path(),
+        )
+    };
+    let mut l = start("learner", "learner", &["--listen", &ep.learner]);
+    let mut a = start(
+        "arbiter",
+        "arbiter",
+        &["--listen", &ep.arbiter, "--connect", &ep.learner],
+    );
+    let auto = [
+        "--index",
+        "auto",
+        "--connect",
+        &ep.learner,
+        "--connect",
+        &ep.arbiter,
+    ];
+    let mut workers: Vec<RoleProcess> = (0..3)
+        .map(|i| start("worker", &format!("worker-{i}"), &auto))
+        .collect();
+    // A worker's first line names the slot it was granted.
+    let slot_of = |w: &RoleProcess| -> Option<usize> {
+        w.output().1.lines().find_map(|line| {
+            let (_, rest) = line.split_once("] run auto-slots worker ")?;
+            rest.split_whitespace().next()?.parse().ok()
+        })
+    };
+    let csv = tmp.path().join("runs/auto-slots/metrics.csv");
+    let began = Instant::now();
+    let slots = loop {
+        let slots: Vec<Option<usize>> = workers.iter().map(slot_of).collect();
+        let evaluated = std::fs::read_to_string(&csv).map_or(0, |c| c.lines().count()) >= 2;
+        if evaluated && slots.iter().flatten().count() == 2 {
+            break slots;
+        }
+        assert!(
+            began.elapsed() < Duration::from_secs(120),
+            "slots {slots:?}, evaluated {evaluated}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut granted: Vec<usize> = slots.iter().flatten().copied().collect();
+    granted.sort_unstable();
+    assert_eq!(granted, [0, 1], "two slots, one each");
+    let spare = slots.iter().position(Option::is_none).expect("a spare");
+    assert!(
+        workers[spare].child.try_wait().unwrap().is_none(),
+        "the spare waits"
+    );
+    let victim = slots.iter().position(|s| *s == Some(0)).expect("slot 0");
+    workers[victim].child.kill().unwrap();
+    workers[victim].child.wait().unwrap();
+    let killed_at = Instant::now();
+    while slot_of(&workers[spare]).is_none() {
+        assert!(
+            killed_at.elapsed() < Duration::from_secs(30),
+            "the spare never took the dead worker's slot:\n{}",
+            workers[spare].output().1
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    eprintln!(
+        "the spare took slot 0 {:.2} s after its worker was killed",
+        killed_at.elapsed().as_secs_f64()
+    );
+    assert_eq!(slot_of(&workers[spare]), Some(0));
+    let mut steps = 0.0;
+    for (i, w) in workers.iter_mut().enumerate() {
+        if i != victim {
+            steps += field(&w.expect_success(Duration::from_secs(240)), "steps");
+        }
+    }
+    let report = l.expect_success(Duration::from_secs(60));
+    a.expect_success(Duration::from_secs(30));
+    let stored = field(&report, "env_steps");
+    eprintln!("stored {stored}; the two workers left ran {steps} steps");
+    // As with a restarted worker: what the dead one published but was not yet
+    // stored may be stepped again by its successor (at most 4 batches of 2 envs).
+    assert!(
+        (2400.0..=2408.0).contains(&stored),
+        "{stored} stored for 2400 steps"
+    );
+    assert_run_dir_complete(&tmp.path().join("runs").join("auto-slots"), 3);
 }

@@ -184,6 +184,20 @@ fn file_sum(path: &Path, name: &str) -> Result<FileSum> {
     })
 }
 
+/// Checks at a role's start that it can write its checkpoints into `dir` (a
+/// probe file, written, synced and removed), so that a read-only or full run
+/// directory stops the role at once instead of at its first checkpoint.
+///
+/// # Errors
+/// [`ServiceError::Io`] naming the probe when `dir` cannot be created or written.
+pub fn check_writable(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| ServiceError::io(dir, e))?;
+    let probe = dir.join(".write-check");
+    std::fs::write(&probe, b"ts2c").map_err(|e| ServiceError::io(&probe, e))?;
+    sync_file(&probe)?;
+    std::fs::remove_file(&probe).map_err(|e| ServiceError::io(&probe, e))
+}
+
 /// Flushes a file or a directory (its entries: renames) to disk.
 fn sync_file(path: &Path) -> Result<()> {
     std::fs::File::open(path)

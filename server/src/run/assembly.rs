@@ -13,7 +13,7 @@ use super::learner::STORED_QUEUE;
 use super::recorder::{Progress, check_fresh_run_dir};
 use crate::error::{Result, ServiceError};
 use crate::grpc::{self, Services};
-use crate::roles::checkpoint::RoleCheckpoint;
+use crate::roles::checkpoint::{self, RoleCheckpoint};
 use crate::roles::learner::Learner;
 use crate::roles::worker::WorkerCounters;
 use crate::service::{
@@ -57,6 +57,7 @@ pub fn start_arbiter(
 ) -> Result<ArbiterRole> {
     let mut arbiter = cfg.arbiter()?;
     let dir = cfg.arbiter_checkpoint_dir();
+    checkpoint::check_writable(&dir)?;
     if resume && arbiter.restore_if_present(&dir)? {
         let c = arbiter.counters();
         progress(Progress::Line(&format!(
@@ -92,6 +93,7 @@ pub fn start_learner(
 ) -> Result<LearnerRole> {
     let mut learner = cfg.learner()?;
     let dir = cfg.learner_checkpoint_dir();
+    checkpoint::check_writable(&dir)?;
     let restored = resume && learner.restore_if_present(&dir)?;
     let (mut journal, replayed) =
         AckJournal::open(&dir, &cfg.name, learner_limits(learner.config()))?;

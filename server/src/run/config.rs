@@ -514,9 +514,40 @@ pub fn worker_slot(index: usize) -> String {
     format!("worker-{index}-")
 }
 
+/// Transitions in `stored_by_worker` (the learner's count per worker id) from
+/// worker slot `index`, every incarnation together.
+pub fn stored_from_slot<'a>(
+    stored_by_worker: impl IntoIterator<Item = (&'a String, &'a u64)>,
+    index: usize,
+) -> u64 {
+    let slot = worker_slot(index);
+    stored_by_worker
+        .into_iter()
+        .filter(|(id, _)| id.starts_with(&slot))
+        .map(|(_, n)| n)
+        .sum()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_slot_counts_its_own_incarnations_only() {
+        let stored = [
+            ("worker-1-00000000aa", 300),
+            ("worker-1-00000000bb", 20),
+            ("worker-10-00000000aa", 5_000),
+            ("worker-0-00000000aa", 7),
+            ("python-client", 11),
+        ]
+        .into_iter()
+        .map(|(id, n)| (id.to_string(), n))
+        .collect::<std::collections::HashMap<String, u64>>();
+        assert_eq!(stored_from_slot(&stored, 1), 320);
+        assert_eq!(stored_from_slot(&stored, 10), 5_000);
+        assert_eq!(stored_from_slot(&stored, 2), 0);
+    }
 
     #[test]
     fn the_student_starts_learning_when_warmup_ends_unless_told_otherwise() {

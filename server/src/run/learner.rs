@@ -10,6 +10,7 @@ use tokio::sync::mpsc;
 use ts2c_proto::v1 as pb;
 
 use super::config::TrainConfig;
+use super::slots::{SlotLedger, answer_claim};
 use crate::error::Result;
 use crate::roles::transition::OwnedTransition;
 use crate::service::LearnerHandle;
@@ -46,6 +47,17 @@ pub async fn serve_learner(
         .declare_queryable(keys.policy())
         .await
         .map_err(transport("declaring the policy queryable"))?;
+    let slot_claims = session
+        .declare_queryable(keys.slot_claims())
+        .await
+        .map_err(transport("declaring the worker slot queryable"))?;
+    let slot_tokens = session
+        .liveliness()
+        .declare_subscriber(keys.slot_tokens())
+        .history(true)
+        .await
+        .map_err(transport("watching the workers' slot tokens"))?;
+    let mut ledger = SlotLedger::new(cfg.workers);
     // Stores and acks batches in arrival order on a task of its own, so that a
     // held ack (back-pressure) never delays the status or policy replies.
     let store = {
@@ -77,6 +89,22 @@ pub async fn serve_learner(
             query = policy_queries.recv_async() => {
                 let Ok(query) = query else { break Ok(()) };
                 answer_policy(&handle, &query).await;
+            }
+            query = slot_claims.recv_async() => {
+                let Ok(query) = query else { break Ok(()) };
+                match handle.status().await {
+                    Ok(status) => answer_claim(&mut ledger, &query, &status.stored_by_worker, cfg).await,
+                    Err(e) => {
+                        let _ = query.reply_err(e.to_reply()).await;
+                    }
+                }
+            }
+            token = slot_tokens.recv_async() => {
+                let Ok(token) = token else { break Ok(()) };
+                if let Some((index, holder)) = keys.parse_slot_token(token.key_expr().as_str()) {
+                    let alive = token.kind() == zenoh::sample::SampleKind::Put;
+                    ledger.token(index, &holder, alive);
+                }
             }
             _ = ticker.tick() => {
                 if let Err(e) = tick.run(session, &handle, &keys, cfg).await {
@@ -190,12 +218,7 @@ impl SlotWatch {
         let now = std::time::Instant::now();
         let share = cfg.worker_steps();
         for (index, (last, since)) in self.seen.iter_mut().enumerate() {
-            let slot = super::config::worker_slot(index);
-            let stored: u64 = stored_by_worker
-                .iter()
-                .filter(|(id, _)| id.starts_with(&slot))
-                .map(|(_, n)| n)
-                .sum();
+            let stored = super::config::stored_from_slot(stored_by_worker, index);
             if stored != *last {
                 (*last, *since) = (stored, now);
                 if self.given_up[index] > 0 {
@@ -218,8 +241,8 @@ impl SlotWatch {
                     share,
                     away_s = away.as_secs(),
                     "worker slot {index} has stored nothing for {} s ({stored} of its {share} \
-                     steps); the run waits for it (start `ts2c worker --index {index}`, or set \
-                     on_missing_worker = \"finish\")",
+                     steps); the run waits for it (start `ts2c worker --index {index}` or \
+                     `--index auto`, or set on_missing_worker = \"finish\")",
                     away.as_secs()
                 ),
                 super::config::MissingWorker::Finish => {

@@ -18,6 +18,7 @@ pub mod prometheus;
 pub mod recorder;
 pub mod remote_envs;
 pub mod report;
+pub mod slots;
 pub mod worker;
 
 pub use config::{Method, MissingWorker, Task, TrainConfig};

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use ts2c_proto::v1 as pb;
 
-use super::config::{ARBITER_TIMEOUT, TrainConfig, worker_slot};
+use super::config::{ARBITER_TIMEOUT, TrainConfig, stored_from_slot};
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::DecideQuery;
 use crate::roles::worker::{StepOutput, Worker, WorkerCounters};
@@ -42,6 +42,8 @@ pub async fn run_worker(
     cfg: &TrainConfig,
     index: usize,
 ) -> Result<WorkerCounters> {
+    // Held while the worker runs: the learner sees the slot taken (and free when we die).
+    let _slot = super::slots::hold_slot(session, cfg, index).await?;
     let mut run = WorkerRun::start(session, cfg, index).await?;
     // A restarted worker (a resumed run, a crash) takes only the rest of its slot's share.
     let stored = run.stored_from_slot(index).await?;
@@ -54,30 +56,14 @@ pub async fn run_worker(
         );
     }
     while run.counters.steps < budget {
-        if run.learner_finished() {
-            tracing::info!(
-                steps = run.counters.steps,
-                "the learner has the run's steps; stopping"
-            );
+        if let Some(why) = run.told_to_stop(index) {
+            tracing::info!(steps = run.counters.steps, "{why}; stopping");
             return run.report_done().await;
         }
         run.step().await?;
     }
     run.complete_last().await?;
     run.report_done().await
-}
-
-/// Transitions in `stored_by_worker` from worker slot `index`, every incarnation.
-fn stored_from_slot(
-    stored_by_worker: &std::collections::HashMap<String, u64>,
-    index: usize,
-) -> u64 {
-    let slot = worker_slot(index);
-    stored_by_worker
-        .iter()
-        .filter(|(id, _)| id.starts_with(&slot))
-        .map(|(_, n)| n)
-        .sum()
 }
 
 /// A worker with its keys, subscriptions and outbox.
@@ -148,10 +134,17 @@ impl<'a> WorkerRun<'a> {
         Ok(stored_from_slot(&stats.stored_by_worker, index))
     }
 
-    /// Whether the learner has published that the run is finished.
-    fn learner_finished(&self) -> bool {
-        matches!(self.status.try_recv(), Ok(Some(sample))
-            if decode::<pb::LearnerStats>(&sample, "LearnerStats").is_ok_and(|s| s.finished))
+    /// Why the learner's newest status stops this worker, if it does: the run
+    /// is finished, or slot `index`'s share is stored already (another worker
+    /// ran as this slot too: a spare that took it up while this one was cut off).
+    fn told_to_stop(&self, index: usize) -> Option<&'static str> {
+        let sample = self.status.try_recv().ok()??;
+        let stats = decode::<pb::LearnerStats>(&sample, "LearnerStats").ok()?;
+        if stats.finished {
+            return Some("the learner has the run's steps");
+        }
+        (stored_from_slot(&stats.stored_by_worker, index) >= self.cfg.worker_steps())
+            .then_some("the learner has this slot's share (another worker ran as it too)")
     }
 
     /// One step of the whole batch: decide, step, publish, take a new policy.
@@ -266,27 +259,5 @@ impl<'a> WorkerRun<'a> {
                 Err(e) => return Err(e),
             }
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_slot_counts_its_own_incarnations_only() {
-        let stored = [
-            ("worker-1-00000000aa", 300),
-            ("worker-1-00000000bb", 20),
-            ("worker-10-00000000aa", 5_000),
-            ("worker-0-00000000aa", 7),
-            ("python-client", 11),
-        ]
-        .into_iter()
-        .map(|(id, n)| (id.to_string(), n))
-        .collect();
-        assert_eq!(stored_from_slot(&stored, 1), 320);
-        assert_eq!(stored_from_slot(&stored, 10), 5_000);
-        assert_eq!(stored_from_slot(&stored, 2), 0);
     }
 }

@@ -10,6 +10,8 @@
 //! | `ts2c/<run>/metrics` | workers, remote env sessions, recorder | `Metrics` |
 //! | `ts2c/<run>/status/learner` | learner, every 100 ms | `LearnerStats` |
 //! | `ts2c/<run>/eval` | recorder of a remote task: the evaluation it waits for | `EvalDue` |
+//! | `ts2c/<run>/slots/claim` | learner (queryable): a free worker slot | `ClaimWorkerSlot` -> `WorkerSlot` |
+//! | `ts2c/<run>/slots/live/<index>/<holder>` | each worker (liveliness token) while it runs as slot `index` | none |
 
 /// The zenoh keys of one run.
 #[derive(Clone, Debug)]
@@ -57,5 +59,23 @@ impl Keys {
     /// The evaluation a remote task's recorder waits for from the env sessions.
     pub fn eval(&self) -> String {
         format!("ts2c/{}/eval", self.run)
+    }
+    /// The learner's queryable handing out worker slots.
+    pub fn slot_claims(&self) -> String {
+        format!("ts2c/{}/slots/claim", self.run)
+    }
+    /// Every worker's liveliness token.
+    pub fn slot_tokens(&self) -> String {
+        format!("ts2c/{}/slots/live/**", self.run)
+    }
+    /// The liveliness token of `holder` running as worker slot `index`.
+    pub fn slot_token(&self, index: usize, holder: &str) -> String {
+        format!("ts2c/{}/slots/live/{index}/{holder}", self.run)
+    }
+    /// The slot index and holder of a [`Keys::slot_token`] key, if it is one of this run's.
+    pub fn parse_slot_token(&self, key: &str) -> Option<(usize, String)> {
+        let rest = key.strip_prefix(&format!("ts2c/{}/slots/live/", self.run))?;
+        let (index, holder) = rest.split_once('/')?;
+        Some((index.parse().ok()?, holder.to_string()))
     }
 }

@@ -1,8 +1,10 @@
 //! zenoh sessions as every role opens them: peer mode, multicast and gossip
 //! scouting off, only the explicit endpoints given (`tcp/127.0.0.1:PORT`);
 //! and the router (`ts2c router`) that roles on several hosts may all dial
-//! instead of dialing each other, since peers do not relay.
+//! instead of dialing each other, since peers do not relay. Between hosts the
+//! links take TLS and zenoh's user/password ([`ZenohSecurity`]).
 
+use super::security::ZenohSecurity;
 use crate::error::{Result, ServiceError};
 
 /// A peer-mode session config with multicast scouting off, listening on and
@@ -26,13 +28,28 @@ pub fn session_config(listen: &[String], connect: &[String]) -> Result<zenoh::Co
     Ok(config)
 }
 
+/// [`session_config`] with the TLS and authentication of `security`.
+///
+/// # Errors
+/// As [`session_config`]; the security's errors (a file that cannot be read).
+pub fn secured_config(
+    listen: &[String],
+    connect: &[String],
+    security: &ZenohSecurity,
+) -> Result<zenoh::Config> {
+    let mut config = session_config(listen, connect)?;
+    security.apply(&mut config)?;
+    security.warn_if_open(listen, connect);
+    Ok(config)
+}
+
 /// A router-mode config with multicast scouting off, listening on `listen`:
 /// it forwards every key between the sessions that connect to it.
 ///
 /// # Errors
-/// [`ServiceError::Transport`] when an endpoint is malformed.
-pub fn router_config(listen: &[String]) -> Result<zenoh::Config> {
-    let mut config = session_config(listen, &[])?;
+/// [`ServiceError::Transport`] when an endpoint is malformed; the security's errors.
+pub fn router_config(listen: &[String], security: &ZenohSecurity) -> Result<zenoh::Config> {
+    let mut config = secured_config(listen, &[], security)?;
     config
         .insert_json5("mode", "\"router\"")
         .map_err(|e| ServiceError::Transport(format!("zenoh config mode = router: {e}")))?;
@@ -43,9 +60,9 @@ pub fn router_config(listen: &[String]) -> Result<zenoh::Config> {
 /// session of the run through them (peers would expect to dial each other).
 ///
 /// # Errors
-/// [`ServiceError::Transport`] when an endpoint is malformed.
-pub fn client_config(routers: &[String]) -> Result<zenoh::Config> {
-    let mut config = session_config(&[], routers)?;
+/// [`ServiceError::Transport`] when an endpoint is malformed; the security's errors.
+pub fn client_config(routers: &[String], security: &ZenohSecurity) -> Result<zenoh::Config> {
+    let mut config = secured_config(&[], routers, security)?;
     // A client waits for its router (retrying 1 s, doubling to 4 s) rather than failing
     // when it starts first, as a role started beside the router often does.
     for (key, value) in [("mode", "\"client\""), ("connect/timeout_ms", "-1")] {
@@ -59,9 +76,9 @@ pub fn client_config(routers: &[String]) -> Result<zenoh::Config> {
 /// Opens a client session of [`client_config`]; waits until a router answers.
 ///
 /// # Errors
-/// [`ServiceError::Transport`] when an endpoint is malformed.
-pub async fn open_client(routers: &[String]) -> Result<zenoh::Session> {
-    zenoh::open(client_config(routers)?)
+/// [`ServiceError::Transport`] when an endpoint is malformed; the security's errors.
+pub async fn open_client(routers: &[String], security: &ZenohSecurity) -> Result<zenoh::Session> {
+    zenoh::open(client_config(routers, security)?)
         .await
         .map_err(|e| ServiceError::Transport(format!("opening zenoh client session: {e}")))
 }
@@ -69,14 +86,15 @@ pub async fn open_client(routers: &[String]) -> Result<zenoh::Session> {
 /// Opens a router with [`router_config`].
 ///
 /// # Errors
-/// [`ServiceError::Transport`] when it cannot be opened (e.g. the port is taken).
-pub async fn open_router(listen: &[String]) -> Result<zenoh::Session> {
+/// [`ServiceError::Transport`] when it cannot be opened (e.g. the port is taken);
+/// the security's errors.
+pub async fn open_router(listen: &[String], security: &ZenohSecurity) -> Result<zenoh::Session> {
     if listen.is_empty() {
         return Err(ServiceError::InvalidArgument(
             "a router listens somewhere: give --listen tcp/HOST:PORT".into(),
         ));
     }
-    zenoh::open(router_config(listen)?)
+    zenoh::open(router_config(listen, security)?)
         .await
         .map_err(|e| ServiceError::Transport(format!("opening zenoh router: {e}")))
 }
@@ -86,7 +104,20 @@ pub async fn open_router(listen: &[String]) -> Result<zenoh::Session> {
 /// # Errors
 /// [`ServiceError::Transport`] when the session cannot be opened (e.g. the port is taken).
 pub async fn open_session(listen: &[String], connect: &[String]) -> Result<zenoh::Session> {
-    let config = session_config(listen, connect)?;
+    open_peer(listen, connect, &ZenohSecurity::default()).await
+}
+
+/// Opens a peer session with [`secured_config`].
+///
+/// # Errors
+/// [`ServiceError::Transport`] when the session cannot be opened (e.g. the port is
+/// taken); the security's errors.
+pub async fn open_peer(
+    listen: &[String],
+    connect: &[String],
+    security: &ZenohSecurity,
+) -> Result<zenoh::Session> {
+    let config = secured_config(listen, connect, security)?;
     zenoh::open(config)
         .await
         .map_err(|e| ServiceError::Transport(format!("opening zenoh session: {e}")))

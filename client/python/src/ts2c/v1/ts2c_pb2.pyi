@@ -290,6 +290,18 @@ class Metrics(_message.Message):
     kind: str
     def __init__(self, run_id: _Optional[str] = ..., source: _Optional[str] = ..., step: _Optional[int] = ..., values: _Optional[_Mapping[str, float]] = ..., kind: _Optional[str] = ...) -> None: ...
 
+class ClaimWorkerSlot(_message.Message):
+    __slots__ = ("holder",)
+    HOLDER_FIELD_NUMBER: _ClassVar[int]
+    holder: str
+    def __init__(self, holder: _Optional[str] = ...) -> None: ...
+
+class WorkerSlot(_message.Message):
+    __slots__ = ("index",)
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    index: int
+    def __init__(self, index: _Optional[int] = ...) -> None: ...
+
 class EnvOpen(_message.Message):
     __slots__ = ("run_id", "session", "num_envs", "mode")
     RUN_ID_FIELD_NUMBER: _ClassVar[int]
