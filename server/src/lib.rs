@@ -34,6 +34,7 @@ pub mod roles;
 pub mod run;
 pub mod service;
 pub mod stop;
+pub mod web;
 pub mod wire;
 pub mod zenoh;
 

@@ -45,6 +45,8 @@ enum Command {
     Worker(roles::WorkerArgs),
     /// Run a zenoh router the roles of a run on several hosts all dial (one endpoint each).
     Router(roles::RouterArgs),
+    /// Serve a web page that joins a run: a live view of one env and a dashboard of its curves.
+    Web(roles::WebArgs),
     /// Run an external teacher that dials into an arbiter (`ts2c teacher serve`), or train one (`ts2c teacher train`).
     Teacher(teacher::TeacherArgs),
 }
@@ -74,6 +76,7 @@ fn run() -> anyhow::Result<ExitCode> {
         Command::Learner(args) => roles::learner(&args)?,
         Command::Worker(args) => roles::worker(&args)?,
         Command::Router(args) => roles::router(&args)?,
+        Command::Web(args) => roles::web(&args)?,
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -167,6 +167,43 @@ pub(crate) fn router(args: &RouterArgs) -> anyhow::Result<()> {
     })
 }
 
+/// Arguments of `ts2c web`.
+#[derive(Args)]
+pub(crate) struct WebArgs {
+    #[command(flatten)]
+    role: RoleArgs,
+    /// Address of the page (loopback by default; plain HTTP).
+    #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8080")]
+    listen: std::net::SocketAddr,
+}
+
+/// Serves the web page of a run until SIGINT/SIGTERM.
+pub(crate) fn web(args: &WebArgs) -> anyhow::Result<()> {
+    let cfg = args.role.config.load()?;
+    cli::runtime()?.block_on(async {
+        let session = session(&args.role).await?;
+        let (listener, local) = ts2c_server::web::bind(args.listen)
+            .await
+            .context("binding the web page's address")?;
+        eprintln!(
+            "[ts2c web] run {} on http://{local}/ (zenoh: {})",
+            cfg.name,
+            args.role.joined()
+        );
+        let (stop_all, stop) = stop_signal();
+        let served = tokio::spawn({
+            let (session, cfg) = (session.clone(), cfg.clone());
+            async move { ts2c_server::web::serve_web(&session, &cfg, listener, stop).await }
+        });
+        cli::shutdown_signal().await;
+        stop_all.stop();
+        joined(served).await.context("web page")?;
+        let _ = session.close().await;
+        eprintln!("[ts2c web] stopped");
+        anyhow::Ok(())
+    })
+}
+
 /// Arguments of `ts2c worker`.
 #[derive(Args)]
 pub(crate) struct WorkerArgs {

@@ -29,6 +29,8 @@ fn the_python_package_passes_its_tests_against_this_server() {
             "-p",
             "no:cacheprovider",
             "client/python/tests",
+            // The browser's tests need Chromium: server/cmd/tests/browser.rs runs them.
+            "--ignore=client/python/tests/browser",
         ])
         .env("TS2C_BIN", env!("CARGO_BIN_EXE_ts2c"))
         .current_dir(&root)

@@ -163,20 +163,38 @@ pub struct TokenCheck {
     token: Option<BearerToken>,
 }
 
+impl TokenCheck {
+    /// Whether a token is required at all.
+    pub fn required(&self) -> bool {
+        self.token.is_some()
+    }
+
+    /// Checks an `authorization` header value (`Bearer <token>`), in constant
+    /// time: `Err` says why it is refused (the same words on every transport).
+    ///
+    /// # Errors
+    /// The refusal's message: no header, or a wrong token.
+    pub fn check(&self, authorization: Option<&[u8]>) -> Result<(), &'static str> {
+        let Some(want) = &self.token else {
+            return Ok(());
+        };
+        let Some(got) = authorization else {
+            return Err("this server requires a bearer token (authorization: Bearer <token>)");
+        };
+        if bool::from(got.ct_eq(&want.0)) {
+            Ok(())
+        } else {
+            Err("wrong bearer token")
+        }
+    }
+}
+
 impl Interceptor for TokenCheck {
     fn call(&mut self, req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
-        let Some(want) = &self.token else {
-            return Ok(req);
-        };
-        let Some(got) = req.metadata().get("authorization") else {
-            return Err(tonic::Status::unauthenticated(
-                "this server requires a bearer token (authorization: Bearer <token>)",
-            ));
-        };
-        if bool::from(got.as_bytes().ct_eq(&want.0)) {
-            Ok(req)
-        } else {
-            Err(tonic::Status::unauthenticated("wrong bearer token"))
+        let header = req.metadata().get("authorization").map(|v| v.as_bytes());
+        match self.check(header) {
+            Ok(()) => Ok(req),
+            Err(why) => Err(tonic::Status::unauthenticated(why)),
         }
     }
 }

@@ -75,6 +75,40 @@ impl WorkerEnv {
         }
     }
 
+    /// Env `i` as a live viewer draws it: the fields of a scene message
+    /// (docs/web.md), the road too when `road`.
+    pub fn view(&self, i: usize, road: bool) -> serde_json::Map<String, serde_json::Value> {
+        let mut view = serde_json::Map::new();
+        let mut put = |k: &str, v: serde_json::Value| {
+            view.insert(k.to_string(), v);
+        };
+        match self {
+            Self::Pendulum(p) => {
+                let [theta, theta_dot] = p.state(i);
+                put("task", "pendulum".into());
+                put("angle", ts2c_sim::pendulum::angle_normalize(theta).into());
+                put("angular_velocity", theta_dot.into());
+            }
+            Self::Driving(env, _) => {
+                let scene = env.scene(i);
+                let info = env.last_info(i);
+                let poses = ts2c_sim::driving::PosesView::of(
+                    scene,
+                    info.crash_vehicle || info.crash_object,
+                );
+                put("task", "driving".into());
+                let road = road.then(|| ts2c_sim::driving::RoadView::of(&scene.map));
+                put("road", serde_json::to_value(road).unwrap_or_default());
+                put("ego", serde_json::to_value(&poses.ego).unwrap_or_default());
+                put(
+                    "bodies",
+                    serde_json::to_value(&poses.bodies).unwrap_or_default(),
+                );
+            }
+        }
+        view
+    }
+
     /// Env `i` began a new episode: its rule teacher starts afresh.
     pub fn episode_started(&mut self, i: usize) {
         if let Self::Driving(_, teachers) = self
@@ -283,6 +317,8 @@ pub struct StepOutput {
     pub transitions: Vec<OwnedTransition>,
     /// Episodes that ended this step.
     pub episodes: Vec<EpisodeStats>,
+    /// The envs whose episodes those were, in the same order.
+    pub ended: Vec<usize>,
     /// The step's env steps, split for the counters.
     pub steps: StepTally,
 }
@@ -359,6 +395,11 @@ impl Worker {
     /// Envs in the batch.
     pub fn num_envs(&self) -> usize {
         self.streams.num_envs()
+    }
+
+    /// Env `i` as a live viewer draws it (see [`WorkerEnv::view`]).
+    pub fn env_view(&self, i: usize, road: bool) -> serde_json::Map<String, serde_json::Value> {
+        self.env.view(i, road)
     }
 
     /// Version of the local policy.
@@ -458,6 +499,7 @@ impl Worker {
             );
             if let Some(episode) = ended {
                 output.episodes.push(episode);
+                output.ended.push(i);
                 self.env.episode_started(i);
             }
         }

@@ -225,6 +225,31 @@ pub async fn start_metrics(
     super::prometheus::start_metrics(addr, session, sources, stop).await
 }
 
+/// Serves the web page of run `cfg` (see [`crate::web`]) on `addr` until `stop`;
+/// returns the bound address.
+///
+/// # Errors
+/// [`ServiceError::InvalidArgument`] for an address that does not parse;
+/// [`ServiceError::Transport`] when it cannot be bound.
+pub async fn start_web(
+    addr: &str,
+    session: &zenoh::Session,
+    cfg: &TrainConfig,
+    stop: &Stop,
+) -> Result<SocketAddr> {
+    let addr: SocketAddr = addr
+        .parse()
+        .map_err(|e| ServiceError::InvalidArgument(format!("web address {addr:?}: {e}")))?;
+    let (listener, local) = crate::web::bind(addr).await?;
+    let (session, cfg, stop) = (session.clone(), cfg.clone(), stop.clone());
+    tokio::spawn(async move {
+        if let Err(e) = crate::web::serve_web(&session, &cfg, listener, stop).await {
+            tracing::warn!(error = %e, "the web page stopped");
+        }
+    });
+    Ok(local)
+}
+
 /// Waits for the loop of `role`, which ends only when told to stop: when it
 /// ends first, it failed (a full disk, a failed update); why, as an error.
 pub async fn stopped_early(task: &mut RoleTask, role: &str) -> ServiceError {

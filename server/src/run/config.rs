@@ -160,6 +160,9 @@ pub struct TrainConfig {
     /// Address of the Prometheus `/metrics` endpoint (e.g. `127.0.0.1:9464`); empty: none.
     /// Default empty.
     pub metrics: String,
+    /// Address of the web page (`ts2c web`: live view and dashboard, e.g.
+    /// `127.0.0.1:8080`) the embedded run serves too; empty: none. Default empty.
+    pub web: String,
     /// How long the arbiter waits for an external teacher's answer (ms). Default 50.
     pub teacher_deadline_ms: u64,
     /// Action that drives when the external teacher is late or gone, e.g. `[0.0, -1.0]`
@@ -221,6 +224,7 @@ impl Default for TrainConfig {
             grpc: "127.0.0.1:50051".into(),
             security: crate::grpc::SecurityConfig::default(),
             metrics: String::new(),
+            web: String::new(),
             teacher_deadline_ms: 50,
             teacher_fallback: Vec::new(),
             human_teacher: false,

@@ -72,6 +72,12 @@ pub async fn train(
             "metrics on http://{local}/metrics"
         )));
     }
+    if !cfg.web.is_empty() {
+        let local = assembly::start_web(&cfg.web, &session, cfg, &stop).await?;
+        progress(Progress::Line(&format!(
+            "web page on http://{local}/ (live view, dashboard)"
+        )));
+    }
     let workers: Vec<_> = (0..cfg.workers)
         .map(|i| assembly::start_worker(&session, cfg, i))
         .collect();

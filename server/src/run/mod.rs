@@ -18,6 +18,7 @@ pub mod prometheus;
 pub mod recorder;
 pub mod remote_envs;
 pub mod report;
+pub mod scene_feed;
 pub mod slots;
 pub mod worker;
 

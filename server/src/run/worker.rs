@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 use ts2c_proto::v1 as pb;
 
 use super::config::{ARBITER_TIMEOUT, TrainConfig, stored_from_slot};
+use super::scene_feed::SceneFeed;
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::DecideQuery;
 use crate::roles::worker::{StepOutput, Worker, WorkerCounters};
@@ -79,6 +80,7 @@ struct WorkerRun<'a> {
     policies: LatestSubscriber,
     status: LatestSubscriber,
     counters: WorkerCounters,
+    scenes: SceneFeed,
 }
 
 impl<'a> WorkerRun<'a> {
@@ -99,6 +101,7 @@ impl<'a> WorkerRun<'a> {
         )?;
         let source = worker.worker_id().to_string();
         let acks = subscribe_all(session, &keys.acks(&source), SAMPLE_QUEUE).await?;
+        let scenes = SceneFeed::start(session, &keys, index, worker.num_envs()).await?;
         let resend_after = Duration::from_secs_f64(cfg.resend_after_s.max(0.001));
         Ok(Self {
             decide: DecideClient::new(session.clone(), &cfg.name, ARBITER_TIMEOUT),
@@ -115,6 +118,7 @@ impl<'a> WorkerRun<'a> {
             acks,
             policies,
             status,
+            scenes,
         })
     }
 
@@ -160,6 +164,16 @@ impl<'a> WorkerRun<'a> {
         );
         self.counters.note_steps(&out.steps);
         self.publish(&out).await?;
+        self.scenes
+            .publish(
+                self.session,
+                &self.worker,
+                &query,
+                &outcome.decisions,
+                outcome.thresholds,
+                &out.ended,
+            )
+            .await?;
         self.take_new_policy();
         self.outbox
             .drain_to(self.session, &self.acks, MAX_UNACKED_BATCHES)

@@ -12,6 +12,8 @@
 //! | `ts2c/<run>/eval` | recorder of a remote task: the evaluation it waits for | `EvalDue` |
 //! | `ts2c/<run>/slots/claim` | learner (queryable): a free worker slot | `ClaimWorkerSlot` -> `WorkerSlot` |
 //! | `ts2c/<run>/slots/live/<index>/<holder>` | each worker (liveliness token) while it runs as slot `index` | none |
+//! | `ts2c/<run>/watch/<index>/<env>/<viewer>` | a live viewer (liveliness token) while it watches that env | none |
+//! | `ts2c/<run>/scene/<index>/<env>` | worker `index`, each step, only while watched | JSON scene (docs/web.md) |
 
 /// The zenoh keys of one run.
 #[derive(Clone, Debug)]
@@ -71,6 +73,26 @@ impl Keys {
     /// The liveliness token of `holder` running as worker slot `index`.
     pub fn slot_token(&self, index: usize, holder: &str) -> String {
         format!("ts2c/{}/slots/live/{index}/{holder}", self.run)
+    }
+    /// The viewers' tokens on worker `index`'s envs.
+    pub fn watch_tokens(&self, index: usize) -> String {
+        format!("ts2c/{}/watch/{index}/**", self.run)
+    }
+    /// The token of `viewer` watching env `env` of worker `index`.
+    pub fn watch_token(&self, index: usize, env: usize, viewer: &str) -> String {
+        format!("ts2c/{}/watch/{index}/{env}/{viewer}", self.run)
+    }
+    /// Worker, env and viewer of a [`Keys::watch_token`] key, if it is one of this run's.
+    pub fn parse_watch_token(&self, key: &str) -> Option<(usize, usize, String)> {
+        let rest = key.strip_prefix(&format!("ts2c/{}/watch/", self.run))?;
+        let mut parts = rest.splitn(3, '/');
+        let index = parts.next()?.parse().ok()?;
+        let env = parts.next()?.parse().ok()?;
+        Some((index, env, parts.next()?.to_string()))
+    }
+    /// The scenes of env `env` of worker `index`, for its viewers.
+    pub fn scene(&self, index: usize, env: usize) -> String {
+        format!("ts2c/{}/scene/{index}/{env}", self.run)
     }
     /// The slot index and holder of a [`Keys::slot_token`] key, if it is one of this run's.
     pub fn parse_slot_token(&self, key: &str) -> Option<(usize, String)> {

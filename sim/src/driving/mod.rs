@@ -1,6 +1,7 @@
 //! Top-down driving scenes on rapier2d, shaped like MetaDrive: procedural maps,
 //! IDM traffic and obstacles, a 259-value lidar observation, reward and cost,
-//! rule-based teachers, evaluation, rendering and a speed benchmark.
+//! rule-based teachers, evaluation, rendering, geometry for live viewers and a
+//! speed benchmark.
 //!
 //! Central types: [`Map`] (a seeded route with exact lane-frame projection),
 //! [`Scene`] (the saveable world: map, agents, rapier bodies), [`DrivingEnv`]
@@ -17,6 +18,7 @@ pub mod obs;
 pub mod render;
 pub mod scene;
 pub mod teacher;
+pub mod view;
 
 pub use bench::{BenchReport, bench};
 pub use env::{DrivingConfig, DrivingEnv, DrivingInfo, RewardConfig};
@@ -29,6 +31,7 @@ pub use render::{
 };
 pub use scene::{Agent, AgentId, AgentKind, Lidar, Scene, TrafficConfig, VehicleConfig};
 pub use teacher::{RuleTeacher, Teacher};
+pub use view::{BodyView, EgoView, PosesView, RoadView};
 
 /// Time of one env step (s).
 pub const STEP_DT: f32 = 0.1;

@@ -1,0 +1,157 @@
+"""The page of `ts2c web` in a real browser: headless Chromium (Debian's
+`chromium`) driven by Playwright, against `ts2c train --set web=...` on
+loopback. A Pendulum run: the live view draws the pendulum with the arbiter's
+decision, the dashboard fills as evaluations arrive. A driving run: the road
+and the cars are drawn. A run with a token: the page asks for it, and the API
+refuses without it. Screenshots land in `TS2C_SCREENSHOTS` when set (the
+README's come from `TS2C_SCREENSHOTS=docs/images`).
+
+Skipped, saying why, without Playwright or Chromium, unless
+`TS2C_REQUIRE_BROWSER=1` (as `.ci/run` sets once it has installed them)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from conftest import Server, free_port
+
+SMALL = {"eval_every": 400, "eval_episodes": 1, "final_eval_episodes": 1}
+
+
+def chromium() -> str:
+    """The system Chromium, or a skip (a failure under TS2C_REQUIRE_BROWSER=1)."""
+    path = os.environ.get("TS2C_CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
+    required = os.environ.get("TS2C_REQUIRE_BROWSER") == "1"
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        if required:
+            pytest.fail("TS2C_REQUIRE_BROWSER=1 but Playwright is not installed (pip install ./client/python[browser])")
+        pytest.skip("no Playwright: pip install ./client/python[browser]")
+    if path is None:
+        if required:
+            pytest.fail("TS2C_REQUIRE_BROWSER=1 but no chromium on PATH")
+        pytest.skip("no Chromium (apt-get install chromium)")
+    return path
+
+
+@pytest.fixture
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    path = chromium()
+    with sync_playwright() as p:
+        # Root (as in CI containers) cannot use Chromium's sandbox.
+        b = p.chromium.launch(executable_path=path, args=["--no-sandbox"])
+        yield b
+        b.close()
+
+
+def shot(page, name: str, tmp_path: Path) -> None:
+    folder = Path(os.environ.get("TS2C_SCREENSHOTS", tmp_path))
+    folder.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(folder / name), full_page=True)
+
+
+def web_server(tmp_path: Path, name: str, settings: dict | None = None, config: str | None = None):
+    port = free_port()
+    extra = {"web": f"127.0.0.1:{port}", **SMALL, **(settings or {})}
+    kwargs = {"config": config} if config else {}
+    return Server(tmp_path, name, extra, **kwargs), f"http://127.0.0.1:{port}"
+
+
+def frames(page) -> int:
+    return int(page.eval_on_selector("#live", "e => e.dataset.frames || 0"))
+
+
+def points(page, chart: str) -> int:
+    return int(page.eval_on_selector(f"#chart-{chart}", "e => e.dataset.points || 0"))
+
+
+def test_the_live_view_and_the_dashboard_of_a_pendulum_run(browser, tmp_path):
+    server, url = web_server(tmp_path, "web-pendulum")
+    try:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(url)
+        page.wait_for_function("Number(document.querySelector('#live').dataset.frames || 0) > 20", timeout=60_000)
+        assert page.inner_text("#status") == "live"
+        assert page.eval_on_selector("#live", "e => e.dataset.task") == "pendulum"
+        scene = page.evaluate("window.ts2c.lastScene")
+        assert scene["task"] == "pendulum" and scene["worker"] == 0 and scene["env"] == 0
+        decision = scene["decision"]
+        assert decision["branch"] in ("warmup", "student", "value_gap", "uncertainty")
+        assert len(decision["student_action"]) == 1 and len(decision["teacher_action"]) == 1
+        # Past warmup (2000 steps) with evaluations every 400: every chart has points.
+        page.wait_for_function(
+            "window.ts2c.dashboard && window.ts2c.dashboard.evals.length >= 3"
+            " && window.ts2c.dashboard.learner && window.ts2c.dashboard.learner.updates > 0",
+            timeout=120_000,
+        )
+        page.wait_for_timeout(2500)
+        for chart in ("test-reward", "train-cost", "takeover", "alpha", "losses"):
+            assert points(page, chart) > 0, chart
+        dashboard = page.evaluate("window.ts2c.dashboard")
+        assert dashboard["teacher_reward"] is not None, "the teacher's score is on the chart"
+        shot(page, "web-pendulum.png", tmp_path)
+        # A closed page stops its feed; a new one gets the scenes again.
+        page.close()
+        again = browser.new_page()
+        again.goto(url)
+        again.wait_for_function("Number(document.querySelector('#live').dataset.frames || 0) > 5", timeout=30_000)
+    finally:
+        server.stop()
+
+
+def test_the_live_view_draws_the_road_and_the_cars_of_a_driving_run(browser, tmp_path):
+    small_nets = {"sac.hidden": "[32]", "ensemble.hidden": "[32]", "eval_every": 1_000_000}
+    server, url = web_server(tmp_path, "web-driving", small_nets, config="deploy/configs/driving-ts2c.toml")
+    try:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(url)
+        page.wait_for_function("Number(document.querySelector('#live').dataset.frames || 0) > 20", timeout=60_000)
+        assert page.eval_on_selector("#live", "e => e.dataset.task") == "driving"
+        scene = page.evaluate("window.ts2c.lastScene")
+        assert {"ego", "bodies", "decision"} <= set(scene)
+        assert len(scene["decision"]["teacher_action"]) == 2
+        # The road came with the first scene and is drawn: the canvas is not all grass.
+        colours = page.evaluate(
+            """() => {
+                const c = document.querySelector('#live');
+                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+                const seen = new Set();
+                for (let i = 0; i < d.length; i += 4 * 97) seen.add(d[i] >> 4 << 8 | d[i + 1] >> 4 << 4 | d[i + 2] >> 4);
+                return seen.size;
+            }"""
+        )
+        assert colours > 4, f"{colours} colours drawn"
+        shot(page, "web-driving.png", tmp_path)
+    finally:
+        server.stop()
+
+
+def test_a_run_with_a_token_asks_for_it(browser, tmp_path):
+    token = tmp_path / "token"
+    token.write_text("s3cret\n")
+    server, url = web_server(tmp_path, "web-token", {"security.token_file": str(token)})
+    try:
+        with pytest.raises(urllib.error.HTTPError) as refused:
+            urllib.request.urlopen(f"{url}/api/dashboard", timeout=10)
+        assert refused.value.code == 401
+        run = json.load(urllib.request.urlopen(f"{url}/api/run", timeout=10))
+        assert run["token_required"] is True
+        page = browser.new_page()
+        page.goto(url)
+        page.wait_for_selector("input[type=password]", timeout=30_000)
+        page.fill("input[type=password]", "s3cret")
+        page.keyboard.press("Enter")
+        page.wait_for_function("Number(document.querySelector('#live').dataset.frames || 0) > 5", timeout=60_000)
+        page.wait_for_function("window.ts2c.dashboard && window.ts2c.dashboard.learner", timeout=60_000)
+    finally:
+        server.stop()

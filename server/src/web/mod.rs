@@ -1,0 +1,267 @@
+//! `ts2c web`: a page that joins a run over zenoh for people to look at it:
+//! a live view of one env (the scenes its worker publishes while someone
+//! watches, with the arbiter's decision at each step) and a dashboard of the
+//! run's curves. An HTTP server (axum) with the page's files embedded in the
+//! binary (plain JavaScript, no build step); what it serves is in docs/web.md.
+
+mod dashboard;
+
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::{Query, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+
+use crate::error::{Result, ServiceError};
+use crate::grpc::{GrpcSecurity, TokenCheck};
+use crate::run::TrainConfig;
+use crate::stop::Stop;
+use crate::zenoh::Keys;
+use crate::zenoh::pubsub::transport;
+pub use dashboard::Dashboard;
+
+/// The page's files, served as they are.
+const INDEX_HTML: &str = include_str!("assets/index.html");
+const APP_JS: &str = include_str!("assets/app.js");
+const STYLE_CSS: &str = include_str!("assets/style.css");
+
+/// The fastest a viewer is sent scenes (a worker may step far faster).
+const MAX_SCENE_RATE_HZ: f64 = 30.0;
+
+/// Scenes a viewer's subscriber keeps while the socket sends (the oldest go first).
+const SCENE_QUEUE: usize = 64;
+
+/// What every handler shares.
+struct WebState {
+    session: zenoh::Session,
+    keys: Keys,
+    run: serde_json::Value,
+    token: TokenCheck,
+    dashboard: Arc<Mutex<Dashboard>>,
+}
+
+/// Serves the page for run `cfg` on `listener` until `stop`: its dashboard
+/// fills from the run's zenoh keys (and its `metrics.csv`, when this host has it).
+///
+/// # Errors
+/// [`ServiceError::Transport`] when a zenoh key cannot be declared or the
+/// server fails; the security's errors when its token cannot be read.
+pub async fn serve_web(
+    session: &zenoh::Session,
+    cfg: &TrainConfig,
+    listener: tokio::net::TcpListener,
+    stop: Stop,
+) -> Result<()> {
+    let token = GrpcSecurity::load(&cfg.security)?.interceptor();
+    let keys = Keys::new(&cfg.name);
+    let dashboard = Arc::new(Mutex::new(Dashboard::from_run_dir(&cfg.run_dir())));
+    let follow = dashboard::follow(session, &keys, dashboard.clone(), stop.clone()).await?;
+    dashboard::score_teacher(cfg, dashboard.clone());
+    let run = serde_json::json!({
+        "name": cfg.name,
+        "task": cfg.task.name(),
+        "workers": cfg.workers,
+        "num_envs": cfg.num_envs,
+        "config": toml::to_string(cfg).unwrap_or_default(),
+        "token_required": token.required(),
+    });
+    let state = Arc::new(WebState {
+        session: session.clone(),
+        keys,
+        run,
+        token,
+        dashboard,
+    });
+    let app = axum::Router::new()
+        .route(
+            "/",
+            get(|| async { asset("text/html; charset=utf-8", INDEX_HTML) }),
+        )
+        .route(
+            "/app.js",
+            get(|| async { asset("text/javascript", APP_JS) }),
+        )
+        .route("/style.css", get(|| async { asset("text/css", STYLE_CSS) }))
+        .route("/api/run", get(run_info))
+        .route("/api/dashboard", get(dashboard_json))
+        .route("/ws/live", get(live))
+        .with_state(state);
+    let served = axum::serve(listener, app)
+        .with_graceful_shutdown(stop.wait())
+        .await
+        .map_err(|e| ServiceError::Transport(format!("web server: {e}")));
+    follow.abort();
+    served
+}
+
+/// Binds `addr` for [`serve_web`]; warns when it is reachable from other hosts.
+///
+/// # Errors
+/// [`ServiceError::Transport`] when `addr` cannot be bound.
+pub async fn bind(addr: SocketAddr) -> Result<(tokio::net::TcpListener, SocketAddr)> {
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|e| ServiceError::Transport(format!("binding the web address {addr}: {e}")))?;
+    let local = listener
+        .local_addr()
+        .map_err(|e| ServiceError::Transport(e.to_string()))?;
+    if !local.ip().is_loopback() {
+        tracing::warn!(%local, "the web page is reachable from other hosts (plain HTTP)");
+    }
+    Ok((listener, local))
+}
+
+fn asset(content_type: &'static str, body: &'static str) -> Response {
+    ([(header::CONTENT_TYPE, content_type)], body).into_response()
+}
+
+/// The bearer token from the `authorization` header or a `token` parameter
+/// (a browser's WebSocket cannot set headers).
+fn admitted(
+    state: &WebState,
+    headers: &HeaderMap,
+    query_token: Option<&str>,
+) -> Result<(), Response> {
+    let from_query = query_token.map(|t| format!("Bearer {t}"));
+    let header = headers
+        .get(header::AUTHORIZATION)
+        .map(|v| v.as_bytes())
+        .or(from_query.as_deref().map(str::as_bytes));
+    state
+        .token
+        .check(header)
+        .map_err(|why| (StatusCode::UNAUTHORIZED, why).into_response())
+}
+
+/// Open without a token: the page learns from it whether to ask for one.
+async fn run_info(State(state): State<Arc<WebState>>) -> Response {
+    axum::Json(state.run.clone()).into_response()
+}
+
+async fn dashboard_json(State(state): State<Arc<WebState>>, headers: HeaderMap) -> Response {
+    if let Err(refused) = admitted(&state, &headers, None) {
+        return refused;
+    }
+    let json = state
+        .dashboard
+        .lock()
+        .map(|d| d.to_json())
+        .unwrap_or_default();
+    axum::Json(json).into_response()
+}
+
+/// What a viewer asks to watch.
+#[derive(serde::Deserialize)]
+struct LiveParams {
+    #[serde(default)]
+    worker: usize,
+    #[serde(default)]
+    env: usize,
+    token: Option<String>,
+}
+
+async fn live(
+    State(state): State<Arc<WebState>>,
+    headers: HeaderMap,
+    Query(params): Query<LiveParams>,
+    upgrade: WebSocketUpgrade,
+) -> Response {
+    if let Err(refused) = admitted(&state, &headers, params.token.as_deref()) {
+        return refused;
+    }
+    let envs = state.run["num_envs"].as_u64().unwrap_or(0) as usize;
+    let workers = state.run["workers"].as_u64().unwrap_or(0) as usize;
+    if params.worker >= workers || params.env >= envs {
+        let why = format!(
+            "worker {} env {}: the run has {workers} workers of {envs} envs",
+            params.worker, params.env
+        );
+        return (StatusCode::BAD_REQUEST, why).into_response();
+    }
+    upgrade.on_upgrade(move |socket| async move {
+        if let Err(e) = watch(state, socket, params.worker, params.env).await {
+            tracing::debug!(error = %e, "live view ended");
+        }
+    })
+}
+
+/// Holds a watch token on (worker, env) while the socket is open and forwards
+/// the newest scene at most [`MAX_SCENE_RATE_HZ`] times a second; the road
+/// of a scene skipped on the way goes with the next one sent.
+async fn watch(
+    state: Arc<WebState>,
+    mut socket: WebSocket,
+    worker: usize,
+    env: usize,
+) -> Result<()> {
+    let viewer = format!("web-{}", viewer_id());
+    let key = state.keys.scene(worker, env);
+    let scenes = state
+        .session
+        .declare_subscriber(&key)
+        .with(zenoh::handlers::RingChannel::new(SCENE_QUEUE))
+        .await
+        .map_err(transport("subscribing to the scenes"))?;
+    let _token = state
+        .session
+        .liveliness()
+        .declare_token(state.keys.watch_token(worker, env, &viewer))
+        .await
+        .map_err(transport("declaring the viewer's token"))?;
+    let period = Duration::from_secs_f64(1.0 / MAX_SCENE_RATE_HZ);
+    loop {
+        tokio::select! {
+            first = scenes.recv_async() => {
+                let Ok(first) = first else { return Ok(()) };
+                let mut road = None;
+                let mut newest = first;
+                // Skip to the newest, keeping a road on the way.
+                loop {
+                    let scene = serde_json::from_slice::<serde_json::Value>(&newest.payload().to_bytes());
+                    if let Some(r) = scene.as_ref().ok().and_then(|s| s.get("road")).filter(|r| !r.is_null()) {
+                        road = Some(r.clone());
+                    }
+                    match scenes.try_recv() {
+                        Ok(Some(next)) => newest = next,
+                        _ => break,
+                    }
+                }
+                let Ok(mut scene) = serde_json::from_slice::<serde_json::Value>(&newest.payload().to_bytes()) else {
+                    continue;
+                };
+                if let Some(road) = road {
+                    scene["road"] = road;
+                }
+                if socket.send(Message::Text(scene.to_string().into())).await.is_err() {
+                    return Ok(());
+                }
+                tokio::time::sleep(period).await;
+            }
+            message = socket.recv() => {
+                match message {
+                    None | Some(Err(_) | Ok(Message::Close(_))) => return Ok(()),
+                    Some(Ok(_)) => {}
+                }
+            }
+        }
+    }
+}
+
+/// A name for one viewer, unique enough among a run's viewers.
+fn viewer_id() -> String {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    format!(
+        "{}-{:x}-{}",
+        std::process::id(),
+        nanos,
+        NEXT.fetch_add(1, Ordering::Relaxed)
+    )
+}
