@@ -312,3 +312,26 @@ pub fn small_pendulum_run(name: &str, runs_dir: &std::path::Path) -> ts2c_server
         ..ts2c_server::run::TrainConfig::default()
     }
 }
+
+/// Runs `python -m pytest -q -p no:cacheprovider ARGS` from the repository
+/// root with `TS2C_BIN` set to `binary` (the Python tests' server); whether it
+/// passed, and everything it printed.
+///
+/// # Panics
+/// When `python` cannot be started.
+pub fn pytest(python: &std::ffi::OsStr, binary: &str, args: &[&str]) -> (bool, String) {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let out = std::process::Command::new(python)
+        .args(["-m", "pytest", "-q", "-p", "no:cacheprovider"])
+        .args(args)
+        .env("TS2C_BIN", binary)
+        .current_dir(&root)
+        .output()
+        .expect("running pytest");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    (out.status.success(), text)
+}

@@ -4,9 +4,6 @@
 //! and Debian's `chromium`; `.ci/run` installs both and sets
 //! `TS2C_REQUIRE_BROWSER=1`, so CI cannot skip them. Elsewhere they say why they skip.
 
-use std::path::Path;
-use std::process::Command;
-
 #[test]
 fn the_web_page_passes_its_browser_tests_against_this_server() {
     let Some(python) = std::env::var_os("TS2C_PYTHON") else {
@@ -17,26 +14,11 @@ fn the_web_page_passes_its_browser_tests_against_this_server() {
         eprintln!("skipped: set TS2C_PYTHON to a Python with ./client/python[test,browser]");
         return;
     };
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let out = Command::new(python)
-        .args([
-            "-m",
-            "pytest",
-            "-q",
-            "-rs",
-            "-p",
-            "no:cacheprovider",
-            "client/python/tests/browser",
-        ])
-        .env("TS2C_BIN", env!("CARGO_BIN_EXE_ts2c"))
-        .current_dir(&root)
-        .output()
-        .expect("running pytest");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
+    let (passed, text) = ts2c_tests::pytest(
+        &python,
+        env!("CARGO_BIN_EXE_ts2c"),
+        &["-rs", "client/python/tests/browser"],
     );
-    assert!(out.status.success(), "pytest failed:\n{text}");
+    assert!(passed, "pytest failed:\n{text}");
     eprintln!("{text}");
 }

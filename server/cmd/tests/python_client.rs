@@ -5,9 +5,6 @@
 //! (`pip install ./client/python[test]`), named by `TS2C_PYTHON`; `.ci/run`
 //! makes that venv and sets `TS2C_REQUIRE_PYTHON=1`, so CI cannot skip them.
 
-use std::path::Path;
-use std::process::Command;
-
 #[test]
 fn the_python_package_passes_its_tests_against_this_server() {
     let Some(python) = std::env::var_os("TS2C_PYTHON") else {
@@ -20,28 +17,16 @@ fn the_python_package_passes_its_tests_against_this_server() {
         );
         return;
     };
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let out = Command::new(python)
-        .args([
-            "-m",
-            "pytest",
-            "-q",
-            "-p",
-            "no:cacheprovider",
+    let (passed, text) = ts2c_tests::pytest(
+        &python,
+        env!("CARGO_BIN_EXE_ts2c"),
+        &[
             "client/python/tests",
             // The browser's tests need Chromium: server/cmd/tests/browser.rs runs them.
             "--ignore=client/python/tests/browser",
-        ])
-        .env("TS2C_BIN", env!("CARGO_BIN_EXE_ts2c"))
-        .current_dir(&root)
-        .output()
-        .expect("running pytest");
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
+        ],
     );
-    assert!(out.status.success(), "pytest failed:\n{text}");
+    assert!(passed, "pytest failed:\n{text}");
     assert!(
         !text.contains("skipped"),
         "no Python test may skip here:\n{text}"
