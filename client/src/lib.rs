@@ -202,6 +202,52 @@ impl RemoteEnv {
     }
 }
 
+/// One `Teacher.Connect` stream over `channel`, introduced as `name`: each of
+/// the arbiter's queries is answered with `reply(query)` (the whole reply: a
+/// teacher of some envs only abstains for the others), until the arbiter
+/// closes the stream or `stop` resolves.
+///
+/// # Errors
+/// [`ClientError::Status`] when the stream fails.
+///
+/// # Cancel safety
+/// Cancel safe: the arbiter falls back for queries left unanswered.
+pub async fn serve_teacher_stream(
+    channel: Channel,
+    security: &ClientSecurity,
+    name: &str,
+    mut reply: impl FnMut(&pb::TeacherQuery) -> pb::TeacherReply + Send,
+    stop: impl std::future::Future<Output = ()>,
+) -> Result<()> {
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::TeacherReply>(16);
+    tx.send(pb::TeacherReply {
+        name: name.into(),
+        ..pb::TeacherReply::default()
+    })
+    .await
+    .map_err(|_| tonic::Status::internal("reply channel closed"))?;
+    let replies = security.request(tokio_stream::wrappers::ReceiverStream::new(rx))?;
+    let mut queries = TeacherClient::new(channel)
+        .connect(replies)
+        .await?
+        .into_inner();
+    tokio::pin!(stop);
+    loop {
+        tokio::select! {
+            _ = &mut stop => return Ok(()),
+            q = queries.next() => match q {
+                None => return Ok(()),
+                Some(Err(status)) => return Err(status.into()),
+                Some(Ok(q)) => {
+                    if tx.send(reply(&q)).await.is_err() {
+                        return Ok(());
+                    }
+                }
+            },
+        }
+    }
+}
+
 /// An external teacher: answers `[batch, obs_dim]` observations with `[batch, act_dim]` actions.
 pub struct ExternalTeacher<F> {
     name: String,
@@ -241,37 +287,13 @@ where
         channel: Channel,
         stop: impl std::future::Future<Output = ()>,
     ) -> Result<()> {
-        let (tx, rx) = tokio::sync::mpsc::channel::<pb::TeacherReply>(16);
-        tx.send(pb::TeacherReply {
-            query_id: 0,
-            action: Vec::new(),
-            name: self.name.clone(),
-        })
-        .await
-        .map_err(|_| tonic::Status::internal("reply channel closed"))?;
-        let replies = self
-            .security
-            .request(tokio_stream::wrappers::ReceiverStream::new(rx))?;
-        let mut queries = TeacherClient::new(channel)
-            .connect(replies)
-            .await?
-            .into_inner();
-        tokio::pin!(stop);
-        loop {
-            tokio::select! {
-                _ = &mut stop => return Ok(()),
-                q = queries.next() => match q {
-                    None => return Ok(()),
-                    Some(Err(status)) => return Err(status.into()),
-                    Some(Ok(q)) => {
-                        let action = (self.act)(&q.obs, q.batch as usize, q.obs_dim as usize);
-                        if tx.send(pb::TeacherReply { query_id: q.query_id, action, name: String::new() }).await.is_err() {
-                            return Ok(());
-                        }
-                    }
-                },
-            }
-        }
+        let act = &mut self.act;
+        let reply = |q: &pb::TeacherQuery| pb::TeacherReply {
+            query_id: q.query_id,
+            action: act(&q.obs, q.batch as usize, q.obs_dim as usize),
+            ..pb::TeacherReply::default()
+        };
+        serve_teacher_stream(channel, &self.security, &self.name, reply, stop).await
     }
 
     /// Serves `url` until `stop` resolves, reconnecting with exponential backoff

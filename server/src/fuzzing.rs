@@ -79,7 +79,8 @@ pub fn env_request(bytes: &[u8]) {
 /// `Teacher.Connect`: a reply and the check of its action for a batch of 2.
 pub fn teacher_reply(bytes: &[u8]) {
     if let Ok(reply) = pb::TeacherReply::decode(bytes) {
-        let _ = crate::service::teacher_link::valid_answer(&reply.action, 2, LIMITS.act_dim);
+        let answer = crate::service::teacher_link::TeacherAnswer::from_reply(reply);
+        let _ = crate::service::teacher_link::valid_answer(&answer, 2, LIMITS.act_dim);
     }
 }
 

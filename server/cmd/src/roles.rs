@@ -171,29 +171,54 @@ pub(crate) fn router(args: &RouterArgs) -> anyhow::Result<()> {
 #[derive(Args)]
 pub(crate) struct WebArgs {
     #[command(flatten)]
-    role: RoleArgs,
+    config: ConfigArgs,
     /// Address of the page (loopback by default; plain HTTP).
     #[arg(long, value_name = "ADDR", default_value = "127.0.0.1:8080")]
     listen: std::net::SocketAddr,
+    /// zenoh endpoint of a role to connect to, e.g. `tcp/127.0.0.1:7447` (repeatable;
+    /// peers do not relay: the workers whose envs are watched must be reachable).
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// A `ts2c router` to reach the run's roles through, instead of `--connect`.
+    #[arg(long, value_name = "ENDPOINT", conflicts_with = "connect")]
+    router: Vec<String>,
+    /// The arbiter's gRPC (e.g. `http://127.0.0.1:50051`): a person at the page may then
+    /// teach through its `Teacher.Connect` (with the run's `[security]` token).
+    #[arg(long, value_name = "URL")]
+    arbiter: Option<String>,
+    #[command(flatten)]
+    security: ZenohSecurityArgs,
 }
 
 /// Serves the web page of a run until SIGINT/SIGTERM.
 pub(crate) fn web(args: &WebArgs) -> anyhow::Result<()> {
-    let cfg = args.role.config.load()?;
+    let cfg = args.config.load()?;
     cli::runtime()?.block_on(async {
-        let session = session(&args.role).await?;
+        let session = open_zenoh(&[], &args.connect, &args.router, &args.security).await?;
         let (listener, local) = ts2c_server::web::bind(args.listen)
             .await
             .context("binding the web page's address")?;
         eprintln!(
-            "[ts2c web] run {} on http://{local}/ (zenoh: {})",
-            cfg.name,
-            args.role.joined()
+            "[ts2c web] run {} on http://{local}/ (zenoh: connect {:?}, router {:?})",
+            cfg.name, args.connect, args.router
         );
+        let teacher = match &args.arbiter {
+            Some(url) => {
+                let token = cfg.security.token().context("the run's token")?.map(|(t, _)| t);
+                Some(ts2c_server::web::teach::TeacherSlot::Remote {
+                    url: url.clone(),
+                    security: ts2c_client::ClientSecurity {
+                        token,
+                        ..ts2c_client::ClientSecurity::default()
+                    },
+                })
+            }
+            None => None,
+        };
         let (stop_all, stop) = stop_signal();
         let served = tokio::spawn({
             let (session, cfg) = (session.clone(), cfg.clone());
-            async move { ts2c_server::web::serve_web(&session, &cfg, listener, stop).await }
+            async move { ts2c_server::web::serve_web(&session, &cfg, listener, teacher, stop).await }
         });
         cli::shutdown_signal().await;
         stop_all.stop();
@@ -237,18 +262,25 @@ impl std::str::FromStr for WorkerIndex {
 }
 
 async fn session(role: &RoleArgs) -> anyhow::Result<zenoh::Session> {
-    if !role.router.is_empty() {
-        return ts2c_server::zenoh::open_client(&role.router, &role.security.security())
+    open_zenoh(&role.listen, &role.connect, &role.router, &role.security).await
+}
+
+/// A zenoh session: a client of `router` when given, else a peer on `listen` and `connect`.
+async fn open_zenoh(
+    listen: &[String],
+    connect: &[String],
+    router: &[String],
+    security: &ZenohSecurityArgs,
+) -> anyhow::Result<zenoh::Session> {
+    if !router.is_empty() {
+        return ts2c_server::zenoh::open_client(router, &security.security())
             .await
-            .with_context(|| format!("reaching the zenoh router at {:?}", role.router));
+            .with_context(|| format!("reaching the zenoh router at {router:?}"));
     }
-    ts2c_server::zenoh::open_peer(&role.listen, &role.connect, &role.security.security())
+    ts2c_server::zenoh::open_peer(listen, connect, &security.security())
         .await
         .with_context(|| {
-            format!(
-                "opening the zenoh session (listen {:?}, connect {:?})",
-                role.listen, role.connect
-            )
+            format!("opening the zenoh session (listen {listen:?}, connect {connect:?})")
         })
 }
 

@@ -32,6 +32,39 @@ pub struct SecurityConfig {
     pub token_env: Option<String>,
 }
 
+impl SecurityConfig {
+    /// The bearer token (trimmed) and where it came from, when one is
+    /// configured: what servers require and what this run's own clients send.
+    ///
+    /// # Errors
+    /// [`ServiceError::InvalidArgument`] for both a file and a variable, an
+    /// unset variable or a file that is not UTF-8; [`ServiceError::Io`] for a
+    /// file that cannot be read.
+    pub fn token(&self) -> Result<Option<(String, String)>> {
+        match (&self.token_file, &self.token_env) {
+            (None, None) => Ok(None),
+            (Some(file), None) => {
+                let bytes = std::fs::read(file).map_err(|e| ServiceError::io(file, e))?;
+                let text = String::from_utf8(bytes).map_err(|_| {
+                    ServiceError::InvalidArgument(format!("{}: not UTF-8", file.display()))
+                })?;
+                Ok(Some((text.trim().to_string(), file.display().to_string())))
+            }
+            (None, Some(var)) => {
+                let text = std::env::var(var).map_err(|_| {
+                    ServiceError::InvalidArgument(format!(
+                        "security.token_env names {var}, which is not set"
+                    ))
+                })?;
+                Ok(Some((text.trim().to_string(), var.clone())))
+            }
+            (Some(_), Some(_)) => Err(ServiceError::InvalidArgument(
+                "security.token_file and security.token_env: give one".into(),
+            )),
+        }
+    }
+}
+
 /// The security of one gRPC server, loaded: TLS settings and the token.
 #[derive(Clone, Default)]
 pub struct GrpcSecurity {
@@ -81,27 +114,9 @@ impl GrpcSecurity {
                 ));
             }
         };
-        let token = match (&config.token_file, &config.token_env) {
-            (None, None) => None,
-            (Some(file), None) => {
-                let text = String::from_utf8(read(file)?).map_err(|_| {
-                    ServiceError::InvalidArgument(format!("{}: not UTF-8", file.display()))
-                })?;
-                Some(BearerToken::new(text.trim(), &file.display().to_string())?)
-            }
-            (None, Some(var)) => {
-                let text = std::env::var(var).map_err(|_| {
-                    ServiceError::InvalidArgument(format!(
-                        "security.token_env names {var}, which is not set"
-                    ))
-                })?;
-                Some(BearerToken::new(text.trim(), var)?)
-            }
-            (Some(_), Some(_)) => {
-                return Err(ServiceError::InvalidArgument(
-                    "security.token_file and security.token_env: give one".into(),
-                ));
-            }
+        let token = match config.token()? {
+            Some((text, source)) => Some(BearerToken::new(&text, &source)?),
+            None => None,
         };
         Ok(Self { tls, token })
     }

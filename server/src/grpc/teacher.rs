@@ -7,7 +7,7 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 use ts2c_proto::v1 as pb;
 
-use crate::service::{TeacherAsk, TeacherLink};
+use crate::service::{TeacherAnswer, TeacherAsk, TeacherLink};
 use crate::stop::Stop;
 
 /// The `ts2c.v1.Teacher` service.
@@ -30,6 +30,8 @@ fn query(ask: TeacherAsk) -> pb::TeacherQuery {
         batch: ask.batch as u32,
         deadline_ms: ask.deadline.as_millis() as u32,
         obs: ask.obs,
+        worker_id: ask.worker_id,
+        env_id: ask.env_ids,
     }
 }
 
@@ -54,7 +56,10 @@ impl ts2c_proto::v1::teacher_server::Teacher for TeacherGrpc {
                     Ok(reply) if !reply.name.is_empty() && reply.action.is_empty() => {
                         tracing::info!(conn_id, name = %reply.name, "external teacher introduced itself");
                     }
-                    Ok(reply) => link.deliver(conn_id, reply.query_id, reply.action),
+                    Ok(reply) => {
+                        let query_id = reply.query_id;
+                        link.deliver(conn_id, query_id, TeacherAnswer::from_reply(reply));
+                    }
                     Err(status) => {
                         tracing::info!(conn_id, %status, "external teacher stream failed");
                         break;

@@ -108,6 +108,17 @@ pub struct DecideQuery {
     /// the answers: they advance the run's schedule (warmup). Queries from
     /// outside (a client probing what the arbiter would do) leave it false.
     pub env_steps: bool,
+    /// Who asks (a worker or env session id); empty when unknown.
+    pub source: String,
+    /// Per state, its env within `source` (empty when unknown).
+    pub env_ids: Vec<u32>,
+    /// Empty, or per state: its teacher action in `teacher_action` is given;
+    /// the others are the hosted teacher's (an external teacher that answered
+    /// for some states only).
+    pub teacher_given: Vec<bool>,
+    /// Empty, or per state: its teacher action is a person's (the web page),
+    /// which drives warmup as given, without the exploration noise.
+    pub human: Vec<bool>,
 }
 
 /// The answer for one state.
@@ -123,6 +134,8 @@ pub struct ArbiterDecision {
     pub warmup: bool,
     /// The teacher's action came from the fallback.
     pub fallback: bool,
+    /// The teacher's action is a person's.
+    pub human: bool,
 }
 
 impl ArbiterDecision {
@@ -391,7 +404,9 @@ impl Arbiter {
 
     /// `a_t` for every state: given in the query, or from the hosted teacher.
     fn teacher_actions(&mut self, q: &DecideQuery) -> Result<Vec<f32>> {
-        if let Some(t) = &q.teacher_action {
+        if let Some(t) = &q.teacher_action
+            && (q.teacher_given.is_empty() || self.teacher.is_none())
+        {
             return Ok(t.clone());
         }
         let Some(policy) = &self.teacher else {
@@ -407,15 +422,28 @@ impl Arbiter {
             &mut self.rng,
             &mut out,
         );
+        // Where an external teacher answered, its action stands.
+        if let Some(given) = &q.teacher_action {
+            let ad = self.config.act_dim;
+            for (i, _) in q.teacher_given.iter().enumerate().filter(|(_, g)| **g) {
+                out[i * ad..(i + 1) * ad].copy_from_slice(&given[i * ad..(i + 1) * ad]);
+            }
+        }
         Ok(out)
     }
 
     /// Warmup: the teacher drives alone, `clip(a_t + N(0, sigma^2))`.
     fn warmup_decisions(&mut self, q: &DecideQuery, teacher: &[f32]) -> Vec<ArbiterDecision> {
-        let std = self.config.warmup_noise_std;
         teacher
             .chunks(self.config.act_dim)
-            .map(|t| {
+            .enumerate()
+            .map(|(i, t)| {
+                // A person's action drives as given; a program's gets the noise.
+                let std = if q.human.get(i).copied().unwrap_or(false) {
+                    0.0
+                } else {
+                    self.config.warmup_noise_std
+                };
                 let action = t
                     .iter()
                     .map(|a| {
@@ -429,6 +457,7 @@ impl Arbiter {
                     decision: Decision::plain(true, ts2c_core::Branch::Always),
                     warmup: true,
                     fallback: q.fallback,
+                    human: q.human.get(i).copied().unwrap_or(false),
                 }
             })
             .collect()
@@ -457,12 +486,14 @@ impl Arbiter {
             .decisions
             .iter()
             .zip(teacher.chunks(ad).zip(q.student_action.chunks(ad)))
-            .map(|(d, (t, s))| ArbiterDecision {
+            .enumerate()
+            .map(|(i, (d, (t, s)))| ArbiterDecision {
                 action: if d.takeover { t.to_vec() } else { s.to_vec() },
                 teacher_action: t.to_vec(),
                 decision: *d,
                 warmup: false,
                 fallback: q.fallback,
+                human: q.human.get(i).copied().unwrap_or(false),
             })
             .collect())
     }

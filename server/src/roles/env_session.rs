@@ -524,6 +524,7 @@ mod tests {
                     ),
                     warmup: false,
                     fallback: false,
+                    human: false,
                 }
             })
             .collect();

@@ -237,6 +237,7 @@ mod tests {
             ),
             warmup,
             fallback: false,
+            human: false,
         }
     }
 

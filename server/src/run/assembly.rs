@@ -225,8 +225,9 @@ pub async fn start_metrics(
     super::prometheus::start_metrics(addr, session, sources, stop).await
 }
 
-/// Serves the web page of run `cfg` (see [`crate::web`]) on `addr` until `stop`;
-/// returns the bound address.
+/// Serves the web page of run `cfg` (see [`crate::web`]) on `addr` until `stop`,
+/// with the arbiter's external teacher slot when this process hosts it (a
+/// person at the page may teach); returns the bound address.
 ///
 /// # Errors
 /// [`ServiceError::InvalidArgument`] for an address that does not parse;
@@ -235,6 +236,7 @@ pub async fn start_web(
     addr: &str,
     session: &zenoh::Session,
     cfg: &TrainConfig,
+    teacher: Option<crate::web::teach::TeacherSlot>,
     stop: &Stop,
 ) -> Result<SocketAddr> {
     let addr: SocketAddr = addr
@@ -243,7 +245,7 @@ pub async fn start_web(
     let (listener, local) = crate::web::bind(addr).await?;
     let (session, cfg, stop) = (session.clone(), cfg.clone(), stop.clone());
     tokio::spawn(async move {
-        if let Err(e) = crate::web::serve_web(&session, &cfg, listener, stop).await {
+        if let Err(e) = crate::web::serve_web(&session, &cfg, listener, teacher, stop).await {
             tracing::warn!(error = %e, "the web page stopped");
         }
     });

@@ -73,7 +73,12 @@ pub async fn train(
         )));
     }
     if !cfg.web.is_empty() {
-        let local = assembly::start_web(&cfg.web, &session, cfg, &stop).await?;
+        let teacher = arbiter
+            .handle
+            .teacher_link()
+            .cloned()
+            .map(crate::web::teach::TeacherSlot::Local);
+        let local = assembly::start_web(&cfg.web, &session, cfg, teacher, &stop).await?;
         progress(Progress::Line(&format!(
             "web page on http://{local}/ (live view, dashboard)"
         )));

@@ -131,6 +131,7 @@ impl SceneFeed {
                     "eps2": thresholds.map(|t| t.1),
                     "student_action": query.student_action.get(e * ad..(e + 1) * ad),
                     "teacher_action": d.teacher_action,
+                    "human": d.human,
                     "action": d.action,
                 }),
             );

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use tokio::sync::{mpsc, oneshot};
 
-use super::teacher_link::{TeacherCounters, TeacherLink};
+use super::teacher_link::{TeacherAnswer, TeacherAsk, TeacherCounters, TeacherLink};
 use super::thread::{self, QUEUE_DEPTH};
 use super::{Limits, Refusals};
 use crate::error::{Result, ServiceError};
@@ -61,7 +61,7 @@ pub struct ExternalTeacherConfig {
 
 /// Requests the arbiter thread serves.
 enum Job {
-    Decide(DecideQuery, ReplyFn, Lane),
+    Decide(Box<DecideQuery>, ReplyFn, Lane),
     Observe(Vec<OwnedTransition>),
     Checkpoint(PathBuf, oneshot::Sender<Result<()>>),
     Counters(oneshot::Sender<ArbiterCounters>),
@@ -263,7 +263,7 @@ impl ArbiterHandle {
             }
             return;
         }
-        let refused = match self.tx.try_send(Job::Decide(q, reply, Lane::Run)) {
+        let refused = match self.tx.try_send(Job::Decide(Box::new(q), reply, Lane::Run)) {
             Ok(()) => return,
             Err(mpsc::error::TrySendError::Full(job)) => (
                 job,
@@ -316,32 +316,85 @@ impl ArbiterHandle {
         if let Some((link, cfg)) = &self.external
             && self.asks_external(&q)
         {
-            let ad = self.limits.act_dim;
-            q.teacher_action = match link.ask(&q.obs, q.batch, ad, cfg.deadline).await {
-                Some(actions) => Some(actions),
-                None => {
-                    q.fallback = true;
-                    cfg.fallback.as_ref().map(|f| f.repeat(q.batch))
-                }
+            let ask = TeacherAsk {
+                query_id: 0,
+                obs: q.obs.clone(),
+                batch: q.batch,
+                deadline: cfg.deadline,
+                worker_id: q.source.clone(),
+                env_ids: q.env_ids.clone(),
             };
+            let answer = link.ask(ask, self.limits.act_dim).await;
+            self.take_answer(&mut q, answer, cfg);
         }
         let (tx, rx) = oneshot::channel();
         let reply: ReplyFn = Box::new(move |r| {
             let _ = tx.send(r);
         });
-        self.call(Job::Decide(q, reply, lane), rx).await?
+        self.call(Job::Decide(Box::new(q), reply, lane), rx).await?
     }
 }
 
 impl ArbiterHandle {
-    /// Whether `q` goes to the external teacher: it carries no teacher action,
-    /// and a teacher is connected or nobody else can answer.
+    /// Whether `q` goes to the external teacher: one is connected (it answers
+    /// before the teacher that runs with the envs or in the arbiter), or
+    /// nobody else can answer.
     fn asks_external(&self, q: &DecideQuery) -> bool {
-        q.teacher_action.is_none()
-            && self
-                .external
-                .as_ref()
-                .is_some_and(|(link, _)| link.connected() || !self.hosted)
+        self.external.as_ref().is_some_and(|(link, _)| {
+            link.connected() || (q.teacher_action.is_none() && !self.hosted)
+        })
+    }
+
+    /// Puts the external teacher's answer into `q`. Where it abstains (a
+    /// teacher of some envs only), or when it is late or gone, the teacher
+    /// actions the query brought stand, else the hosted teacher's; with
+    /// neither, the fallback drives.
+    fn take_answer(
+        &self,
+        q: &mut DecideQuery,
+        answer: Option<TeacherAnswer>,
+        cfg: &ExternalTeacherConfig,
+    ) {
+        let ad = self.limits.act_dim;
+        let Some(answer) = answer else {
+            // Late or gone: counted as the fallback driving wherever the teacher drives.
+            q.fallback = true;
+            if q.teacher_action.is_none() {
+                q.teacher_action = cfg.fallback.as_ref().map(|f| f.repeat(q.batch));
+            }
+            return;
+        };
+        let answered: Vec<bool> = (0..q.batch).map(|i| answer.answers(i)).collect();
+        if answer.human {
+            q.human.clone_from(&answered);
+        }
+        if answered.iter().all(|a| *a) {
+            q.teacher_action = Some(answer.action);
+            q.teacher_given.clear();
+            return;
+        }
+        match &mut q.teacher_action {
+            // The envs' own teacher answers where the external one abstains.
+            Some(own) => {
+                for (i, _) in answered.iter().enumerate().filter(|(_, a)| **a) {
+                    own[i * ad..(i + 1) * ad].copy_from_slice(&answer.action[i * ad..(i + 1) * ad]);
+                }
+            }
+            // The hosted teacher does (the arbiter thread fills those states).
+            None if self.hosted => {
+                q.teacher_action = Some(answer.action);
+                q.teacher_given = answered;
+            }
+            None => {
+                let fallback = cfg.fallback.clone().unwrap_or_else(|| vec![0.0; ad]);
+                let mut actions = answer.action;
+                for (i, _) in answered.iter().enumerate().filter(|(_, a)| !**a) {
+                    actions[i * ad..(i + 1) * ad].copy_from_slice(&fallback);
+                }
+                q.fallback = true;
+                q.teacher_action = Some(actions);
+            }
+        }
     }
 }
 

@@ -543,6 +543,7 @@ fn untrained(actions: &[f32], act_dim: usize, teacher: bool) -> Vec<ArbiterDecis
             decision: Decision::plain(teacher, branch),
             warmup: false,
             fallback: false,
+            human: false,
         })
         .collect()
 }

@@ -25,7 +25,7 @@ pub use env_sessions::{
 };
 pub use journal::{AckJournal, JOURNAL_FILE, Replayed};
 pub use learner::{LearnerHandle, LearnerStatus, PushAck, limits as learner_limits};
-pub use teacher_link::{TeacherAsk, TeacherCounters, TeacherLink};
+pub use teacher_link::{TeacherAnswer, TeacherAsk, TeacherCounters, TeacherLink};
 pub use thread::QUEUE_DEPTH;
 
 use crate::error::ServiceError;

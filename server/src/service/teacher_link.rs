@@ -24,6 +24,37 @@ pub struct TeacherAsk {
     pub batch: usize,
     /// The answer must arrive within this.
     pub deadline: Duration,
+    /// The worker (or env session) whose states these are.
+    pub worker_id: String,
+    /// Per state, its env within that worker.
+    pub env_ids: Vec<u32>,
+}
+
+/// A teacher's answer: an action per state, or none where it abstains.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TeacherAnswer {
+    /// `[batch, act_dim]`; where it abstains, any finite values.
+    pub action: Vec<f32>,
+    /// Empty (it answers every state), or per state whether it abstains.
+    pub abstain: Vec<bool>,
+    /// The actions are a person's (they drive warmup without noise).
+    pub human: bool,
+}
+
+impl TeacherAnswer {
+    /// The answer a `Teacher.Connect` reply carries.
+    pub fn from_reply(reply: ts2c_proto::v1::TeacherReply) -> Self {
+        Self {
+            action: reply.action,
+            abstain: reply.abstain,
+            human: reply.human,
+        }
+    }
+
+    /// Whether it answers state `i`.
+    pub fn answers(&self, i: usize) -> bool {
+        !self.abstain.get(i).copied().unwrap_or(false)
+    }
 }
 
 /// What the external teacher did, as counted so far.
@@ -59,7 +90,7 @@ struct Tally {
 struct Connection {
     id: u64,
     queries: mpsc::Sender<TeacherAsk>,
-    pending: HashMap<u64, oneshot::Sender<Vec<f32>>>,
+    pending: HashMap<u64, oneshot::Sender<TeacherAnswer>>,
 }
 
 /// The slot an external teacher connects into; shared by the gRPC service and the arbiter.
@@ -89,33 +120,25 @@ impl TeacherLink {
         self.current.lock().map(|c| c.is_some()).unwrap_or(false)
     }
 
-    /// Asks the connected teacher for `[batch, act_dim]` actions for `[batch, obs_dim]`
-    /// observations; `None` when it is absent, late or answers badly.
+    /// Asks the connected teacher for `[batch, act_dim]` actions for the
+    /// states of `ask` (its id and deadline are set here); `None` when it is
+    /// absent, late or answers badly.
     ///
     /// # Cancel safety
     /// Cancelling abandons the query; a late answer is discarded.
-    pub async fn ask(
-        &self,
-        obs: &[f32],
-        batch: usize,
-        act_dim: usize,
-        deadline: Duration,
-    ) -> Option<Vec<f32>> {
+    pub async fn ask(&self, mut ask: TeacherAsk, act_dim: usize) -> Option<TeacherAnswer> {
         let query_id = self.next_id.fetch_add(1, Ordering::Relaxed);
-        let Some(rx) = self.send(TeacherAsk {
-            query_id,
-            obs: obs.to_vec(),
-            batch,
-            deadline,
-        }) else {
+        let (batch, deadline) = (ask.batch, ask.deadline);
+        ask.query_id = query_id;
+        let Some(rx) = self.send(ask) else {
             self.tally.absent.fetch_add(1, Ordering::Relaxed);
             return None;
         };
         match tokio::time::timeout(deadline, rx).await {
-            Ok(Ok(action)) => {
-                if valid_answer(&action, batch, act_dim) {
+            Ok(Ok(answer)) => {
+                if valid_answer(&answer, batch, act_dim) {
                     self.tally.answered.fetch_add(1, Ordering::Relaxed);
-                    Some(action)
+                    Some(answer)
                 } else {
                     self.tally.invalid.fetch_add(1, Ordering::Relaxed);
                     None
@@ -140,7 +163,7 @@ impl TeacherLink {
 
     /// Queues `ask` on the connected teacher's stream; the receiver gets its
     /// answer. `None` when no teacher is connected or its queue is full.
-    fn send(&self, ask: TeacherAsk) -> Option<oneshot::Receiver<Vec<f32>>> {
+    fn send(&self, ask: TeacherAsk) -> Option<oneshot::Receiver<TeacherAnswer>> {
         let mut guard = self.current.lock().ok()?;
         let conn = guard.as_mut()?;
         let (tx, rx) = oneshot::channel();
@@ -167,12 +190,12 @@ impl TeacherLink {
     }
 
     /// Hands connection `conn_id`'s answer to query `query_id` to whoever waits for it.
-    pub fn deliver(&self, conn_id: u64, query_id: u64, action: Vec<f32>) {
+    pub fn deliver(&self, conn_id: u64, query_id: u64, answer: TeacherAnswer) {
         if let Ok(mut guard) = self.current.lock()
             && let Some(conn) = guard.as_mut().filter(|c| c.id == conn_id)
             && let Some(waiter) = conn.pending.remove(&query_id)
         {
-            let _ = waiter.send(action);
+            let _ = waiter.send(answer);
         }
     }
 
@@ -186,7 +209,16 @@ impl TeacherLink {
     }
 }
 
-/// Whether a teacher's answer can drive: `batch * act_dim` finite actions in [-1, 1].
-pub(crate) fn valid_answer(action: &[f32], batch: usize, act_dim: usize) -> bool {
-    action.len() == batch * act_dim && action.iter().all(|a| a.is_finite() && a.abs() <= 1.0)
+/// Whether a teacher's answer can drive: `batch * act_dim` actions, finite
+/// and in [-1, 1] where it answers, and an abstention per state or none.
+pub(crate) fn valid_answer(answer: &TeacherAnswer, batch: usize, act_dim: usize) -> bool {
+    let shaped = answer.action.len() == batch * act_dim
+        && (answer.abstain.is_empty() || answer.abstain.len() == batch);
+    shaped
+        && answer
+            .action
+            .chunks(act_dim.max(1))
+            .enumerate()
+            .filter(|(i, _)| answer.answers(*i))
+            .all(|(_, a)| a.iter().all(|x| x.is_finite() && x.abs() <= 1.0))
 }

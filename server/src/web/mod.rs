@@ -5,6 +5,7 @@
 //! binary (plain JavaScript, no build step); what it serves is in docs/web.md.
 
 mod dashboard;
+pub mod teach;
 
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
@@ -42,10 +43,15 @@ struct WebState {
     run: serde_json::Value,
     token: TokenCheck,
     dashboard: Arc<Mutex<Dashboard>>,
+    /// Where a person's answers go, when the page may teach.
+    teacher: Option<teach::TeacherSlot>,
+    act_dim: usize,
 }
 
 /// Serves the page for run `cfg` on `listener` until `stop`: its dashboard
-/// fills from the run's zenoh keys (and its `metrics.csv`, when this host has it).
+/// fills from the run's zenoh keys (and its `metrics.csv`, when this host has
+/// it); with a `teacher` slot (the arbiter's in this process, or a remote
+/// arbiter's `Teacher.Connect`), a person at the page can teach.
 ///
 /// # Errors
 /// [`ServiceError::Transport`] when a zenoh key cannot be declared or the
@@ -54,6 +60,7 @@ pub async fn serve_web(
     session: &zenoh::Session,
     cfg: &TrainConfig,
     listener: tokio::net::TcpListener,
+    teacher: Option<teach::TeacherSlot>,
     stop: Stop,
 ) -> Result<()> {
     let token = GrpcSecurity::load(&cfg.security)?.interceptor();
@@ -68,6 +75,7 @@ pub async fn serve_web(
         "num_envs": cfg.num_envs,
         "config": toml::to_string(cfg).unwrap_or_default(),
         "token_required": token.required(),
+        "teaching": teacher.is_some(),
     });
     let state = Arc::new(WebState {
         session: session.clone(),
@@ -75,6 +83,8 @@ pub async fn serve_web(
         run,
         token,
         dashboard,
+        teacher,
+        act_dim: cfg.dims().1,
     });
     let app = axum::Router::new()
         .route(
@@ -213,6 +223,7 @@ async fn watch(
         .await
         .map_err(transport("declaring the viewer's token"))?;
     let period = Duration::from_secs_f64(1.0 / MAX_SCENE_RATE_HZ);
+    let mut teaching = Teaching::default();
     loop {
         tokio::select! {
             first = scenes.recv_async() => {
@@ -244,10 +255,99 @@ async fn watch(
             message = socket.recv() => {
                 match message {
                     None | Some(Err(_) | Ok(Message::Close(_))) => return Ok(()),
+                    Some(Ok(Message::Text(text))) => {
+                        if let Some(reply) = teaching.heard(&state, &text, worker, env).await
+                            && socket.send(Message::Text(reply.to_string().into())).await.is_err()
+                        {
+                            return Ok(());
+                        }
+                    }
                     Some(Ok(_)) => {}
                 }
             }
         }
+    }
+}
+
+/// One socket's teaching: the person's newest input and the teacher it feeds.
+#[derive(Default)]
+struct Teaching {
+    input: teach::SharedInput,
+    /// Stops the teacher task while it runs.
+    running: Option<tokio::sync::oneshot::Sender<()>>,
+}
+
+impl Teaching {
+    /// Takes in a message from the page; what to answer, if anything.
+    async fn heard(
+        &mut self,
+        state: &WebState,
+        text: &str,
+        worker: usize,
+        env: usize,
+    ) -> Option<serde_json::Value> {
+        let msg: serde_json::Value = serde_json::from_str(text).ok()?;
+        match msg["type"].as_str()? {
+            "input" => {
+                let value =
+                    |k: &str| msg[k].as_f64().filter(|v| v.is_finite()).unwrap_or(0.0) as f32;
+                if let Ok(mut input) = self.input.lock() {
+                    *input = Some(teach::HumanInput {
+                        steer: value("steer"),
+                        throttle: value("throttle"),
+                        at: std::time::Instant::now(),
+                    });
+                }
+                None
+            }
+            "teach" if msg["on"].as_bool() == Some(true) => {
+                let refuse = |message: String| {
+                    Some(serde_json::json!({"type": "teaching", "on": false, "message": message}))
+                };
+                let Some(slot) = &state.teacher else {
+                    return refuse(
+                        "this page's server has no line to the arbiter: start `ts2c web` with \
+                         --arbiter URL (the arbiter's gRPC), or teach from `ts2c train --set web=...`"
+                            .into(),
+                    );
+                };
+                if self.running.is_none() {
+                    let connected = match slot.open().await {
+                        Ok(c) => c,
+                        Err(e) => return refuse(e),
+                    };
+                    let (stop, stopped) = tokio::sync::oneshot::channel();
+                    let input = self.input.clone();
+                    tokio::spawn(teach::teach(
+                        connected,
+                        worker,
+                        env,
+                        state.act_dim,
+                        input,
+                        stopped,
+                    ));
+                    self.running = Some(stop);
+                }
+                Some(serde_json::json!({"type": "teaching", "on": true, "message": ""}))
+            }
+            "teach" => {
+                self.stop();
+                Some(serde_json::json!({"type": "teaching", "on": false, "message": "stopped"}))
+            }
+            _ => None,
+        }
+    }
+
+    fn stop(&mut self) {
+        if let Some(stop) = self.running.take() {
+            let _ = stop.send(());
+        }
+    }
+}
+
+impl Drop for Teaching {
+    fn drop(&mut self) {
+        self.stop();
     }
 }
 

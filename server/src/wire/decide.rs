@@ -52,6 +52,9 @@ pub fn query(req: &pb::DecideRequest, run_id: &str, limits: Limits) -> Result<De
         teacher_samples: (k_teacher > 0).then(|| Vec::with_capacity(n * k_teacher * ad)),
         fallback: false,
         env_steps: req.env_steps,
+        source: req.worker_id.clone(),
+        env_ids: req.items.iter().map(|i| i.env_id).collect(),
+        ..DecideQuery::default()
     };
     for (i, item) in req.items.iter().enumerate() {
         append_item(&mut q, i, item, limits, [k_student, k_teacher])?;
@@ -123,7 +126,7 @@ pub fn request(run_id: &str, worker_id: &str, q: &DecideQuery) -> pb::DecideRequ
     let k_ad = |v: &Option<Vec<f32>>| v.as_ref().map_or(0, |v| v.len() / q.batch.max(1));
     let items = (0..q.batch)
         .map(|i| pb::DecideItem {
-            env_id: i as u32,
+            env_id: q.env_ids.get(i).copied().unwrap_or(i as u32),
             step: q.episode_step.get(i).copied().unwrap_or(0),
             obs: q.obs[i * od..(i + 1) * od].to_vec(),
             student_action: q.student_action[i * ad..(i + 1) * ad].to_vec(),
@@ -183,6 +186,7 @@ pub fn decision(d: ArbiterDecision) -> pb::Decision {
         q_student_mean: d.decision.q_student_mean.unwrap_or(0.0),
         q_student_var: d.decision.q_student_var.unwrap_or(0.0),
         mean_dq: d.decision.mean_dq.unwrap_or(0.0),
+        human: d.human,
         action: d.action,
         teacher_action: d.teacher_action,
     }
@@ -226,6 +230,7 @@ pub fn outcome(resp: pb::DecideResponse, batch: usize, act_dim: usize) -> Result
                     q_student_var: Some(d.q_student_var),
                     ..Decision::plain(d.takeover, branch)
                 },
+                human: d.human,
                 action: d.action,
                 teacher_action: d.teacher_action,
             })
@@ -251,6 +256,8 @@ mod tests {
             student_action: vec![0.5, -0.5],
             episode_step: vec![3, 7],
             teacher_action: Some(vec![0.1, 0.9]),
+            source: "w".into(),
+            env_ids: vec![0, 1],
             ..DecideQuery::default()
         };
         let limits = Limits {
@@ -270,6 +277,7 @@ mod tests {
             decision: Decision::plain(takeover, branch),
             warmup,
             fallback,
+            human: false,
         };
         let decisions = vec![
             d(false, false, true, Branch::ValueGap),

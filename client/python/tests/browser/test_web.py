@@ -155,3 +155,120 @@ def test_a_run_with_a_token_asks_for_it(browser, tmp_path):
         page.wait_for_function("window.ts2c.dashboard && window.ts2c.dashboard.learner", timeout=60_000)
     finally:
         server.stop()
+
+
+def percentile(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
+
+
+def test_a_person_teaches_from_the_page_and_the_arbiter_uses_the_keys(browser, tmp_path):
+    # Warmup long enough to teach in: the teacher (the person, here) drives every step.
+    server, url = web_server(tmp_path, "web-teach", {"warmup_steps": 100_000, "learning_starts": 100_000})
+    try:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(url)
+        page.wait_for_function("Number(document.querySelector('#live').dataset.frames || 0) > 5", timeout=60_000)
+        assert page.evaluate("window.ts2c.lastScene.decision.human") is False
+        page.click("#teach")
+        page.wait_for_function("window.ts2c.teaching === true", timeout=10_000)
+        latencies = []
+        for _ in range(10):
+            for key, torque in (("ArrowLeft", 1.0), ("ArrowRight", -1.0)):
+                page.keyboard.down(key)
+                page.wait_for_function(
+                    f"(() => {{ const d = window.ts2c.lastScene.decision;"
+                    f" return d.human && Math.abs(d.teacher_action[0] - ({torque})) < 1e-3; }})()",
+                    timeout=10_000,
+                )
+                # Warmup with a person: the behaviour action is the person's, without noise.
+                decision = page.evaluate("window.ts2c.lastScene.decision")
+                assert decision["action"] == pytest.approx([torque], abs=1e-6)
+                page.keyboard.up(key)
+        latencies = page.evaluate("window.ts2c.latencies")
+        assert len(latencies) >= 10, latencies
+        p50, p99 = percentile(latencies, 0.5), percentile(latencies, 0.99)
+        print(f"key press to the arbiter's decision seen in the page: p50 {p50:.1f} ms, p99 {p99:.1f} ms over {len(latencies)}")
+        shot(page, "web-teach.png", tmp_path)
+        # Closing the page lets go of the teacher slot: the run's own teacher drives again.
+        page.close()
+        watcher = browser.new_page()
+        watcher.goto(url)
+        watcher.wait_for_function(
+            "window.ts2c.lastScene && window.ts2c.lastScene.decision.human === false", timeout=10_000
+        )
+    finally:
+        server.stop()
+
+
+def test_a_page_beside_the_roles_teaches_through_the_arbiters_grpc(browser, tmp_path):
+    """`ts2c web --arbiter URL` in its own process, beside the learner, the arbiter
+    and a worker that meet at a router: the person's keys reach the arbiter over
+    its `Teacher.Connect`."""
+    import subprocess
+
+    from conftest import ROOT, ts2c_binary
+
+    router = f"tcp/127.0.0.1:{free_port()}"
+    grpc, web = free_port(), free_port()
+    settings = {
+        "name": "web-roles",
+        "runs_dir": str(tmp_path),
+        "total_steps": 1_000_000,
+        "warmup_steps": 100_000,
+        "learning_starts": 100_000,
+        "eval_every": 1_000_000,
+        "grpc": "",
+        "sac.hidden": "[32]",
+        "ensemble.members": 2,
+        "ensemble.hidden": "[32]",
+    }
+    config = ["--config", str(ROOT / "deploy/configs/pendulum-ts2c.toml")]
+    for key, value in settings.items():
+        config += ["--set", f"{key}={value}"]
+    commands = [
+        ["router", "--listen", router],
+        ["learner", *config, "--router", router],
+        ["arbiter", *config, "--router", router, "--grpc", f"127.0.0.1:{grpc}"],
+        ["worker", *config, "--router", router],
+        ["web", *config, "--router", router, "--listen", f"127.0.0.1:{web}", "--arbiter", f"http://127.0.0.1:{grpc}"],
+    ]
+    logs = [open(tmp_path / f"{c[0]}.log", "w+") for c in commands]
+    procs = [
+        subprocess.Popen([ts2c_binary(), *c], stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+        for c, log in zip(commands, logs)
+    ]
+    try:
+        page = browser.new_page()
+        for _ in range(100):
+            try:
+                page.goto(f"http://127.0.0.1:{web}/")
+                break
+            except Exception:
+                page.wait_for_timeout(200)
+        page.wait_for_function("Number(document.querySelector('#live').dataset.frames || 0) > 5", timeout=60_000)
+        page.click("#teach")
+        page.wait_for_function("window.ts2c.teaching === true", timeout=15_000)
+        page.keyboard.down("ArrowLeft")
+        page.wait_for_function(
+            "(() => { const d = window.ts2c.lastScene.decision;"
+            " return d.human && Math.abs(d.teacher_action[0] - 1) < 1e-3 && Math.abs(d.action[0] - 1) < 1e-6; })()",
+            timeout=15_000,
+        )
+        page.keyboard.up("ArrowLeft")
+    except Exception:
+        for c, log in zip(commands, logs):
+            log.flush()
+            log.seek(0)
+            print(f"--- ts2c {c[0]}:\n{log.read()[-3000:]}")
+        raise
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for log in logs:
+            log.close()

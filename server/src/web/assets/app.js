@@ -11,9 +11,23 @@ const VIEW_METRES = 60;          // metres across the shorter side of the live c
 const MAX_STEER = Math.PI / 4;   // how far a full steering action turns the action arrow
 const DASH_PERIOD_MS = 2000;
 const RETRY_MS = 2000;
+// Human teacher: keys by KeyboardEvent.code (the physical key, so WASD sits in the
+// same place on any keyboard layout).
+const TEACH_KEYS = {
+  ArrowLeft: 'left', KeyA: 'left', ArrowRight: 'right', KeyD: 'right',
+  ArrowUp: 'up', KeyW: 'up', ArrowDown: 'down', KeyS: 'down',
+};
+const HEARTBEAT_MS = 80;  // the server wants input at least every 100 ms; room for timer jitter
+const DEAD_ZONE = 0.1;    // gamepad sticks and triggers never rest at exactly 0
+const MATCH_EPS = 1e-3;   // a scene's teacher action "is" the sent input within this
 
 // Shared state; also the hook for automated browser tests.
-const ts2c = { lastScene: null, frames: 0, dashboard: null };
+// teaching: as the server last confirmed; latencies: ms from an input change to the
+// first scene whose human teacher action shows it; lastInput: the person's input.
+const ts2c = {
+  lastScene: null, frames: 0, dashboard: null,
+  teaching: false, latencies: [], lastInput: { steer: 0, throttle: 0 },
+};
 window.ts2c = ts2c;
 
 const state = {
@@ -33,6 +47,16 @@ const state = {
   drawnSeq: -1,
   arrivals: [],     // receive times within the last second, for the fps readout
   liveInfo: '',
+};
+
+const teach = {
+  wanted: false,    // the person asked to teach this env; survives a reconnect
+  held: new Set(),  // codes of the teaching keys held down
+  pad: null,        // the last gamepad reading beyond the dead zone, or null
+  input: { steer: 0, throttle: 0 },
+  inputT: 0,        // performance.now() at the event that set `input`
+  change: null,     // the latest input change { steer, throttle, t, matched }, for latencies
+  heartbeat: null,
 };
 
 const $ = (id) => document.getElementById(id);
@@ -212,6 +236,7 @@ function closeSocket() {
   // A deliberate close must neither retry nor deliver the old env's last scenes.
   if (s) [s.onclose, s.onmessage] = [null, null];
   if (s) s.close();
+  serverTeachingEnded(); // the server's teaching belongs to the socket
 }
 
 function connect() {
@@ -222,12 +247,14 @@ function connect() {
   socket.onopen = () => {
     state.socketOpen = state.everOpened = state.redraw = true;
     updateStatus();
+    if (teach.wanted) sendJson({ type: 'teach', on: true }); // a new socket starts not teaching
   };
   socket.onmessage = (ev) => onMessage(ev.data);
   socket.onclose = () => {
     state.socket = null;
     state.socketOpen = false;
     state.redraw = true;
+    serverTeachingEnded();
     updateStatus();
     scheduleRetry();
   };
@@ -242,6 +269,7 @@ function scheduleRetry() {
 
 /** Switching worker or env: forget the old env's road and scene. */
 function onSelectionChange() {
+  stopTeaching(''); // on the old socket: the person chose to watch another env
   state.road = null;
   ts2c.lastScene = null;
   state.sceneSeq++;
@@ -255,7 +283,9 @@ function onMessage(data) {
   try { msg = JSON.parse(data); } catch (err) { return; }
   if (!msg) return;
   if (msg.type === 'error') return showLiveError(String(msg.message || 'error'));
+  if (msg.type === 'teaching') return onTeaching(msg);
   if (msg.type !== 'scene') return;
+  matchLatency(msg.decision);
   if (msg.road) state.road = msg.road;
   ts2c.lastScene = msg; // only the newest is kept: frames are never queued
   state.sceneSeq++;
@@ -280,6 +310,203 @@ function updateStatus() {
   $('status-dot').className = 'dot ' + s;
 }
 
+/** Sends one JSON message if the socket is open; a closed one drops it (onopen re-asks). */
+function sendJson(msg) {
+  const s = state.socket;
+  if (!s || !state.socketOpen || s.readyState !== WebSocket.OPEN) return false;
+  s.send(JSON.stringify(msg));
+  return true;
+}
+
+// ---------------------------------------------------------------- human teacher
+
+function toggleTeach() {
+  if (teach.wanted) stopTeaching('');
+  else startTeaching();
+}
+
+function startTeaching() {
+  teach.wanted = true;
+  resetInput();
+  $('teach-msg').textContent = '';
+  sendJson({ type: 'teach', on: true }); // with the socket down, onopen asks instead
+  clearInterval(teach.heartbeat);
+  teach.heartbeat = setInterval(sendInput, HEARTBEAT_MS);
+  updateTeachUi();
+}
+
+/** Ends teaching on the page at once; the server's answer, if any, only confirms it.
+ * tellServer is false when the server itself ended it. */
+function stopTeaching(message, tellServer = true) {
+  const was = teach.wanted || ts2c.teaching;
+  teach.wanted = false;
+  ts2c.teaching = false;
+  clearInterval(teach.heartbeat);
+  teach.heartbeat = null;
+  if (was && tellServer) sendJson({ type: 'teach', on: false });
+  resetInput();
+  $('teach-msg').textContent = message;
+  updateTeachUi();
+}
+
+/** The socket closed: the server no longer uses our input, but the wish to teach stays. */
+function serverTeachingEnded() {
+  if (!ts2c.teaching) return;
+  ts2c.teaching = false;
+  updateTeachUi();
+}
+
+function onTeaching(msg) {
+  const on = msg.on === true;
+  // A late yes to a request the person already withdrew: say no again (teach off is idempotent).
+  if (on && !teach.wanted) return void sendJson({ type: 'teach', on: false });
+  // Refused, or ended by the server (idle page, run over): don't ask again on reconnect.
+  if (!on && teach.wanted) return stopTeaching(String(msg.message || 'teaching ended'), false);
+  ts2c.teaching = on;
+  if (on) {
+    $('teach-msg').textContent = '';
+    sendInput(); // the server holds no input yet: give it the current one now
+  }
+  updateTeachUi();
+}
+
+function resetInput() {
+  teach.held.clear();
+  teach.pad = null;
+  teach.input = { steer: 0, throttle: 0 };
+  teach.inputT = performance.now();
+  teach.change = null;
+  ts2c.lastInput = { steer: 0, throttle: 0 };
+}
+
+/** Sends the current input; called on every change and as the heartbeat. Only once the
+ * server has agreed, so a refusing server never gets input. */
+function sendInput() {
+  if (!teach.wanted || !ts2c.teaching) return;
+  const { steer, throttle } = teach.input;
+  // t stays the time of the event that set this value, also in heartbeats.
+  sendJson({ type: 'input', steer, throttle, t: teach.inputT });
+}
+
+/** Recomputes the input from the pad and the keys; sends and records it if it changed. */
+function updateInput(t) {
+  const next = teach.pad || keyInput(); // a pad beyond its dead zone wins over the keys
+  const cur = teach.input;
+  if (next.steer === cur.steer && next.throttle === cur.throttle) return;
+  teach.input = next;
+  teach.inputT = t;
+  teach.change = { ...next, t, matched: false };
+  ts2c.lastInput = { ...next };
+  sendInput(); // at once: the heartbeat only keeps the server from calling the page idle
+  updateTeachBars();
+}
+
+function keyInput() {
+  const held = (dir) => [...teach.held].some((code) => TEACH_KEYS[code] === dir);
+  // Positive steer = left, as the scenes steer. The pendulum takes the same value as its
+  // torque, positive = counter-clockwise, so left arrow / A = +1 there too.
+  const steer = held('left') ? 1 : held('right') ? -1 : 0;
+  const throttle = held('up') ? 1 : held('down') ? -1 : 0;
+  return { steer, throttle };
+}
+
+function isTextField(el) {
+  return !!el && (el.tagName === 'INPUT' || el.tagName === 'TEXTAREA' || el.isContentEditable);
+}
+
+function onKey(ev) {
+  if (!teach.wanted || !TEACH_KEYS[ev.code] || isTextField(ev.target)) return;
+  const down = ev.type === 'keydown';
+  if (down && (ev.ctrlKey || ev.metaKey || ev.altKey)) return; // leave browser shortcuts alone
+  ev.preventDefault(); // no page scrolling, and no focused <select> changing env under the driver
+  if (down) teach.held.add(ev.code);
+  else teach.held.delete(ev.code);
+  updateInput(performance.now());
+}
+
+/** Keys released while the window had no focus never send keyup: forget them all. */
+function onBlur() {
+  if (!teach.held.size) return;
+  teach.held.clear();
+  updateInput(performance.now());
+}
+
+function onVisibilityChange() {
+  if (document.hidden && teach.wanted) stopTeaching('teaching stopped: the page was hidden');
+}
+
+const deadZone = (v) => (Math.abs(num(v) || 0) > DEAD_ZONE ? num(v) : 0);
+// 0.01 steps: an analogue stick jitters, and each change would be a message.
+const round2 = (v) => Math.round(v * 100) / 100;
+
+/** The first pad whose left stick x or triggers are beyond the dead zone, or null. */
+function readGamepad() {
+  let pads = [];
+  try {
+    pads = navigator.getGamepads ? navigator.getGamepads() : [];
+  } catch (err) {
+    return null; // e.g. refused outside a secure context
+  }
+  for (const p of pads || []) {
+    if (!p || !p.connected) continue;
+    const button = (i) => (p.buttons[i] ? p.buttons[i].value : 0);
+    const x = deadZone(p.axes[0]), throttle = deadZone(button(7)), brake = deadZone(button(6));
+    if (!x && !throttle && !brake) continue;
+    // Stick right is +x, but positive steer is left.
+    return { steer: round2(clamp1(-x)), throttle: round2(clamp1(throttle - brake)) };
+  }
+  return null;
+}
+
+/** Per animation frame: the Gamepad API has no events for stick moves, only polling. */
+function pollTeacherInput() {
+  if (!teach.wanted) return;
+  teach.pad = readGamepad();
+  updateInput(performance.now());
+}
+
+/** Latency from an input change to the first scene that shows it as the human teacher action. */
+function matchLatency(d) {
+  const c = teach.change;
+  if (!c || c.matched || !d || d.human !== true || !Array.isArray(d.teacher_action)) return;
+  const sent = [c.steer, c.throttle];
+  const n = Math.min(d.teacher_action.length, sent.length); // act_dim: 1 for the pendulum
+  if (n === 0) return;
+  for (let i = 0; i < n; i++) {
+    const a = num(d.teacher_action[i]);
+    if (a === null || Math.abs(a - sent[i]) > MATCH_EPS) return;
+  }
+  c.matched = true;
+  ts2c.latencies.push(performance.now() - c.t);
+}
+
+function updateTeachUi() {
+  const on = ts2c.teaching;
+  const button = $('teach');
+  button.textContent = on ? 'Stop teaching' : teach.wanted ? 'Teach: waiting for server…' : 'Teach';
+  button.setAttribute('aria-pressed', String(teach.wanted));
+  $('teacher-badge').hidden = !on;
+  $('teach-bars').hidden = !teach.wanted;
+  $('live').dataset.teaching = String(on);
+  updateTeachBars();
+}
+
+function updateTeachBars() {
+  const task = (ts2c.lastScene && ts2c.lastScene.task) || (state.run && state.run.task) || '';
+  $('label-steer').textContent = task === 'pendulum' ? 'torque' : 'steer';
+  setBar($('bar-steer'), teach.input.steer, true);
+  setBar($('bar-throttle'), teach.input.throttle, false);
+}
+
+/** A bar filled from its centre; positive steer (left) is drawn leftwards. */
+function setBar(el, v, leftIsPositive) {
+  const x = leftIsPositive ? -v : v;
+  el.style.left = 50 + Math.min(0, x) * 50 + '%';
+  el.style.width = Math.abs(x) * 50 + '%';
+  el.classList.toggle('neg', v < 0);
+  el.dataset.value = String(v);
+}
+
 // ---------------------------------------------------------------- live view
 
 function renderLoop() {
@@ -295,6 +522,7 @@ function renderLoop() {
     if (scene && isNew) canvas.dataset.frames = String(++ts2c.frames);
   }
   updateLiveInfo(scene);
+  pollTeacherInput();
   requestAnimationFrame(renderLoop);
 }
 
@@ -462,7 +690,8 @@ function drawOverlay(ctx, d) {
   ruleBar(ctx, x + 10, y + 34, 'gap', d.gap, d.eps1, 'eps1');
   ruleBar(ctx, x + 10, y + 54, 'var', d.variance, d.eps2, 'eps2');
   text(ctx, 'student ' + fmtAction(d.student_action), x + 10, y + 72, { color: COLORS.student });
-  text(ctx, 'teacher ' + fmtAction(d.teacher_action), x + 10, y + 87, { color: COLORS.teacher });
+  const teacher = d.human ? 'teacher (you) ' : 'teacher ';
+  text(ctx, teacher + fmtAction(d.teacher_action), x + 10, y + 87, { color: COLORS.teacher });
 }
 
 function fmtAction(a) {
@@ -697,10 +926,16 @@ function start() {
   $('token-form').addEventListener('submit', onTokenSubmit);
   $('sel-worker').addEventListener('change', onSelectionChange);
   $('sel-env').addEventListener('change', onSelectionChange);
+  $('teach').addEventListener('click', toggleTeach);
+  window.addEventListener('keydown', onKey);
+  window.addEventListener('keyup', onKey);
+  window.addEventListener('blur', onBlur);
+  document.addEventListener('visibilitychange', onVisibilityChange);
   // The charts keep their last data: redraw them at the new size.
   window.addEventListener('resize', () => renderDashboard(ts2c.dashboard));
   renderDashboard(null);
   updateStatus();
+  updateTeachUi();
   requestAnimationFrame(renderLoop);
   boot();
 }

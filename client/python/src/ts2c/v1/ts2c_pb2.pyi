@@ -47,7 +47,7 @@ class DecideRequest(_message.Message):
     def __init__(self, run_id: _Optional[str] = ..., worker_id: _Optional[str] = ..., items: _Optional[_Iterable[_Union[DecideItem, _Mapping]]] = ..., env_steps: _Optional[bool] = ...) -> None: ...
 
 class Decision(_message.Message):
-    __slots__ = ("action", "takeover", "teacher_action", "q_teacher_mean", "q_student_mean", "q_student_var", "reason", "mean_dq")
+    __slots__ = ("action", "takeover", "teacher_action", "q_teacher_mean", "q_student_mean", "q_student_var", "reason", "mean_dq", "human")
     ACTION_FIELD_NUMBER: _ClassVar[int]
     TAKEOVER_FIELD_NUMBER: _ClassVar[int]
     TEACHER_ACTION_FIELD_NUMBER: _ClassVar[int]
@@ -56,6 +56,7 @@ class Decision(_message.Message):
     Q_STUDENT_VAR_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
     MEAN_DQ_FIELD_NUMBER: _ClassVar[int]
+    HUMAN_FIELD_NUMBER: _ClassVar[int]
     action: _containers.RepeatedScalarFieldContainer[float]
     takeover: bool
     teacher_action: _containers.RepeatedScalarFieldContainer[float]
@@ -64,7 +65,8 @@ class Decision(_message.Message):
     q_student_var: float
     reason: str
     mean_dq: float
-    def __init__(self, action: _Optional[_Iterable[float]] = ..., takeover: _Optional[bool] = ..., teacher_action: _Optional[_Iterable[float]] = ..., q_teacher_mean: _Optional[float] = ..., q_student_mean: _Optional[float] = ..., q_student_var: _Optional[float] = ..., reason: _Optional[str] = ..., mean_dq: _Optional[float] = ...) -> None: ...
+    human: bool
+    def __init__(self, action: _Optional[_Iterable[float]] = ..., takeover: _Optional[bool] = ..., teacher_action: _Optional[_Iterable[float]] = ..., q_teacher_mean: _Optional[float] = ..., q_student_mean: _Optional[float] = ..., q_student_var: _Optional[float] = ..., reason: _Optional[str] = ..., mean_dq: _Optional[float] = ..., human: _Optional[bool] = ...) -> None: ...
 
 class DecideResponse(_message.Message):
     __slots__ = ("decisions", "warmup", "ensemble_updates", "eps1", "eps2")
@@ -246,28 +248,36 @@ class ArbiterStats(_message.Message):
     def __init__(self, decided: _Optional[int] = ..., takeovers: _Optional[int] = ..., transitions: _Optional[int] = ..., ensemble_updates: _Optional[int] = ..., fallbacks: _Optional[int] = ..., refused_invalid_argument: _Optional[int] = ..., refused_resource_exhausted: _Optional[int] = ..., refused_not_found: _Optional[int] = ..., teacher_answered: _Optional[int] = ..., teacher_late: _Optional[int] = ..., teacher_absent: _Optional[int] = ..., teacher_invalid: _Optional[int] = ..., teacher_connections: _Optional[int] = ..., undecodable: _Optional[int] = ...) -> None: ...
 
 class TeacherQuery(_message.Message):
-    __slots__ = ("query_id", "obs", "batch", "obs_dim", "deadline_ms")
+    __slots__ = ("query_id", "obs", "batch", "obs_dim", "deadline_ms", "worker_id", "env_id")
     QUERY_ID_FIELD_NUMBER: _ClassVar[int]
     OBS_FIELD_NUMBER: _ClassVar[int]
     BATCH_FIELD_NUMBER: _ClassVar[int]
     OBS_DIM_FIELD_NUMBER: _ClassVar[int]
     DEADLINE_MS_FIELD_NUMBER: _ClassVar[int]
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    ENV_ID_FIELD_NUMBER: _ClassVar[int]
     query_id: int
     obs: _containers.RepeatedScalarFieldContainer[float]
     batch: int
     obs_dim: int
     deadline_ms: int
-    def __init__(self, query_id: _Optional[int] = ..., obs: _Optional[_Iterable[float]] = ..., batch: _Optional[int] = ..., obs_dim: _Optional[int] = ..., deadline_ms: _Optional[int] = ...) -> None: ...
+    worker_id: str
+    env_id: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, query_id: _Optional[int] = ..., obs: _Optional[_Iterable[float]] = ..., batch: _Optional[int] = ..., obs_dim: _Optional[int] = ..., deadline_ms: _Optional[int] = ..., worker_id: _Optional[str] = ..., env_id: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class TeacherReply(_message.Message):
-    __slots__ = ("query_id", "action", "name")
+    __slots__ = ("query_id", "action", "name", "abstain", "human")
     QUERY_ID_FIELD_NUMBER: _ClassVar[int]
     ACTION_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
+    ABSTAIN_FIELD_NUMBER: _ClassVar[int]
+    HUMAN_FIELD_NUMBER: _ClassVar[int]
     query_id: int
     action: _containers.RepeatedScalarFieldContainer[float]
     name: str
-    def __init__(self, query_id: _Optional[int] = ..., action: _Optional[_Iterable[float]] = ..., name: _Optional[str] = ...) -> None: ...
+    abstain: _containers.RepeatedScalarFieldContainer[bool]
+    human: bool
+    def __init__(self, query_id: _Optional[int] = ..., action: _Optional[_Iterable[float]] = ..., name: _Optional[str] = ..., abstain: _Optional[_Iterable[bool]] = ..., human: _Optional[bool] = ...) -> None: ...
 
 class Metrics(_message.Message):
     __slots__ = ("run_id", "source", "step", "values", "kind")
