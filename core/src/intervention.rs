@@ -266,6 +266,9 @@ pub enum Branch {
     ValueRange,
     /// The `always` rule.
     Always,
+    /// A person at the teacher's controls took over (a held key, as in HACO),
+    /// beside the rule: no rule decides this branch, the arbiter sets it.
+    Human,
 }
 
 /// A takeover flag with the diagnostics behind it; fields a rule does not compute are `None`.

@@ -97,7 +97,8 @@ async fn embedded_pendulum_run_flows_end_to_end() {
     ));
     assert!(rows[0].ends_with(
         "cost_warmup,cost_after_warmup,decided_warmup,decided_student,decided_value_gap,\
-         decided_uncertainty,decided_action_unlikely,decided_value_range,decided_always,decided_fallback"
+         decided_uncertainty,decided_action_unlikely,decided_value_range,decided_always,decided_fallback,\
+         decided_human"
     ));
     assert_eq!(rows.len(), 4, "{csv}");
     let report_md = std::fs::read_to_string(dir.join("report.md")).unwrap();

@@ -405,6 +405,7 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
             cfg.name,
             args.role.joined()
         );
+        let workers_done = assembly::watch_workers_done(&session, &cfg).await?;
         let bar = crate::train::progress_bar();
         // The learner's loop ends only when told to: if it ends first, it failed (a full
         // disk, a failed update), and the process exits with its error instead of waiting.
@@ -420,6 +421,11 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
             () = cli::shutdown_signal() => None,
         };
         bar.finish_and_clear();
+        if recorded.is_some() {
+            // Finished: still ack, for a while, the workers that have not said they are done.
+            let workers = if cfg.task == ts2c_server::run::Task::Remote { 0 } else { cfg.workers };
+            assembly::linger_for_workers(&workers_done, workers, assembly::LINGER_FOR_WORKERS).await;
+        }
         stop_all.stop();
         joined(task).await.context("learner")?;
         if let Some(task) = grpc {

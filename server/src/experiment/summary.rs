@@ -113,7 +113,7 @@ pub fn mean_std(values: &[f64]) -> Stat {
 
 /// Takeovers (every branch that hands the teacher the wheel) and the steps after warmup.
 fn takeovers(d: &DecisionCounts) -> (u64, u64) {
-    let t = d.value_gap + d.uncertainty + d.action_unlikely + d.value_range + d.always;
+    let t = d.interventions();
     (t, t + d.student)
 }
 

@@ -119,6 +119,9 @@ pub struct DecideQuery {
     /// Empty, or per state: its teacher action is a person's (the web page),
     /// which drives warmup as given, without the exploration noise.
     pub human: Vec<bool>,
+    /// Empty, or per state: the teacher takes it over whatever the rule says
+    /// (a person's held takeover key); after warmup the branch is `human`.
+    pub forced: Vec<bool>,
 }
 
 /// The answer for one state.
@@ -481,6 +484,16 @@ impl Arbiter {
         };
         self.rule
             .decide(&mut self.ensemble, &query, &mut self.decisions)?;
+        // A person's takeover key overrules the rule (its diagnostics stay).
+        for (d, _) in self
+            .decisions
+            .iter_mut()
+            .zip(&q.forced)
+            .filter(|(_, f)| **f)
+        {
+            d.takeover = true;
+            d.branch = ts2c_core::Branch::Human;
+        }
         let ad = self.config.act_dim;
         Ok(self
             .decisions

@@ -119,10 +119,10 @@ impl WorkerEnv {
     }
 }
 
-/// The run's env steps by what decided them: warmup, or the branch of the
-/// rule that fired after warmup. Every step is in exactly one of the first
-/// seven; `fallback` counts, among the takeovers, those where the fallback drove
-/// for a late or absent external teacher.
+/// The run's env steps by what decided them: warmup, the branch of the rule
+/// that fired after warmup, or a person who took over. Every step is in
+/// exactly one of them but `fallback`, which counts, among the takeovers,
+/// those where the fallback drove for a late or absent external teacher.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct DecisionCounts {
     /// Decided in warmup (the teacher drove, with noise).
@@ -141,11 +141,14 @@ pub struct DecisionCounts {
     pub always: u64,
     /// Takeovers where the fallback drove.
     pub fallback: u64,
+    /// After warmup, a person at the teacher's controls took over (a held key).
+    #[serde(default)]
+    pub human: u64,
 }
 
 impl DecisionCounts {
     /// Every count with its name, in `metrics.csv`'s order.
-    pub fn named(&self) -> [(&'static str, u64); 8] {
+    pub fn named(&self) -> [(&'static str, u64); 9] {
         [
             ("warmup", self.warmup),
             ("student", self.student),
@@ -155,19 +158,20 @@ impl DecisionCounts {
             ("value_range", self.value_range),
             ("always", self.always),
             ("fallback", self.fallback),
+            ("human", self.human),
         ]
     }
 
     /// The names of the counts in metrics and `metrics.csv`: `decided_<branch>`,
     /// in [`DecisionCounts::named`]'s order.
-    pub fn value_names() -> [String; 8] {
+    pub fn value_names() -> [String; 9] {
         Self::default()
             .named()
             .map(|(name, _)| format!("decided_{name}"))
     }
 
     /// The counts from [`DecisionCounts::named`]'s values, in its order.
-    pub fn from_values(v: [u64; 8]) -> Self {
+    pub fn from_values(v: [u64; 9]) -> Self {
         let [
             warmup,
             student,
@@ -177,6 +181,7 @@ impl DecisionCounts {
             value_range,
             always,
             fallback,
+            human,
         ] = v;
         Self {
             warmup,
@@ -187,6 +192,7 @@ impl DecisionCounts {
             value_range,
             always,
             fallback,
+            human,
         }
     }
 
@@ -204,6 +210,7 @@ impl DecisionCounts {
                     Branch::ActionUnlikely => &mut self.action_unlikely,
                     Branch::ValueRange => &mut self.value_range,
                     Branch::Always => &mut self.always,
+                    Branch::Human => &mut self.human,
                 }
             };
             *count += 1;
@@ -215,9 +222,14 @@ impl DecisionCounts {
         self.warmup + self.student + self.interventions()
     }
 
-    /// The rule's interventions after warmup (every branch but `student`).
+    /// Takeovers after warmup (every branch but `student`: the rule's and a person's).
     pub fn interventions(&self) -> u64 {
-        self.value_gap + self.uncertainty + self.action_unlikely + self.value_range + self.always
+        self.value_gap
+            + self.uncertainty
+            + self.action_unlikely
+            + self.value_range
+            + self.always
+            + self.human
     }
 
     /// The sum with `other` (counts of several workers).

@@ -3,7 +3,10 @@
 //! loop, gRPC) and hand back what to wait for. `ts2c train` starts every role
 //! here in one process; `ts2c arbiter|learner|worker` start one each.
 
+use std::collections::BTreeSet;
 use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
 
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
@@ -250,6 +253,59 @@ pub async fn start_web(
         }
     });
     Ok(local)
+}
+
+/// How long a finished learner process stays up for workers that have not
+/// reported their share done (their acks may have been lost in a network cut:
+/// it acks their re-sent batches, stored already, so they can end).
+pub const LINGER_FOR_WORKERS: Duration = Duration::from_secs(30);
+
+/// The worker slots that reported their share done (`metrics`, kind `worker`,
+/// `done`), heard from now on, filled by a task of its own.
+///
+/// # Errors
+/// [`ServiceError::Transport`] when the subscriber cannot be declared.
+pub async fn watch_workers_done(
+    session: &zenoh::Session,
+    cfg: &TrainConfig,
+) -> Result<Arc<Mutex<BTreeSet<usize>>>> {
+    let metrics = session
+        .declare_subscriber(crate::zenoh::Keys::new(&cfg.name).metrics())
+        .await
+        .map_err(|e| {
+            ServiceError::Transport(format!("subscribing to the workers' counters: {e}"))
+        })?;
+    let done = Arc::new(Mutex::new(BTreeSet::new()));
+    let (heard, workers) = (done.clone(), cfg.workers);
+    tokio::spawn(async move {
+        while let Ok(sample) = metrics.recv_async().await {
+            let Ok(m) =
+                <ts2c_proto::v1::Metrics as prost::Message>::decode(&*sample.payload().to_bytes())
+            else {
+                continue;
+            };
+            if m.kind != crate::wire::metrics::KIND_WORKER
+                || !crate::wire::metrics::worker_counters(&m).done
+            {
+                continue;
+            }
+            if let Some(slot) =
+                (0..workers).find(|i| m.source.starts_with(&super::config::worker_slot(*i)))
+                && let Ok(mut d) = heard.lock()
+            {
+                d.insert(slot);
+            }
+        }
+    });
+    Ok(done)
+}
+
+/// Waits until every one of `workers` slots is in `done`, or `limit`.
+pub async fn linger_for_workers(done: &Mutex<BTreeSet<usize>>, workers: usize, limit: Duration) {
+    let until = tokio::time::Instant::now() + limit;
+    while done.lock().map_or(0, |d| d.len()) < workers && tokio::time::Instant::now() < until {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
 }
 
 /// Waits for the loop of `role`, which ends only when told to stop: when it

@@ -111,7 +111,10 @@ pub fn csv_header() -> String {
 /// The first decision count's column; they and the step are integers.
 const COUNTS_FROM: usize = 12;
 /// Values in a row.
-const COLUMNS: usize = COUNTS_FROM + 8;
+const COLUMNS: usize = COUNTS_FROM + 9;
+/// Values in a row of the files written before the `decided_human` column
+/// (read as 0); resuming such a run rewrites the file with the column.
+const COLUMNS_BEFORE_HUMAN: usize = COLUMNS - 1;
 
 impl Row {
     fn values(&self) -> [f64; COLUMNS] {
@@ -137,6 +140,7 @@ impl Row {
             d[5].1 as f64,
             d[6].1 as f64,
             d[7].1 as f64,
+            d[8].1 as f64,
         ]
     }
 
@@ -177,19 +181,31 @@ pub fn read_rows(path: &Path) -> Result<Vec<Row>> {
     let bad = |what: String| ServiceError::InvalidArgument(format!("{}: {what}", path.display()));
     let mut lines = text.lines();
     let header = csv_header();
-    if lines.next() != Some(header.as_str()) {
-        return Err(bad(format!(
-            "header is not {header:?}; move the file away to resume"
-        )));
-    }
+    let older = header
+        .strip_suffix(",decided_human")
+        .unwrap_or(&header)
+        .to_string();
+    let width = match lines.next() {
+        Some(h) if h == header => COLUMNS,
+        Some(h) if h == older => COLUMNS_BEFORE_HUMAN,
+        _ => {
+            return Err(bad(format!(
+                "header is not {header:?}; move the file away to resume"
+            )));
+        }
+    };
     lines
         .enumerate()
         .map(|(i, line)| {
-            let values: Vec<f64> = line
+            let mut values: Vec<f64> = line
                 .split(',')
                 .map(str::parse)
                 .collect::<std::result::Result<_, _>>()
                 .map_err(|e| bad(format!("line {}: {e}", i + 2)))?;
+            if values.len() != width {
+                return Err(bad(format!("line {}: not {width} values", i + 2)));
+            }
+            values.resize(COLUMNS, 0.0);
             let values: [f64; COLUMNS] = values
                 .try_into()
                 .map_err(|_| bad(format!("line {}: not {COLUMNS} values", i + 2)))?;
@@ -204,9 +220,16 @@ pub fn read_rows(path: &Path) -> Result<Vec<Row>> {
 /// [`ServiceError::Io`].
 pub fn open_csv(path: &Path, rows: &[Row]) -> Result<std::fs::File> {
     let io = |e| ServiceError::io(path, e);
-    if rows.is_empty() {
+    let current = std::fs::read_to_string(path)
+        .map(|t| t.lines().next() == Some(csv_header().as_str()))
+        .unwrap_or(false);
+    if rows.is_empty() || !current {
+        // A new file, or one of an older layout: (re)written whole, in this one.
         let mut f = std::fs::File::create(path).map_err(io)?;
         writeln!(f, "{}", csv_header()).map_err(io)?;
+        for row in rows {
+            append_row(&mut f, path, row)?;
+        }
         return Ok(f);
     }
     std::fs::OpenOptions::new()
@@ -506,5 +529,31 @@ mod tests {
             "step,reward\n1,2\n"
         );
         assert!(read_rows(&dir.path().join("none.csv")).unwrap().is_empty());
+    }
+
+    #[test]
+    fn a_csv_from_before_the_human_column_reads_and_is_rewritten_on_resume() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("metrics.csv");
+        let header = csv_header();
+        let older = header.strip_suffix(",decided_human").unwrap();
+        // A row as the files committed before the column were written: 20 values.
+        let line = "400,-1200.5,0.000000,1.000000,-1500.2,0.000000,0.000000,0.100000,2.000000,-1.000000,0.000000,0.000000,300,60,30,10,0,0,0,0";
+        std::fs::write(&path, format!("{older}\n{line}\n")).unwrap();
+        let rows = read_rows(&path).unwrap();
+        assert_eq!(rows.len(), 1);
+        assert_eq!(rows[0].step, 400);
+        assert_eq!(rows[0].decisions.value_gap, 30);
+        assert_eq!(rows[0].decisions.human, 0);
+        // Resuming rewrites the file whole in today's layout, then appends.
+        let mut csv = open_csv(&path, &rows).unwrap();
+        let next = Row {
+            step: 800,
+            ..rows[0]
+        };
+        append_row(&mut csv, &path, &next).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.starts_with(&format!("{header}\n")), "{text}");
+        assert_eq!(read_rows(&path).unwrap(), vec![rows[0], next]);
     }
 }

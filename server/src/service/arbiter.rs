@@ -368,6 +368,11 @@ impl ArbiterHandle {
         if answer.human {
             q.human.clone_from(&answered);
         }
+        if answer.takeover.iter().any(|t| *t) {
+            q.forced = (0..q.batch)
+                .map(|i| answered[i] && answer.takeover.get(i).copied().unwrap_or(false))
+                .collect();
+        }
         if answered.iter().all(|a| *a) {
             q.teacher_action = Some(answer.action);
             q.teacher_given.clear();

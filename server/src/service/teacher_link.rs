@@ -39,6 +39,8 @@ pub struct TeacherAnswer {
     pub abstain: Vec<bool>,
     /// The actions are a person's (they drive warmup without noise).
     pub human: bool,
+    /// Empty, or per state: the teacher takes it over whatever the rule says.
+    pub takeover: Vec<bool>,
 }
 
 impl TeacherAnswer {
@@ -48,6 +50,7 @@ impl TeacherAnswer {
             action: reply.action,
             abstain: reply.abstain,
             human: reply.human,
+            takeover: reply.takeover,
         }
     }
 
@@ -213,7 +216,8 @@ impl TeacherLink {
 /// and in [-1, 1] where it answers, and an abstention per state or none.
 pub(crate) fn valid_answer(answer: &TeacherAnswer, batch: usize, act_dim: usize) -> bool {
     let shaped = answer.action.len() == batch * act_dim
-        && (answer.abstain.is_empty() || answer.abstain.len() == batch);
+        && (answer.abstain.is_empty() || answer.abstain.len() == batch)
+        && (answer.takeover.is_empty() || answer.takeover.len() == batch);
     shaped
         && answer
             .action

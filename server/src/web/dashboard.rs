@@ -43,6 +43,8 @@ struct TrainPoint {
     takeover_rate: f64,
     value_gap_rate: f64,
     uncertainty_rate: f64,
+    /// A person's takeovers (the held key) over the steps after warmup.
+    human_rate: f64,
     /// Training cost so far (all workers, warmup included).
     train_cost: f64,
     alpha: f64,
@@ -52,19 +54,14 @@ struct TrainPoint {
 
 impl TrainPoint {
     fn new(step: u64, decisions: &DecisionCounts, cost: f64, learner: (f64, f64, f64)) -> Self {
-        let after = (decisions.student
-            + decisions.value_gap
-            + decisions.uncertainty
-            + decisions.action_unlikely
-            + decisions.value_range
-            + decisions.always)
-            .max(1) as f64;
+        let after = (decisions.student + decisions.interventions()).max(1) as f64;
         let takeovers = after - decisions.student as f64;
         Self {
             step,
             takeover_rate: if after > 1.0 { takeovers / after } else { 0.0 },
             value_gap_rate: decisions.value_gap as f64 / after,
             uncertainty_rate: decisions.uncertainty as f64 / after,
+            human_rate: decisions.human as f64 / after,
             train_cost: cost,
             alpha: learner.0,
             critic_loss: learner.1,
@@ -190,6 +187,7 @@ impl Dashboard {
                     json!({
                         "steps": w.steps,
                         "takeovers": takeovers,
+                        "human_takeovers": w.decisions.human,
                         "policy_version": w.policy_version,
                         "done": w.done,
                     }),

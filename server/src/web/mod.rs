@@ -295,6 +295,7 @@ impl Teaching {
                     *input = Some(teach::HumanInput {
                         steer: value("steer"),
                         throttle: value("throttle"),
+                        takeover: msg["takeover"].as_bool().unwrap_or(false),
                         at: std::time::Instant::now(),
                     });
                 }

@@ -27,6 +27,8 @@ pub struct HumanInput {
     pub steer: f32,
     /// Throttle (positive) or brake (negative), in [-1, 1].
     pub throttle: f32,
+    /// The takeover key is held: the person takes control whatever the rule says.
+    pub takeover: bool,
     /// When it arrived.
     pub at: Instant,
 }
@@ -48,6 +50,7 @@ pub fn answer(
         action: vec![0.0; ask.batch * act_dim],
         abstain: vec![true; ask.batch],
         human: true,
+        takeover: vec![false; ask.batch],
     };
     let fresh = input.filter(|i| now.duration_since(i.at) < IDLE);
     let (Some(input), true) = (fresh, ask.worker_id.starts_with(&worker_slot(slot))) else {
@@ -60,6 +63,7 @@ pub fn answer(
     for (i, e) in ask.env_ids.iter().enumerate().take(ask.batch) {
         if *e as usize == env {
             answer.abstain[i] = false;
+            answer.takeover[i] = input.takeover;
             for (k, a) in answer.action[i * act_dim..(i + 1) * act_dim]
                 .iter_mut()
                 .enumerate()
@@ -158,6 +162,7 @@ pub async fn teach(
                     action: a.action,
                     abstain: a.abstain,
                     human: a.human,
+                    takeover: a.takeover,
                     name: String::new(),
                 }
             };
@@ -196,11 +201,13 @@ mod tests {
         let input = Some(HumanInput {
             steer: 0.5,
             throttle: -1.0,
+            takeover: true,
             at: now,
         });
         let a = answer(&ask("worker-1-00aa", &[0, 1, 2]), 1, 1, 2, input, now);
         assert_eq!(a.abstain, [true, false, true]);
         assert_eq!(&a.action[2..4], &[0.5, -1.0]);
+        assert_eq!(a.takeover, [false, true, false]);
         assert!(a.human);
         // Another worker's states, or an idle page: it abstains everywhere.
         let other = answer(&ask("worker-10-00aa", &[1]), 1, 1, 2, input, now);

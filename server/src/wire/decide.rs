@@ -174,6 +174,7 @@ pub fn branch_name(branch: Branch) -> &'static str {
         Branch::ActionUnlikely => "action_unlikely",
         Branch::ValueRange => "value_range",
         Branch::Always => "always",
+        Branch::Human => "human",
     }
 }
 
@@ -216,6 +217,7 @@ pub fn outcome(resp: pb::DecideResponse, batch: usize, act_dim: usize) -> Result
                 Branch::Uncertainty,
                 Branch::ActionUnlikely,
                 Branch::ValueRange,
+                Branch::Human,
             ]
             .into_iter()
             .find(|b| branch_name(*b) == d.reason)

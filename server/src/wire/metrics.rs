@@ -168,7 +168,7 @@ mod tests {
             steps: 9,
             steps_after_warmup: 4,
             takeovers_after_warmup: 1,
-            decisions: DecisionCounts::from_values([5, 3, 1, 0, 0, 0, 0, 1]),
+            decisions: DecisionCounts::from_values([5, 3, 1, 0, 0, 0, 0, 1, 2]),
             cost_warmup: 0.5,
             cost_after_warmup: 1.25,
             ensemble_updates: 5,

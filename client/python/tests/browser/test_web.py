@@ -272,3 +272,34 @@ def test_a_page_beside_the_roles_teaches_through_the_arbiters_grpc(browser, tmp_
                 p.kill()
         for log in logs:
             log.close()
+
+
+def test_the_persons_takeover_key_overrules_the_rule_after_warmup(browser, tmp_path):
+    server, url = web_server(tmp_path, "web-takeover", {"warmup_steps": 300, "learning_starts": 300})
+    try:
+        page = browser.new_page()
+        page.goto(url)
+        page.wait_for_function(
+            "window.ts2c.lastScene && window.ts2c.lastScene.decision.branch !== 'warmup'", timeout=60_000
+        )
+        page.click("#teach")
+        page.wait_for_function("window.ts2c.teaching === true", timeout=10_000)
+        page.keyboard.down("Space")
+        page.keyboard.down("ArrowLeft")
+        page.wait_for_function(
+            "(() => { const d = window.ts2c.lastScene.decision;"
+            " return d.branch === 'human' && d.takeover && d.human && Math.abs(d.action[0] - 1) < 1e-6; })()",
+            timeout=15_000,
+        )
+        # Counted apart: the workers' counters carry the person's takeovers.
+        page.wait_for_function(
+            "window.ts2c.dashboard && Object.values(window.ts2c.dashboard.workers)"
+            ".some(w => w.human_takeovers > 0)",
+            timeout=30_000,
+        )
+        page.keyboard.up("Space")
+        # Without the key the rule decides again (the person's action is still the teacher's).
+        page.wait_for_function("window.ts2c.lastScene.decision.branch !== 'human'", timeout=15_000)
+        page.keyboard.up("ArrowLeft")
+    finally:
+        server.stop()

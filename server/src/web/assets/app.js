@@ -16,6 +16,8 @@ const RETRY_MS = 2000;
 const TEACH_KEYS = {
   ArrowLeft: 'left', KeyA: 'left', ArrowRight: 'right', KeyD: 'right',
   ArrowUp: 'up', KeyW: 'up', ArrowDown: 'down', KeyS: 'down',
+  // Held: the person takes control whatever the rule says (HACO's takeover key).
+  Space: 'takeover',
 };
 const HEARTBEAT_MS = 80;  // the server wants input at least every 100 ms; room for timer jitter
 const DEAD_ZONE = 0.1;    // gamepad sticks and triggers never rest at exactly 0
@@ -383,16 +385,16 @@ function resetInput() {
  * server has agreed, so a refusing server never gets input. */
 function sendInput() {
   if (!teach.wanted || !ts2c.teaching) return;
-  const { steer, throttle } = teach.input;
+  const { steer, throttle, takeover } = teach.input;
   // t stays the time of the event that set this value, also in heartbeats.
-  sendJson({ type: 'input', steer, throttle, t: teach.inputT });
+  sendJson({ type: 'input', steer, throttle, takeover: !!takeover, t: teach.inputT });
 }
 
 /** Recomputes the input from the pad and the keys; sends and records it if it changed. */
 function updateInput(t) {
   const next = teach.pad || keyInput(); // a pad beyond its dead zone wins over the keys
   const cur = teach.input;
-  if (next.steer === cur.steer && next.throttle === cur.throttle) return;
+  if (next.steer === cur.steer && next.throttle === cur.throttle && !!next.takeover === !!cur.takeover) return;
   teach.input = next;
   teach.inputT = t;
   teach.change = { ...next, t, matched: false };
@@ -407,7 +409,7 @@ function keyInput() {
   // torque, positive = counter-clockwise, so left arrow / A = +1 there too.
   const steer = held('left') ? 1 : held('right') ? -1 : 0;
   const throttle = held('up') ? 1 : held('down') ? -1 : 0;
-  return { steer, throttle };
+  return { steer, throttle, takeover: held('takeover') };
 }
 
 function isTextField(el) {
@@ -451,9 +453,11 @@ function readGamepad() {
     if (!p || !p.connected) continue;
     const button = (i) => (p.buttons[i] ? p.buttons[i].value : 0);
     const x = deadZone(p.axes[0]), throttle = deadZone(button(7)), brake = deadZone(button(6));
-    if (!x && !throttle && !brake) continue;
+    if (!x && !throttle && !brake && !(p.buttons[0] && p.buttons[0].pressed)) continue;
     // Stick right is +x, but positive steer is left.
-    return { steer: round2(clamp1(-x)), throttle: round2(clamp1(throttle - brake)) };
+    // Button 0 (A / cross) held: the takeover key.
+    const takeover = !!(p.buttons[0] && p.buttons[0].pressed);
+    return { steer: round2(clamp1(-x)), throttle: round2(clamp1(throttle - brake)), takeover };
   }
   return null;
 }

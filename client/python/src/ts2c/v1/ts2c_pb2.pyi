@@ -266,18 +266,20 @@ class TeacherQuery(_message.Message):
     def __init__(self, query_id: _Optional[int] = ..., obs: _Optional[_Iterable[float]] = ..., batch: _Optional[int] = ..., obs_dim: _Optional[int] = ..., deadline_ms: _Optional[int] = ..., worker_id: _Optional[str] = ..., env_id: _Optional[_Iterable[int]] = ...) -> None: ...
 
 class TeacherReply(_message.Message):
-    __slots__ = ("query_id", "action", "name", "abstain", "human")
+    __slots__ = ("query_id", "action", "name", "abstain", "human", "takeover")
     QUERY_ID_FIELD_NUMBER: _ClassVar[int]
     ACTION_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     ABSTAIN_FIELD_NUMBER: _ClassVar[int]
     HUMAN_FIELD_NUMBER: _ClassVar[int]
+    TAKEOVER_FIELD_NUMBER: _ClassVar[int]
     query_id: int
     action: _containers.RepeatedScalarFieldContainer[float]
     name: str
     abstain: _containers.RepeatedScalarFieldContainer[bool]
     human: bool
-    def __init__(self, query_id: _Optional[int] = ..., action: _Optional[_Iterable[float]] = ..., name: _Optional[str] = ..., abstain: _Optional[_Iterable[bool]] = ..., human: _Optional[bool] = ...) -> None: ...
+    takeover: _containers.RepeatedScalarFieldContainer[bool]
+    def __init__(self, query_id: _Optional[int] = ..., action: _Optional[_Iterable[float]] = ..., name: _Optional[str] = ..., abstain: _Optional[_Iterable[bool]] = ..., human: _Optional[bool] = ..., takeover: _Optional[_Iterable[bool]] = ...) -> None: ...
 
 class Metrics(_message.Message):
     __slots__ = ("run_id", "source", "step", "values", "kind")
