@@ -113,12 +113,7 @@ pub async fn serve_web(
 /// # Errors
 /// [`ServiceError::Transport`] when `addr` cannot be bound.
 pub async fn bind(addr: SocketAddr) -> Result<(tokio::net::TcpListener, SocketAddr)> {
-    let listener = tokio::net::TcpListener::bind(addr)
-        .await
-        .map_err(|e| ServiceError::Transport(format!("binding the web address {addr}: {e}")))?;
-    let local = listener
-        .local_addr()
-        .map_err(|e| ServiceError::Transport(e.to_string()))?;
+    let (listener, local) = crate::grpc::bind(addr).await?;
     if !local.ip().is_loopback() {
         tracing::warn!(%local, "the web page is reachable from other hosts (plain HTTP)");
     }
@@ -228,22 +223,16 @@ async fn watch(
         tokio::select! {
             first = scenes.recv_async() => {
                 let Ok(first) = first else { return Ok(()) };
-                let mut road = None;
-                let mut newest = first;
-                // Skip to the newest, keeping a road on the way.
-                loop {
-                    let scene = serde_json::from_slice::<serde_json::Value>(&newest.payload().to_bytes());
-                    if let Some(r) = scene.as_ref().ok().and_then(|s| s.get("road")).filter(|r| !r.is_null()) {
+                // Skip to the newest, keeping a road on the way; each scene read once.
+                let (mut road, mut newest, mut next) = (None, None, Some(first));
+                while let Some(sample) = next {
+                    newest = serde_json::from_slice::<serde_json::Value>(&sample.payload().to_bytes()).ok();
+                    if let Some(r) = newest.as_ref().and_then(|s| s.get("road")).filter(|r| !r.is_null()) {
                         road = Some(r.clone());
                     }
-                    match scenes.try_recv() {
-                        Ok(Some(next)) => newest = next,
-                        _ => break,
-                    }
+                    next = scenes.try_recv().ok().flatten();
                 }
-                let Ok(mut scene) = serde_json::from_slice::<serde_json::Value>(&newest.payload().to_bytes()) else {
-                    continue;
-                };
+                let Some(mut scene) = newest else { continue };
                 if let Some(road) = road {
                     scene["road"] = road;
                 }
