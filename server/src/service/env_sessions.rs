@@ -157,6 +157,9 @@ struct Entry {
 /// How often a session's counters go to the recorder.
 const REPORT_EVERY: Duration = Duration::from_secs(1);
 
+/// How long a tick waits for the learner's first policy before it is refused.
+const FIRST_POLICY_WAIT: Duration = Duration::from_secs(10);
+
 /// The sessions of one process (cheap to clone).
 #[derive(Clone)]
 pub struct EnvSessions {
@@ -348,6 +351,18 @@ impl EnvSessions {
         Ok(entry)
     }
 
+    /// The newest policy; at a run's start, the first one once the learner
+    /// publishes it, within [`FIRST_POLICY_WAIT`] (a client's first tick
+    /// often comes before it).
+    async fn first_policy(&self) -> Option<StudentPolicy> {
+        let mut policy = self.inner.policy.clone();
+        let first = tokio::time::timeout(FIRST_POLICY_WAIT, policy.wait_for(Option::is_some));
+        match first.await {
+            Ok(Ok(p)) => p.clone(),
+            _ => None,
+        }
+    }
+
     /// Answers `tick` of the session `open` names: the student's proposals
     /// from the newest policy, the arbiter's decisions (train mode) or the
     /// student's deterministic actions (test mode), and what the tick completed.
@@ -361,7 +376,7 @@ impl EnvSessions {
         let mut entry = entry.lock().await;
         entry.last_used = Instant::now();
         let worker_id = entry.session.worker_id().to_string();
-        let Some(policy) = self.inner.policy.borrow().clone() else {
+        let Some(policy) = self.first_policy().await else {
             return Err(ServiceError::Unavailable(
                 "no policy from the learner yet; send the tick again".into(),
             ));
