@@ -53,6 +53,11 @@ pub struct Transition<'a, T> {
     /// A takeover began at `s` (taken over at `s`, not at the step before in the
     /// same episode): EGPO counts these as its intervention cost.
     pub takeover_start: bool,
+    /// The teacher's action at `s` is a person's (a human teacher), not a program's.
+    pub human_action: bool,
+    /// A person took `s` over with the takeover key, whatever the rule said (the
+    /// human-gated mode of HACO and PVP), not the value rule.
+    pub human_takeover: bool,
 }
 
 /// Fixed-capacity ring of transitions in column layout.
@@ -72,7 +77,8 @@ pub struct ReplayStore<T> {
     next_teacher_action: Vec<T>,
     reward: Vec<T>,
     cost: Vec<T>,
-    /// Bit 0 terminated, 1 truncated, 2 takeover, 3 takeover_next, 4 takeover_start.
+    /// Bit 0 terminated, 1 truncated, 2 takeover, 3 takeover_next, 4 takeover_start,
+    /// 5 human_action, 6 human_takeover.
     flags: Vec<u8>,
 }
 
@@ -81,6 +87,8 @@ const TRUNCATED: u8 = 2;
 const TAKEOVER: u8 = 4;
 const TAKEOVER_NEXT: u8 = 8;
 const TAKEOVER_START: u8 = 16;
+const HUMAN_ACTION: u8 = 32;
+const HUMAN_TAKEOVER: u8 = 64;
 
 impl<T: Real> ReplayStore<T> {
     /// An empty store; all memory is allocated here, none later.
@@ -190,6 +198,8 @@ impl<T: Real> ReplayStore<T> {
             (t.takeover, TAKEOVER),
             (t.takeover_next, TAKEOVER_NEXT),
             (t.takeover_start, TAKEOVER_START),
+            (t.human_action, HUMAN_ACTION),
+            (t.human_takeover, HUMAN_TAKEOVER),
         ]
         .iter()
         .filter(|(on, _)| *on)
@@ -230,6 +240,8 @@ impl<T: Real> ReplayStore<T> {
             takeover: f & TAKEOVER != 0,
             takeover_next: f & TAKEOVER_NEXT != 0,
             takeover_start: f & TAKEOVER_START != 0,
+            human_action: f & HUMAN_ACTION != 0,
+            human_takeover: f & HUMAN_TAKEOVER != 0,
         }
     }
 

@@ -5,7 +5,8 @@ use rand_chacha::ChaCha8Rng;
 use ts2c_core::{Batch, ReplayStore, Transition};
 
 /// Pushes transition number `i` (obs = [i, -i], reward = i, takeover_next on odd i,
-/// takeover on even i, a takeover start every sixth, student action i / 100).
+/// takeover on even i, a takeover start every sixth, a person's action every
+/// fourth and a person's takeover every eighth, student action i / 100).
 fn push(store: &mut ReplayStore<f32>, i: usize) {
     let x = i as f32;
     store
@@ -23,6 +24,8 @@ fn push(store: &mut ReplayStore<f32>, i: usize) {
             takeover: i.is_multiple_of(2),
             takeover_next: !i.is_multiple_of(2),
             takeover_start: i.is_multiple_of(6),
+            human_action: i.is_multiple_of(4),
+            human_takeover: i.is_multiple_of(8),
         })
         .unwrap();
 }
@@ -112,6 +115,8 @@ fn rejects_bad_transitions_and_stays_clean() {
         takeover: false,
         takeover_next: false,
         takeover_start: false,
+        human_action: false,
+        human_takeover: false,
     };
     assert!(
         store
@@ -185,6 +190,15 @@ fn save_and_restore_round_trip() {
                 b.takeover,
                 b.takeover_next
             )
+        );
+        // The marks of a person's part survive too (stored as pushed: i = i + 3).
+        assert_eq!(
+            (b.human_action, b.human_takeover),
+            ((i + 3).is_multiple_of(4), (i + 3).is_multiple_of(8))
+        );
+        assert_eq!(
+            (a.human_action, a.human_takeover),
+            (b.human_action, b.human_takeover)
         );
     }
     // Sampling a restored store with the same seed gives the same batch.

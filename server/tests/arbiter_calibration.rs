@@ -68,6 +68,8 @@ fn train(arbiter: &mut Arbiter) {
                 takeover: true,
                 takeover_next: false,
                 takeover_start: false,
+                human_action: false,
+                human_takeover: false,
             })
             .unwrap();
     }

@@ -45,6 +45,8 @@ fn feed(arbiter: &mut Arbiter, n: usize) {
                 takeover: true,
                 takeover_next: true,
                 takeover_start: false,
+                human_action: false,
+                human_takeover: false,
             })
             .unwrap();
     }

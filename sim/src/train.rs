@@ -182,6 +182,8 @@ pub fn train_sac(
                 takeover: false,
                 takeover_next: false,
                 takeover_start: false,
+                human_action: false,
+                human_takeover: false,
             })?;
             ep_return[i] += f64::from(out.reward[i]);
             if out.terminated[i] || out.truncated[i] {

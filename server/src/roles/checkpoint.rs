@@ -232,6 +232,8 @@ mod tests {
                     takeover: false,
                     takeover_next: false,
                     takeover_start: false,
+                    human_action: false,
+                    human_takeover: false,
                 })
                 .unwrap();
         }

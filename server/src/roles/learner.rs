@@ -98,6 +98,12 @@ pub struct LearnerCounters {
     /// Training episodes that ended in the stored transitions.
     #[serde(default)]
     pub episodes: u64,
+    /// Stored transitions whose teacher action was a person's.
+    #[serde(default)]
+    pub human_actions: u64,
+    /// Stored transitions a person took over with the takeover key.
+    #[serde(default)]
+    pub human_takeovers: u64,
 }
 
 /// Where one (worker, env) stream stands in its current episode.
@@ -253,6 +259,8 @@ impl Learner {
             self.last_seq.insert(key, t.seq);
             self.counters.takeover_next += u64::from(t.takeover_next);
             self.counters.takeover_starts += u64::from(takeover_start);
+            self.counters.human_actions += u64::from(t.human_action);
+            self.counters.human_takeovers += u64::from(t.human_takeover);
             self.counters.accepted += 1;
             pushed.stored.push(t);
         }
@@ -445,6 +453,52 @@ mod tests {
         assert_eq!(cfg.updates_for(1_000), 0);
         assert_eq!(cfg.updates_for(1_003), 2, "rounded up");
         assert_eq!(cfg.updates_for(3_000), 1_000);
+    }
+
+    #[test]
+    fn stored_transitions_count_a_persons_actions_and_takeovers() {
+        let mut learner = Learner::new(LearnerConfig {
+            obs_dim: 2,
+            act_dim: 1,
+            sac: SacConfig {
+                hidden: vec![8],
+                batch_size: 4,
+                ..SacConfig::default()
+            },
+            replay_capacity: 64,
+            learning_starts: 1_000,
+            ..LearnerConfig::default()
+        })
+        .unwrap();
+        let marks = [(false, false), (true, false), (true, true), (false, false)];
+        let transitions = marks
+            .iter()
+            .enumerate()
+            .map(|(seq, &(human_action, human_takeover))| OwnedTransition {
+                worker_id: "w".into(),
+                seq: seq as u64,
+                obs: vec![0.1, 1.0],
+                next_obs: vec![0.2, 1.0],
+                behavior_action: vec![0.5],
+                student_action: vec![0.5],
+                teacher_action: vec![0.5],
+                takeover: human_action,
+                human_action,
+                human_takeover,
+                ..OwnedTransition::default()
+            })
+            .collect();
+        learner.push(transitions).unwrap();
+        let c = learner.counters();
+        assert_eq!((c.accepted, c.human_actions, c.human_takeovers), (4, 2, 1));
+        let stored: Vec<bool> = (0..4)
+            .map(|i| learner.store.get(i).unwrap().human_takeover)
+            .collect();
+        assert_eq!(
+            stored,
+            [false, false, true, false],
+            "the mark is kept in the replay"
+        );
     }
 
     #[test]

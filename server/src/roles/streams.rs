@@ -6,6 +6,7 @@
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::ArbiterDecision;
 use crate::roles::transition::OwnedTransition;
+use ts2c_core::Branch;
 
 /// A finished episode.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
@@ -186,6 +187,8 @@ impl TransitionStreams {
             truncated: outcome.truncated,
             takeover: decision.decision.takeover,
             takeover_next: false,
+            human_action: decision.human,
+            human_takeover: decision.decision.branch == Branch::Human,
         };
         self.seq[i] += 1;
         let ep = &mut self.episode[i];
@@ -221,7 +224,7 @@ impl TransitionStreams {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ts2c_core::{Branch, Decision};
+    use ts2c_core::Decision;
 
     fn decision(takeover: bool, warmup: bool) -> ArbiterDecision {
         ArbiterDecision {
@@ -285,6 +288,34 @@ mod tests {
         );
         s.complete_all(&[decision(true, true)], &mut out).unwrap();
         assert!(!out[1].takeover_next && out[1].takeover && out[1].seq == 1);
+    }
+
+    #[test]
+    fn a_persons_action_and_takeover_key_mark_the_transition() {
+        let mut s = TransitionStreams::new("w", 1, 1);
+        let mut out = Vec::new();
+        let by_rule = ArbiterDecision {
+            human: true,
+            ..decision(true, false)
+        };
+        let by_key = ArbiterDecision {
+            decision: Decision::plain(true, Branch::Human),
+            ..by_rule.clone()
+        };
+        for (i, d) in [decision(true, false), by_rule, by_key].iter().enumerate() {
+            let obs = [i as f32];
+            s.record(0, &obs, &[-0.5], d, outcome(&[1.0], true), &mut out);
+        }
+        let marks: Vec<(bool, bool)> = out
+            .iter()
+            .map(|t| (t.human_action, t.human_takeover))
+            .collect();
+        assert_eq!(marks, [(false, false), (true, false), (true, true)]);
+        // The marks travel in the wire form and come back in the store's form.
+        let wire = crate::wire::transitions::to_wire(&out[2]);
+        assert!(wire.human_action && wire.human_takeover);
+        let stored = out[2].as_transition();
+        assert!(stored.human_action && stored.human_takeover);
     }
 
     #[test]

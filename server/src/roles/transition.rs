@@ -36,6 +36,10 @@ pub struct OwnedTransition {
     pub takeover: bool,
     /// Teacher took over at `s'`.
     pub takeover_next: bool,
+    /// The teacher's action at `s` is a person's.
+    pub human_action: bool,
+    /// A person took `s` over with the takeover key.
+    pub human_takeover: bool,
 }
 
 impl OwnedTransition {
@@ -62,6 +66,8 @@ impl OwnedTransition {
             takeover: self.takeover,
             takeover_next: self.takeover_next,
             takeover_start: false,
+            human_action: self.human_action,
+            human_takeover: self.human_takeover,
         }
     }
 }

@@ -189,6 +189,8 @@ impl RunDir {
             decisions: self.rows.last().map(|r| r.decisions).unwrap_or_default(),
             penalised_transitions: 0,
             takeover_starts: 0,
+            human_actions: 0,
+            human_takeovers: 0,
             episodes: self.episodes,
             egpo_lambda: 0.0,
             policy_version: 0,

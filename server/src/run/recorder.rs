@@ -550,6 +550,8 @@ impl<'a> Recorder<'a> {
             decisions: totals.decisions,
             penalised_transitions: self.last.takeover_next,
             takeover_starts: self.last.takeover_starts,
+            human_actions: self.last.human_actions,
+            human_takeovers: self.last.human_takeovers,
             episodes: self.last.episodes,
             egpo_lambda: self.last.egpo_lambda,
             policy_version,

@@ -48,6 +48,10 @@ pub struct RunReport {
     pub takeover_starts: u64,
     /// Training episodes that ended in the stored transitions.
     pub episodes: u64,
+    /// Stored transitions whose teacher action was a person's (the web page's teacher).
+    pub human_actions: u64,
+    /// Stored transitions a person took over with the takeover key, not the rule.
+    pub human_takeovers: u64,
     /// EGPO's Lagrangian multiplier at the end (0 for other methods).
     pub egpo_lambda: f64,
     /// Teacher Q-ensemble updates (all in warmup unless configured otherwise).
@@ -382,7 +386,7 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
          takeover(s') for an intervention of the rule at s' and penalised by lambda = {lambda} \
          ({iv} interventions after warmup; warmup steps are not interventions and carry no penalty).\n\n\
          Decisions ({decided} env steps): {branches}; TS2C thresholds after warmup: eps1 {eps1:.4}, \
-         eps2 {eps2:.4} ({thresholds}).{egpo}\n\n\
+         eps2 {eps2:.4} ({thresholds}).{egpo}{human}\n\n\
          Per-evaluation metrics: `metrics.csv` (plots: `test_reward.png`, `train_cost.png`, \
          `takeover_rate.png`; its `episode_takeover_rate` is the mean per-episode share over \
          the last 20 episodes, warmup included); resolved config: `config.toml`; \
@@ -426,6 +430,15 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
                 lambda = r.egpo_lambda,
             ),
             None => String::new(),
+        },
+        human = if r.human_actions + r.human_takeovers > 0 {
+            format!(
+                " A person taught: {} stored transitions carry a person's action as the \
+                 teacher's, {} of them taken over with the takeover key (not by the rule).",
+                r.human_actions, r.human_takeovers
+            )
+        } else {
+            String::new()
         },
         decided = r.decisions.steps(),
         branches = r

@@ -175,6 +175,8 @@ impl Dashboard {
                 "critic_loss": l.critic_loss,
                 "actor_loss": l.actor_loss,
                 "finished": l.finished,
+                "human_actions": l.human_actions,
+                "human_takeovers": l.human_takeovers,
             })
         });
         let workers: serde_json::Map<String, serde_json::Value> = self

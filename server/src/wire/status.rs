@@ -46,6 +46,8 @@ pub fn learner_stats(s: &LearnerStatus, finished: bool) -> pb::LearnerStats {
         episodes: c.episodes,
         egpo_lambda: s.last.lambda,
         stored_by_worker: s.stored_by_worker.clone().into_iter().collect(),
+        human_actions: c.human_actions,
+        human_takeovers: c.human_takeovers,
     }
 }
 

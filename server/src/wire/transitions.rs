@@ -108,6 +108,8 @@ fn transition(
         truncated: t.truncated,
         takeover: t.takeover,
         takeover_next: t.takeover_next,
+        human_action: t.human_action,
+        human_takeover: t.human_takeover,
     })
 }
 
@@ -143,6 +145,8 @@ pub fn to_wire(t: &OwnedTransition) -> pb::Transition {
         takeover: t.takeover,
         takeover_next: t.takeover_next,
         next_teacher_action: t.next_teacher_action.clone(),
+        human_action: t.human_action,
+        human_takeover: t.human_takeover,
     }
 }
 

@@ -83,7 +83,7 @@ class DecideResponse(_message.Message):
     def __init__(self, decisions: _Optional[_Iterable[_Union[Decision, _Mapping]]] = ..., warmup: _Optional[bool] = ..., ensemble_updates: _Optional[int] = ..., eps1: _Optional[float] = ..., eps2: _Optional[float] = ...) -> None: ...
 
 class Transition(_message.Message):
-    __slots__ = ("worker_id", "env_id", "seq", "obs", "next_obs", "behavior_action", "student_action", "teacher_action", "reward", "cost", "terminated", "truncated", "takeover", "takeover_next", "next_teacher_action")
+    __slots__ = ("worker_id", "env_id", "seq", "obs", "next_obs", "behavior_action", "student_action", "teacher_action", "reward", "cost", "terminated", "truncated", "takeover", "takeover_next", "next_teacher_action", "human_action", "human_takeover")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
@@ -99,6 +99,8 @@ class Transition(_message.Message):
     TAKEOVER_FIELD_NUMBER: _ClassVar[int]
     TAKEOVER_NEXT_FIELD_NUMBER: _ClassVar[int]
     NEXT_TEACHER_ACTION_FIELD_NUMBER: _ClassVar[int]
+    HUMAN_ACTION_FIELD_NUMBER: _ClassVar[int]
+    HUMAN_TAKEOVER_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     env_id: int
     seq: int
@@ -114,7 +116,9 @@ class Transition(_message.Message):
     takeover: bool
     takeover_next: bool
     next_teacher_action: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, worker_id: _Optional[str] = ..., env_id: _Optional[int] = ..., seq: _Optional[int] = ..., obs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., behavior_action: _Optional[_Iterable[float]] = ..., student_action: _Optional[_Iterable[float]] = ..., teacher_action: _Optional[_Iterable[float]] = ..., reward: _Optional[float] = ..., cost: _Optional[float] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., takeover: _Optional[bool] = ..., takeover_next: _Optional[bool] = ..., next_teacher_action: _Optional[_Iterable[float]] = ...) -> None: ...
+    human_action: bool
+    human_takeover: bool
+    def __init__(self, worker_id: _Optional[str] = ..., env_id: _Optional[int] = ..., seq: _Optional[int] = ..., obs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., behavior_action: _Optional[_Iterable[float]] = ..., student_action: _Optional[_Iterable[float]] = ..., teacher_action: _Optional[_Iterable[float]] = ..., reward: _Optional[float] = ..., cost: _Optional[float] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., takeover: _Optional[bool] = ..., takeover_next: _Optional[bool] = ..., next_teacher_action: _Optional[_Iterable[float]] = ..., human_action: _Optional[bool] = ..., human_takeover: _Optional[bool] = ...) -> None: ...
 
 class PushTransitionsRequest(_message.Message):
     __slots__ = ("run_id", "transitions", "worker_id", "batch")
@@ -173,7 +177,7 @@ class StatsRequest(_message.Message):
     def __init__(self, run_id: _Optional[str] = ...) -> None: ...
 
 class LearnerStats(_message.Message):
-    __slots__ = ("updates", "env_steps", "replay_len", "critic_loss", "actor_loss", "alpha", "rejected", "takeover_next", "policy_version", "updates_owed", "finished", "undecodable", "takeover_starts", "episodes", "egpo_lambda", "stored_by_worker")
+    __slots__ = ("updates", "env_steps", "replay_len", "critic_loss", "actor_loss", "alpha", "rejected", "takeover_next", "policy_version", "updates_owed", "finished", "undecodable", "takeover_starts", "episodes", "egpo_lambda", "stored_by_worker", "human_actions", "human_takeovers")
     class StoredByWorkerEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -197,6 +201,8 @@ class LearnerStats(_message.Message):
     EPISODES_FIELD_NUMBER: _ClassVar[int]
     EGPO_LAMBDA_FIELD_NUMBER: _ClassVar[int]
     STORED_BY_WORKER_FIELD_NUMBER: _ClassVar[int]
+    HUMAN_ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    HUMAN_TAKEOVERS_FIELD_NUMBER: _ClassVar[int]
     updates: int
     env_steps: int
     replay_len: int
@@ -213,7 +219,9 @@ class LearnerStats(_message.Message):
     episodes: int
     egpo_lambda: float
     stored_by_worker: _containers.ScalarMap[str, int]
-    def __init__(self, updates: _Optional[int] = ..., env_steps: _Optional[int] = ..., replay_len: _Optional[int] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., alpha: _Optional[float] = ..., rejected: _Optional[int] = ..., takeover_next: _Optional[int] = ..., policy_version: _Optional[int] = ..., updates_owed: _Optional[int] = ..., finished: _Optional[bool] = ..., undecodable: _Optional[int] = ..., takeover_starts: _Optional[int] = ..., episodes: _Optional[int] = ..., egpo_lambda: _Optional[float] = ..., stored_by_worker: _Optional[_Mapping[str, int]] = ...) -> None: ...
+    human_actions: int
+    human_takeovers: int
+    def __init__(self, updates: _Optional[int] = ..., env_steps: _Optional[int] = ..., replay_len: _Optional[int] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., alpha: _Optional[float] = ..., rejected: _Optional[int] = ..., takeover_next: _Optional[int] = ..., policy_version: _Optional[int] = ..., updates_owed: _Optional[int] = ..., finished: _Optional[bool] = ..., undecodable: _Optional[int] = ..., takeover_starts: _Optional[int] = ..., episodes: _Optional[int] = ..., egpo_lambda: _Optional[float] = ..., stored_by_worker: _Optional[_Mapping[str, int]] = ..., human_actions: _Optional[int] = ..., human_takeovers: _Optional[int] = ...) -> None: ...
 
 class ArbiterStats(_message.Message):
     __slots__ = ("decided", "takeovers", "transitions", "ensemble_updates", "fallbacks", "refused_invalid_argument", "refused_resource_exhausted", "refused_not_found", "teacher_answered", "teacher_late", "teacher_absent", "teacher_invalid", "teacher_connections", "undecodable")
