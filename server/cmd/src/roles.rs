@@ -186,6 +186,10 @@ pub(crate) struct WebArgs {
     /// teach through its `Teacher.Connect` (with the run's `[security]` token).
     #[arg(long, value_name = "URL")]
     arbiter: Option<String>,
+    /// Folder the watched episodes are recorded into, for replay on the page
+    /// (default: the run directory's `recordings/`; `off`: none kept).
+    #[arg(long, value_name = "DIR|off")]
+    recordings: Option<std::path::PathBuf>,
     #[command(flatten)]
     security: ZenohSecurityArgs,
 }
@@ -204,7 +208,11 @@ pub(crate) fn web(args: &WebArgs) -> anyhow::Result<()> {
         );
         let teacher = match &args.arbiter {
             Some(url) => {
-                let token = cfg.security.token().context("the run's token")?.map(|(t, _)| t);
+                let token = cfg
+                    .security
+                    .token()
+                    .context("the run's token")?
+                    .map(|(t, _)| t);
                 Some(ts2c_server::web::teach::TeacherSlot::Remote {
                     url: url.clone(),
                     security: ts2c_client::ClientSecurity {
@@ -215,10 +223,18 @@ pub(crate) fn web(args: &WebArgs) -> anyhow::Result<()> {
             }
             None => None,
         };
+        let recordings = match &args.recordings {
+            Some(dir) if dir.as_os_str() == "off" => None,
+            Some(dir) => Some(dir.clone()),
+            None => Some(ts2c_server::web::default_recordings(&cfg.run_dir())),
+        };
         let (stop_all, stop) = stop_signal();
         let served = tokio::spawn({
             let (session, cfg) = (session.clone(), cfg.clone());
-            async move { ts2c_server::web::serve_web(&session, &cfg, listener, teacher, stop).await }
+            async move {
+                ts2c_server::web::serve_web(&session, &cfg, listener, teacher, recordings, stop)
+                    .await
+            }
         });
         cli::shutdown_signal().await;
         stop_all.stop();

@@ -247,8 +247,11 @@ pub async fn start_web(
         .map_err(|e| ServiceError::InvalidArgument(format!("web address {addr:?}: {e}")))?;
     let (listener, local) = crate::web::bind(addr).await?;
     let (session, cfg, stop) = (session.clone(), cfg.clone(), stop.clone());
+    let recordings = Some(crate::web::default_recordings(&cfg.run_dir()));
     tokio::spawn(async move {
-        if let Err(e) = crate::web::serve_web(&session, &cfg, listener, teacher, stop).await {
+        if let Err(e) =
+            crate::web::serve_web(&session, &cfg, listener, teacher, recordings, stop).await
+        {
             tracing::warn!(error = %e, "the web page stopped");
         }
     });

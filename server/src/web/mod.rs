@@ -5,6 +5,7 @@
 //! binary (plain JavaScript, no build step); what it serves is in docs/web.md.
 
 mod dashboard;
+pub mod recordings;
 pub mod teach;
 
 use std::net::SocketAddr;
@@ -12,7 +13,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::extract::{Query, State};
+use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
@@ -24,6 +25,7 @@ use crate::stop::Stop;
 use crate::zenoh::Keys;
 use crate::zenoh::pubsub::transport;
 pub use dashboard::Dashboard;
+pub use recordings::Recordings;
 
 /// The page's files, served as they are.
 const INDEX_HTML: &str = include_str!("assets/index.html");
@@ -46,12 +48,15 @@ struct WebState {
     /// Where a person's answers go, when the page may teach.
     teacher: Option<teach::TeacherSlot>,
     act_dim: usize,
+    /// The watched episodes, kept for replay.
+    recordings: Recordings,
 }
 
 /// Serves the page for run `cfg` on `listener` until `stop`: its dashboard
 /// fills from the run's zenoh keys (and its `metrics.csv`, when this host has
 /// it); with a `teacher` slot (the arbiter's in this process, or a remote
-/// arbiter's `Teacher.Connect`), a person at the page can teach.
+/// arbiter's `Teacher.Connect`), a person at the page can teach. Watched
+/// episodes are recorded into `recordings` (a folder; `None`: not kept).
 ///
 /// # Errors
 /// [`ServiceError::Transport`] when a zenoh key cannot be declared or the
@@ -61,6 +66,7 @@ pub async fn serve_web(
     cfg: &TrainConfig,
     listener: tokio::net::TcpListener,
     teacher: Option<teach::TeacherSlot>,
+    recordings: Option<std::path::PathBuf>,
     stop: Stop,
 ) -> Result<()> {
     let token = GrpcSecurity::load(&cfg.security)?.interceptor();
@@ -85,6 +91,7 @@ pub async fn serve_web(
         dashboard,
         teacher,
         act_dim: cfg.dims().1,
+        recordings: Recordings::open(recordings, cfg.task.name()),
     });
     let app = axum::Router::new()
         .route(
@@ -98,14 +105,23 @@ pub async fn serve_web(
         .route("/style.css", get(|| async { asset("text/css", STYLE_CSS) }))
         .route("/api/run", get(run_info))
         .route("/api/dashboard", get(dashboard_json))
+        .route("/api/recordings", get(recording_list))
+        .route("/api/recordings/{name}", get(recording))
         .route("/ws/live", get(live))
-        .with_state(state);
+        .with_state(state.clone());
     let served = axum::serve(listener, app)
         .with_graceful_shutdown(stop.wait())
         .await
         .map_err(|e| ServiceError::Transport(format!("web server: {e}")));
     follow.abort();
+    state.recordings.finish().await;
     served
+}
+
+/// The recordings folder of a run whose directory is `run_dir`, as
+/// [`serve_web`] takes it by default.
+pub fn default_recordings(run_dir: &std::path::Path) -> std::path::PathBuf {
+    run_dir.join("recordings")
 }
 
 /// Binds `addr` for [`serve_web`]; warns when it is reachable from other hosts.
@@ -159,6 +175,39 @@ async fn dashboard_json(State(state): State<Arc<WebState>>, headers: HeaderMap) 
     axum::Json(json).into_response()
 }
 
+/// The page's token, as a header or (for links and sockets) a parameter.
+#[derive(serde::Deserialize)]
+struct TokenParam {
+    token: Option<String>,
+}
+
+async fn recording_list(
+    State(state): State<Arc<WebState>>,
+    headers: HeaderMap,
+    Query(params): Query<TokenParam>,
+) -> Response {
+    if let Err(refused) = admitted(&state, &headers, params.token.as_deref()) {
+        return refused;
+    }
+    axum::Json(state.recordings.list()).into_response()
+}
+
+async fn recording(
+    State(state): State<Arc<WebState>>,
+    headers: HeaderMap,
+    Path(name): Path<String>,
+    Query(params): Query<TokenParam>,
+) -> Response {
+    if let Err(refused) = admitted(&state, &headers, params.token.as_deref()) {
+        return refused;
+    }
+    match state.recordings.read(&name).await {
+        Ok(text) => ([(header::CONTENT_TYPE, "application/x-ndjson")], text).into_response(),
+        Err(Some(why)) => (StatusCode::BAD_REQUEST, why).into_response(),
+        Err(None) => (StatusCode::NOT_FOUND, format!("no recording {name:?}")).into_response(),
+    }
+}
+
 /// What a viewer asks to watch.
 #[derive(serde::Deserialize)]
 struct LiveParams {
@@ -196,9 +245,18 @@ async fn live(
 
 /// Holds a watch token on (worker, env) while the socket is open and forwards
 /// the newest scene at most [`MAX_SCENE_RATE_HZ`] times a second; the road
-/// of a scene skipped on the way goes with the next one sent.
-async fn watch(
-    state: Arc<WebState>,
+/// of a scene skipped on the way goes with the next one sent. Every scene
+/// received goes to the recordings.
+async fn watch(state: Arc<WebState>, socket: WebSocket, worker: usize, env: usize) -> Result<()> {
+    state.recordings.joined(worker, env);
+    let watched = forward_scenes(&state, socket, worker, env).await;
+    state.recordings.left(worker, env).await;
+    watched
+}
+
+/// [`watch`]'s loop: every scene received goes to the recordings, the newest to the socket.
+async fn forward_scenes(
+    state: &WebState,
     mut socket: WebSocket,
     worker: usize,
     env: usize,
@@ -217,35 +275,42 @@ async fn watch(
         .declare_token(state.keys.watch_token(worker, env, &viewer))
         .await
         .map_err(transport("declaring the viewer's token"))?;
-    let period = Duration::from_secs_f64(1.0 / MAX_SCENE_RATE_HZ);
+    // Every scene is taken in as it comes (the recordings keep them all); the
+    // socket gets the newest, at most MAX_SCENE_RATE_HZ a second, with the road
+    // of any skipped on the way.
+    let mut send_due = tokio::time::interval(Duration::from_secs_f64(1.0 / MAX_SCENE_RATE_HZ));
+    send_due.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let (mut newest, mut road): (Option<serde_json::Value>, Option<serde_json::Value>) =
+        (None, None);
     let mut teaching = Teaching::default();
     loop {
         tokio::select! {
-            first = scenes.recv_async() => {
-                let Ok(first) = first else { return Ok(()) };
-                // Skip to the newest, keeping a road on the way; each scene read once.
-                let (mut road, mut newest, mut next) = (None, None, Some(first));
-                while let Some(sample) = next {
-                    newest = serde_json::from_slice::<serde_json::Value>(&sample.payload().to_bytes()).ok();
-                    if let Some(r) = newest.as_ref().and_then(|s| s.get("road")).filter(|r| !r.is_null()) {
-                        road = Some(r.clone());
-                    }
-                    next = scenes.try_recv().ok().flatten();
+            sample = scenes.recv_async() => {
+                let Ok(sample) = sample else { return Ok(()) };
+                let bytes = sample.payload().to_bytes();
+                let Ok(scene) = serde_json::from_slice::<serde_json::Value>(&bytes) else { continue };
+                if let Ok(line) = std::str::from_utf8(&bytes) {
+                    state.recordings.scene(&scene, line).await;
                 }
-                let Some(mut scene) = newest else { continue };
-                if let Some(road) = road {
+                if let Some(r) = scene.get("road").filter(|r| !r.is_null()) {
+                    road = Some(r.clone());
+                }
+                newest = Some(scene);
+            }
+            _ = send_due.tick(), if newest.is_some() => {
+                let Some(mut scene) = newest.take() else { continue };
+                if let Some(road) = road.take() {
                     scene["road"] = road;
                 }
                 if socket.send(Message::Text(scene.to_string().into())).await.is_err() {
                     return Ok(());
                 }
-                tokio::time::sleep(period).await;
             }
             message = socket.recv() => {
                 match message {
                     None | Some(Err(_) | Ok(Message::Close(_))) => return Ok(()),
                     Some(Ok(Message::Text(text))) => {
-                        if let Some(reply) = teaching.heard(&state, &text, worker, env).await
+                        if let Some(reply) = teaching.heard(state, &text, worker, env).await
                             && socket.send(Message::Text(reply.to_string().into())).await.is_err()
                         {
                             return Ok(());

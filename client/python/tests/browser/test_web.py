@@ -136,14 +136,57 @@ def test_the_live_view_draws_the_road_and_the_cars_of_a_driving_run(browser, tmp
         server.stop()
 
 
+def test_a_watched_episode_is_recorded_and_replays_in_the_same_view(browser, tmp_path):
+    server, url = web_server(tmp_path, "web-replay")
+    try:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(url)
+        # Pendulum episodes are 200 steps: watched, one ends within seconds and is kept.
+        page.wait_for_function("window.ts2c.recordings && window.ts2c.recordings.some(r => r.complete)", timeout=60_000)
+        first = next(r for r in page.evaluate("window.ts2c.recordings") if r["complete"])
+        assert (first["worker"], first["env"], first["task"]) == (0, 0, "pendulum")
+        assert first["scenes"] > 10 and first["last_step"] >= first["first_step"]
+        files = sorted((tmp_path / "web-replay" / "recordings").glob("*.jsonl"))
+        assert first["name"] in [f.name for f in files], files
+        lines = [json.loads(line) for line in (tmp_path / "web-replay" / "recordings" / first["name"]).read_text().splitlines()]
+        assert lines[0]["type"] == "recording" and len(lines) == first["scenes"] + 1
+        assert all(line["type"] == "scene" and line["episode"] == first["episode"] for line in lines[1:])
+        # The API refuses names that are not a recording's, and says which are missing.
+        for name, status in (("..%2F..%2Fconfig.toml", 400), ("none.jsonl", 404)):
+            with pytest.raises(urllib.error.HTTPError) as refused:
+                urllib.request.urlopen(f"{url}/api/recordings/{name}", timeout=10)
+            assert refused.value.code == status, name
+        # Replayed in the live view's canvas: the live socket closes, the scenes play.
+        page.select_option("#sel-replay", first["name"])
+        page.wait_for_function("document.querySelector('#live').dataset.source === 'replay'", timeout=10_000)
+        page.wait_for_function("window.ts2c.replay && window.ts2c.replay.index > 5", timeout=10_000)
+        assert page.inner_text("#status") == "replay"
+        replay = page.evaluate("window.ts2c.replay")
+        assert replay["name"] == first["name"] and replay["length"] == first["scenes"]
+        assert page.evaluate("window.ts2c.lastScene.episode") == first["episode"]
+        assert page.is_disabled("#teach"), "no teaching while replaying"
+        drawn = frames(page)
+        page.wait_for_timeout(500)
+        assert frames(page) > drawn, "the replay draws frames"
+        shot(page, "web-replay.png", tmp_path)
+        # Back to live: the socket comes back and live scenes arrive again.
+        page.select_option("#sel-replay", "")
+        page.wait_for_function("document.querySelector('#live').dataset.source === 'live'", timeout=10_000)
+        page.wait_for_function("window.ts2c.lastScene && window.ts2c.lastScene.episode > %d" % first["episode"], timeout=30_000)
+        assert page.evaluate("window.ts2c.replay") is None
+    finally:
+        server.stop()
+
+
 def test_a_run_with_a_token_asks_for_it(browser, tmp_path):
     token = tmp_path / "token"
     token.write_text("s3cret\n")
     server, url = web_server(tmp_path, "web-token", {"security.token_file": str(token)})
     try:
-        with pytest.raises(urllib.error.HTTPError) as refused:
-            urllib.request.urlopen(f"{url}/api/dashboard", timeout=10)
-        assert refused.value.code == 401
+        for path in ("api/dashboard", "api/recordings", "api/recordings/x.jsonl"):
+            with pytest.raises(urllib.error.HTTPError) as refused:
+                urllib.request.urlopen(f"{url}/{path}", timeout=10)
+            assert refused.value.code == 401, path
         run = json.load(urllib.request.urlopen(f"{url}/api/run", timeout=10))
         assert run["token_required"] is True
         page = browser.new_page()
@@ -153,6 +196,7 @@ def test_a_run_with_a_token_asks_for_it(browser, tmp_path):
         page.keyboard.press("Enter")
         page.wait_for_function("Number(document.querySelector('#live').dataset.frames || 0) > 5", timeout=60_000)
         page.wait_for_function("window.ts2c.dashboard && window.ts2c.dashboard.learner", timeout=60_000)
+        page.wait_for_function("window.ts2c.recordings && window.ts2c.recordings.length > 0", timeout=60_000)
     finally:
         server.stop()
 
@@ -297,6 +341,14 @@ def test_the_persons_takeover_key_overrules_the_rule_after_warmup(browser, tmp_p
             ".some(w => w.human_takeovers > 0)",
             timeout=30_000,
         )
+        # Marked in the transitions: the learner stored them as the person's takeovers.
+        page.wait_for_function(
+            "window.ts2c.dashboard && window.ts2c.dashboard.learner"
+            " && window.ts2c.dashboard.learner.human_takeovers > 0",
+            timeout=30_000,
+        )
+        learner = page.evaluate("window.ts2c.dashboard.learner")
+        assert learner["human_actions"] >= learner["human_takeovers"] > 0, learner
         page.keyboard.up("Space")
         # Without the key the rule decides again (the person's action is still the teacher's).
         page.wait_for_function("window.ts2c.lastScene.decision.branch !== 'human'", timeout=15_000)

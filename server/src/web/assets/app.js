@@ -22,13 +22,19 @@ const TEACH_KEYS = {
 const HEARTBEAT_MS = 80;  // the server wants input at least every 100 ms; room for timer jitter
 const DEAD_ZONE = 0.1;    // gamepad sticks and triggers never rest at exactly 0
 const MATCH_EPS = 1e-3;   // a scene's teacher action "is" the sent input within this
+const REPLAY_MS = 100;    // one recorded scene per 0.1 s: a driving step in real time
+const RECORDINGS_PERIOD_MS = 5000;
+const RECORDINGS_AFTER_EPISODE_MS = 300; // a moment for the server to write the ended episode
 
 // Shared state; also the hook for automated browser tests.
 // teaching: as the server last confirmed; latencies: ms from an input change to the
-// first scene whose human teacher action shows it; lastInput: the person's input.
+// first scene whose human teacher action shows it; lastInput: the person's input;
+// replay: null when live, else { name, index, length, playing }; recordings: the last
+// list of recorded episodes (api/recordings' `episodes`).
 const ts2c = {
   lastScene: null, frames: 0, dashboard: null,
   teaching: false, latencies: [], lastInput: { steer: 0, throttle: 0 },
+  replay: null, recordings: [],
 };
 window.ts2c = ts2c;
 
@@ -49,6 +55,12 @@ const state = {
   drawnSeq: -1,
   arrivals: [],     // receive times within the last second, for the fps readout
   liveInfo: '',
+  liveEpisode: null, // the episode of the last live scene, to notice one ending
+  replay: null,     // the recording on screen (see startReplay), or null when live
+  recTimer: null,
+  recBusy: false,   // one recordings request at a time
+  recAgain: false,  // a refresh asked for while one was in flight: run it after
+  recKey: '',       // what the replay select's options were built from
 };
 
 const teach = {
@@ -146,16 +158,17 @@ function arrowHead(ctx, x, y, dir, size, color) {
 
 class AuthError extends Error {}
 
-/** Fetches JSON with the bearer token; a 401 asks the user for a token again. */
-async function api(path) {
+/** Fetches JSON (or, with asText, the text) with the bearer token; a 401 asks the user
+ * for a token again. Other failures throw an Error whose `status` is the HTTP status. */
+async function api(path, asText = false) {
   const headers = state.token ? { Authorization: 'Bearer ' + state.token } : {};
   const res = await fetch(path, { headers, cache: 'no-store' });
   if (res.status === 401) {
     askToken(state.token ? 'token rejected, try again' : '');
     throw new AuthError('unauthorised');
   }
-  if (!res.ok) throw new Error(path + ': HTTP ' + res.status);
-  return res.json();
+  if (!res.ok) throw Object.assign(new Error(path + ': HTTP ' + res.status), { status: res.status });
+  return asText ? res.text() : res.json();
 }
 
 /** Shows the token form and pauses the socket and the polling until it is sent. */
@@ -165,6 +178,7 @@ function askToken(message) {
   state.awaitingToken = true;
   closeSocket();
   clearTimeout(state.dashTimer);
+  clearTimeout(state.recTimer);
   $('token-msg').textContent = message || '';
   $('token-form').hidden = false;
   $('token-input').focus();
@@ -200,6 +214,7 @@ async function boot() {
   if (state.run.token_required && !state.token) return askToken('');
   connect();
   pollDashboard();
+  pollRecordings();
 }
 
 function fillSelect(select, count) {
@@ -243,7 +258,7 @@ function closeSocket() {
 
 function connect() {
   closeSocket();
-  if (state.awaitingToken) return;
+  if (state.awaitingToken || state.replay) return; // a replay needs no socket
   const socket = new WebSocket(socketUrl()); // the URL is built by URL(), so it cannot be malformed
   state.socket = socket;
   socket.onopen = () => {
@@ -269,15 +284,19 @@ function scheduleRetry() {
   state.retryTimer = setTimeout(connect, RETRY_MS);
 }
 
-/** Switching worker or env: forget the old env's road and scene. */
+/** Switching worker or env: forget the old env's road and scene; a replay ends. */
 function onSelectionChange() {
   stopTeaching(''); // on the old socket: the person chose to watch another env
+  goLive();
+}
+
+/** Forgets the scene and road on screen (another env, or a replay starting or ending). */
+function clearScene() {
   state.road = null;
   ts2c.lastScene = null;
   state.sceneSeq++;
   state.arrivals = [];
-  showLiveError('');
-  connect();
+  state.liveEpisode = null;
 }
 
 function onMessage(data) {
@@ -292,20 +311,33 @@ function onMessage(data) {
   ts2c.lastScene = msg; // only the newest is kept: frames are never queued
   state.sceneSeq++;
   state.arrivals.push(performance.now());
-  showLiveError('');
+  noticeEpisode(num(msg.episode));
+  if ($('live-error').dataset.kind !== 'replay') showLiveError(''); // a failed replay's stays
 }
 
-function showLiveError(message) {
+/** A new live episode: the one that ended may now be a recording, so list it soon. */
+function noticeEpisode(episode) {
+  if (episode === null) return;
+  if (state.liveEpisode !== null && episode !== state.liveEpisode) {
+    setTimeout(refreshRecordings, RECORDINGS_AFTER_EPISODE_MS);
+  }
+  state.liveEpisode = episode;
+}
+
+/** kind 'replay' marks an error that live scenes do not clear (the person's choice does). */
+function showLiveError(message, kind = 'live') {
   $('live-error').textContent = message;
   $('live-error').hidden = !message;
+  $('live-error').dataset.kind = kind;
 }
 
-/** #status: finished beats live; connecting only until the first socket opens. */
+/** #status: replay beats finished beats live; connecting only until the first socket opens. */
 function updateStatus() {
   const dash = ts2c.dashboard;
   const finished = !!(dash && (dash.finished || (dash.learner && dash.learner.finished)));
   let s = 'disconnected';
-  if (finished) s = 'finished';
+  if (state.replay) s = 'replay';
+  else if (finished) s = 'finished';
   else if (state.socketOpen) s = 'live';
   else if (!state.everOpened && !state.awaitingToken) s = 'connecting';
   if ($('status').textContent !== s) $('status').textContent = s;
@@ -323,6 +355,7 @@ function sendJson(msg) {
 // ---------------------------------------------------------------- human teacher
 
 function toggleTeach() {
+  if (state.replay) return; // the button is disabled then: nothing to teach in a recording
   if (teach.wanted) stopTeaching('');
   else startTeaching();
 }
@@ -435,6 +468,7 @@ function onBlur() {
 
 function onVisibilityChange() {
   if (document.hidden && teach.wanted) stopTeaching('teaching stopped: the page was hidden');
+  if (!document.hidden) refreshRecordings(); // the poll skipped the hidden time
 }
 
 const deadZone = (v) => (Math.abs(num(v) || 0) > DEAD_ZONE ? num(v) : 0);
@@ -489,6 +523,8 @@ function updateTeachUi() {
   const button = $('teach');
   button.textContent = on ? 'Stop teaching' : teach.wanted ? 'Teach: waiting for server…' : 'Teach';
   button.setAttribute('aria-pressed', String(teach.wanted));
+  button.disabled = !!state.replay;
+  button.title = state.replay ? 'not while replaying: choose live to teach' : '';
   $('teacher-badge').hidden = !on;
   $('teach-bars').hidden = !teach.wanted;
   $('live').dataset.teaching = String(on);
@@ -518,6 +554,7 @@ function renderLoop() {
   const scene = ts2c.lastScene;
   const dpr = window.devicePixelRatio || 1;
   const resized = canvas.width !== Math.round(Math.max(1, canvas.clientWidth) * dpr);
+  tickReplay();
   const isNew = state.sceneSeq !== state.drawnSeq;
   if (isNew || resized || state.redraw) {
     state.drawnSeq = state.sceneSeq;
@@ -534,7 +571,8 @@ function updateLiveInfo(scene) {
   const now = performance.now();
   while (state.arrivals.length && now - state.arrivals[0] > 1000) state.arrivals.shift();
   const s = scene || {};
-  const line = `step ${fmt(s.step)} · episode ${fmt(s.episode)} · ${state.arrivals.length} fps received`;
+  const rate = state.replay ? 'replay' : `${state.arrivals.length} fps received`;
+  const line = `step ${fmt(s.step)} · episode ${fmt(s.episode)} · ${rate}`;
   if (line !== state.liveInfo) $('live-info').textContent = state.liveInfo = line;
 }
 
@@ -544,7 +582,8 @@ function drawLive(canvas, scene) {
   ctx.fillRect(0, 0, w, h);
   const centre = { color: COLORS.muted, font: '14px', align: 'center', base: 'middle' };
   if (!scene) {
-    text(ctx, state.socketOpen ? 'waiting for data' : 'waiting for connection', w / 2, h / 2, centre);
+    const wait = state.replay ? 'loading the recording' : state.socketOpen ? 'waiting for data' : 'waiting for connection';
+    text(ctx, wait, w / 2, h / 2, centre);
     return;
   }
   canvas.dataset.task = scene.task || '';
@@ -694,7 +733,7 @@ function drawOverlay(ctx, d) {
   ruleBar(ctx, x + 10, y + 34, 'gap', d.gap, d.eps1, 'eps1');
   ruleBar(ctx, x + 10, y + 54, 'var', d.variance, d.eps2, 'eps2');
   text(ctx, 'student ' + fmtAction(d.student_action), x + 10, y + 72, { color: COLORS.student });
-  const teacher = d.human ? 'teacher (you) ' : 'teacher ';
+  const teacher = d.human ? (state.replay ? 'teacher (human) ' : 'teacher (you) ') : 'teacher ';
   text(ctx, teacher + fmtAction(d.teacher_action), x + 10, y + 87, { color: COLORS.teacher });
 }
 
@@ -733,6 +772,242 @@ function drawActionLegend(ctx, h, task) {
     x += 30 + ctx.measureText(name).width;
   }
   text(ctx, task === 'pendulum' ? 'arc = torque' : 'dashed = braking', x, y, { color: COLORS.muted, base: 'middle' });
+}
+
+// ---------------------------------------------------------------- recordings and replay
+
+/** Polls api/recordings every few seconds while the page is visible. */
+function pollRecordings() {
+  clearTimeout(state.recTimer);
+  if (!document.hidden) refreshRecordings();
+  // After a 401, polling resumes once a new token is entered.
+  if (!state.awaitingToken) state.recTimer = setTimeout(pollRecordings, RECORDINGS_PERIOD_MS);
+}
+
+/** Fetches the list of recordings once and shows it in the replay select. */
+async function refreshRecordings() {
+  if (state.awaitingToken || !state.run) return;
+  if (state.recBusy) return void (state.recAgain = true);
+  state.recBusy = true;
+  try {
+    const list = (await api('api/recordings')) || {};
+    ts2c.recordings = Array.isArray(list.episodes) ? list.episodes : [];
+    showRecordings(list);
+  } catch (err) {
+    if (!(err instanceof AuthError)) showRecordingsNote('recordings unavailable: ' + err.message);
+  }
+  state.recBusy = false;
+  if (state.recAgain && !state.awaitingToken) {
+    state.recAgain = false;
+    refreshRecordings();
+  }
+}
+
+/** Options for the recordings, newest first, after "live". Rebuilt only when the list
+ * changed, so an open dropdown does not flicker; the one replaying stays selectable. */
+function showRecordings(list) {
+  const select = $('sel-replay');
+  const r = state.replay;
+  const rows = ts2c.recordings.filter((h) => h && typeof h.name === 'string')
+    .map((h) => [h.name, recordingLabel(h), recordingTitle(h)]);
+  if (r && !rows.some((row) => row[0] === r.name)) {
+    rows.push([r.name, r.header ? recordingLabel(r.header) : r.name, r.name]); // deleted meanwhile
+  }
+  const key = JSON.stringify(rows);
+  if (key !== state.recKey) {
+    state.recKey = key;
+    select.length = 1; // keeps the "live" option
+    for (const [name, label, title] of rows) {
+      const option = new Option(label, name);
+      option.title = title;
+      select.add(option);
+    }
+  }
+  const want = r ? r.name : '';
+  if (select.value !== want) select.value = want;
+  const off = list.recording === false;
+  const why = off ? 'recording is off' + (list.why ? ': ' + list.why : '') : '';
+  showRecordingsNote(why);
+  select.title = why || 'replay a recorded episode' + (list.dir ? ' (from ' + list.dir + ')' : '');
+}
+
+/** "w0 e0 · episode 3 · 187 scenes · 12 takeovers", marked when the episode is partial. */
+function recordingLabel(h) {
+  const human = num(h.human) ? ` (${fmt(h.human)} human)` : '';
+  const partial = h.complete === false ? ' · partial' : '';
+  return `w${fmt(h.worker)} e${fmt(h.env)} · episode ${fmt(h.episode)} · ${fmt(h.scenes)} scenes` +
+    ` · ${fmt(h.takeovers)} takeovers${human}${partial}`;
+}
+
+function recordingTitle(h) {
+  const started = num(h.started_ms) === null ? '' : ', started ' + new Date(h.started_ms).toLocaleString();
+  const flags = (h.complete === false ? ', not complete' : '') + (h.cut ? ', cut' : '');
+  return `${h.name}: steps ${fmt(h.first_step)}–${fmt(h.last_step)}${started}${flags}`;
+}
+
+function showRecordingsNote(message) {
+  $('replay-note').textContent = message;
+  $('replay-note').hidden = !message;
+}
+
+/** The replay select: a recording's name, or "" for the live view. */
+function onReplaySelect() {
+  const name = $('sel-replay').value;
+  if (name) startReplay(name);
+  else goLive();
+}
+
+/** Leaves the live view (teaching, socket) and loads a recording to play from its start. */
+async function startReplay(name) {
+  stopTeaching(''); // on the socket, before it closes
+  closeSocket();    // deliberate: no retry
+  clearScene();
+  showLiveError('');
+  // scenes[i] with roads[i], the last road at or before it; the replay plays from
+  // startIndex at startT; scrub: the slider is held.
+  const r = {
+    name, header: null, scenes: [], roads: [], index: 0, playing: false, loading: true,
+    startIndex: 0, startT: 0, scrub: false,
+  };
+  state.replay = r;
+  showReplayMode();
+  let body = '';
+  try {
+    body = await api('api/recordings/' + encodeURIComponent(name), true);
+  } catch (err) {
+    if (state.replay !== r) return; // the person chose something else meanwhile
+    if (err instanceof AuthError) return goLive(); // the token form is up; live waits for it
+    return replayFailed(err.status === 404 ? `recording ${name} not found (HTTP 404)` : 'replay failed: ' + err.message);
+  }
+  if (state.replay !== r) return;
+  parseRecording(r, body);
+  if (!r.header) r.header = ts2c.recordings.find((h) => h && h.name === name) || null;
+  if (!r.scenes.length) return replayFailed(`recording ${name} has no scenes`);
+  r.loading = false;
+  seekReplay(0);
+  setReplayPlaying(true);
+}
+
+/** NDJSON: the header line first, then one scene per line; lines that do not parse are skipped. */
+function parseRecording(r, body) {
+  let road = null;
+  for (const line of String(body).split('\n')) {
+    if (!line.trim()) continue;
+    let msg = null;
+    try { msg = JSON.parse(line); } catch (err) { continue; }
+    if (!msg || typeof msg !== 'object') continue;
+    if (msg.type === 'recording' && !r.header && !r.scenes.length) r.header = msg;
+    if (msg.type !== 'scene') continue;
+    if (msg.road) road = msg.road; // as onMessage: a scene without one keeps the last
+    r.scenes.push(msg);
+    r.roads.push(road);
+  }
+}
+
+function replayFailed(message) {
+  goLive();
+  showLiveError(message, 'replay');
+}
+
+/** Back to the live view: drops the replay, forgets its scene and road, reconnects. */
+function goLive() {
+  stopReplay();
+  $('sel-replay').value = '';
+  clearScene();
+  showLiveError('');
+  connect();
+}
+
+function stopReplay() {
+  if (!state.replay) return;
+  state.replay = null;
+  showReplayMode();
+}
+
+/** Entering or leaving a replay: the controls, the Teach button, #status, the hooks. */
+function showReplayMode() {
+  $('replay-box').hidden = !state.replay;
+  $('live').dataset.source = state.replay ? 'replay' : 'live';
+  state.redraw = true;
+  updateReplayUi();
+  updateTeachUi();
+  updateStatus();
+}
+
+/** Shows scene i (clamped) with the road it had; a playing replay goes on from there. */
+function seekReplay(i) {
+  const r = state.replay;
+  if (!r || !r.scenes.length) return;
+  r.index = Math.max(0, Math.min(r.scenes.length - 1, Math.round(num(i) || 0)));
+  r.startIndex = r.index;
+  r.startT = performance.now();
+  showReplayScene(r);
+}
+
+function showReplayScene(r) {
+  state.road = r.roads[r.index];
+  ts2c.lastScene = r.scenes[r.index];
+  state.sceneSeq++; // the render loop draws it and counts the frame
+  updateReplayUi();
+}
+
+/** Play from where it is, or from the start once at the end; or pause. */
+function setReplayPlaying(on) {
+  const r = state.replay;
+  if (!r || r.loading) return;
+  if (on && r.index >= r.scenes.length - 1 && r.scenes.length > 1) seekReplay(0);
+  r.playing = on;
+  r.startIndex = r.index;
+  r.startT = performance.now();
+  updateReplayUi();
+}
+
+/** Per animation frame: advances the replay in real time, REPLAY_MS a scene; it pauses at
+ * the last one. Computed from the start time, so a slow frame skips scenes, not time. */
+function tickReplay() {
+  const r = state.replay;
+  if (!r || !r.playing || r.scrub) return;
+  const last = r.scenes.length - 1;
+  const i = Math.min(last, r.startIndex + Math.floor((performance.now() - r.startT) / REPLAY_MS));
+  if (i !== r.index) {
+    r.index = i;
+    showReplayScene(r);
+  }
+  if (i >= last) setReplayPlaying(false);
+}
+
+function onReplaySeek() {
+  seekReplay(+$('replay-pos').value);
+}
+
+function onScrubStart() {
+  if (state.replay) state.replay.scrub = true;
+}
+
+/** The slider let go: playing (if it was) goes on from the new position. */
+function onScrubEnd() {
+  const r = state.replay;
+  if (!r || !r.scrub) return;
+  r.scrub = false;
+  seekReplay(r.index);
+}
+
+/** The replay controls and window.ts2c.replay, from state.replay. */
+function updateReplayUi() {
+  const r = state.replay;
+  ts2c.replay = r ? { name: r.name, index: r.index, length: r.scenes.length, playing: r.playing } : null;
+  if (!r) return;
+  const pos = $('replay-pos');
+  pos.max = String(Math.max(0, r.scenes.length - 1)); // before the value, which max clamps
+  if (+pos.value !== r.index) pos.value = String(r.index);
+  pos.disabled = r.loading;
+  const play = $('replay-play');
+  play.textContent = r.playing ? 'Pause' : 'Play';
+  play.setAttribute('aria-pressed', String(r.playing));
+  play.disabled = r.loading;
+  const s = r.scenes[r.index] || {};
+  $('replay-info').textContent = r.loading ? `loading ${r.name}…`
+    : `step ${fmt(s.step)} of episode ${fmt(s.episode)} · ${r.index + 1}/${r.scenes.length}`;
 }
 
 // ---------------------------------------------------------------- dashboard
@@ -901,6 +1176,9 @@ function renderLearner(learner) {
     ['replay size', learner.replay_len], ['policy version', learner.policy_version],
     ['alpha', learner.alpha], ['critic loss', learner.critic_loss],
     ['actor loss', learner.actor_loss], ['finished', learner.finished ? 'yes' : 'no'],
+    // Stored transitions marked as a person's: their action, or their takeover key.
+    ['person\'s actions stored', learner.human_actions],
+    ['person\'s takeovers stored', learner.human_takeovers],
   ] : [['learner', 'waiting for data']];
   for (const [name, value] of fields) {
     const box = dl.appendChild(document.createElement('div'));
@@ -931,6 +1209,12 @@ function start() {
   $('sel-worker').addEventListener('change', onSelectionChange);
   $('sel-env').addEventListener('change', onSelectionChange);
   $('teach').addEventListener('click', toggleTeach);
+  $('sel-replay').addEventListener('change', onReplaySelect);
+  $('replay-play').addEventListener('click', () => setReplayPlaying(!(state.replay && state.replay.playing)));
+  $('replay-pos').addEventListener('input', onReplaySeek);
+  $('replay-pos').addEventListener('pointerdown', onScrubStart);
+  $('replay-pos').addEventListener('change', onScrubEnd);
+  window.addEventListener('pointerup', onScrubEnd);
   window.addEventListener('keydown', onKey);
   window.addEventListener('keyup', onKey);
   window.addEventListener('blur', onBlur);
@@ -940,6 +1224,7 @@ function start() {
   renderDashboard(null);
   updateStatus();
   updateTeachUi();
+  showReplayMode();
   requestAnimationFrame(renderLoop);
   boot();
 }
