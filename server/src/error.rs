@@ -35,12 +35,13 @@ pub enum ServiceError {
     #[error(transparent)]
     Core(#[from] ts2c_core::Error),
     /// Reading or writing a file (checkpoint, run directory) failed.
-    #[error("{}: {source}", path.display())]
+    #[error("{}: {error}", path.display())]
     Io {
         /// The file or directory involved.
         path: PathBuf,
-        /// The underlying error.
-        source: std::io::Error,
+        /// The underlying error: in the message (which a gRPC status carries),
+        /// not as a source too, or a CLI's error chain would print it twice.
+        error: std::io::Error,
     },
     /// Transport setup or use failed (binding, zenoh session, a put).
     #[error("transport: {0}")]
@@ -71,7 +72,7 @@ impl ServiceError {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Self::Io {
             path: path.into(),
-            source,
+            error: source,
         }
     }
 
@@ -146,6 +147,17 @@ impl From<ServiceError> for tonic::Status {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_io_error_says_its_cause_once_in_a_chain() {
+        let e = ServiceError::io(
+            "/runs/x",
+            std::io::Error::new(std::io::ErrorKind::StorageFull, "no space left"),
+        );
+        assert_eq!(e.to_string(), "/runs/x: no space left");
+        // A chain printer (anyhow's `{:#}`) walks the sources: none repeats it.
+        assert!(std::error::Error::source(&e).is_none());
+    }
 
     #[test]
     fn zenoh_replies_carry_the_grpc_code_both_ways() {
