@@ -541,6 +541,20 @@ fn gaussian_density(dims: impl Iterator<Item = (f64, f64, f64)>) -> f64 {
     .product()
 }
 
+/// How far EGPO's switch lets the student stray from the teacher: the largest
+/// offset `d`, the same in every pre-tanh action dimension, at which the
+/// teacher's Gaussian (per-dimension `std`) still has density `1 - free_level`,
+/// from `prod_j N(m_j + d; m_j, std_j^2) = 1 - free_level`. `None` when even the
+/// teacher's own mean has less: EGPO then takes over whatever the student does.
+/// A teacher's spread, not its skill, sets how often EGPO intervenes.
+pub fn egpo_margin(std: &[f64], free_level: f64) -> Option<f64> {
+    let norm = (2.0 * std::f64::consts::PI).sqrt();
+    let log_peak: f64 = std.iter().map(|s| -(s * norm).ln()).sum();
+    let log_threshold = (1.0 - free_level).ln();
+    let precision: f64 = std.iter().map(|s| 1.0 / (s * s)).sum();
+    (log_peak >= log_threshold).then(|| (2.0 * (log_peak - log_threshold) / precision).sqrt())
+}
+
 /// The action-based decision: takeover when the density is below `1 - free_level`.
 fn unlikely_action(density: f64, free_level: f64) -> Decision {
     let takeover = density < 1.0 - free_level;

@@ -1,5 +1,6 @@
 //! Every branch of every intervention rule, on ensembles whose Q-values are set by hand.
 
+use ts2c_core::intervention::egpo_margin;
 use ts2c_core::{Branch, DecisionQuery, EnsembleConfig, QEnsemble, RuleConfig, TeacherGaussian};
 
 /// An ensemble over obs 1, act 1 whose member i computes `Q_i(s, a) = slope_i (a + 10) + offset_i`
@@ -143,6 +144,43 @@ fn egpo_rule_judges_the_student_under_the_teachers_own_gaussian() {
         "density 0.009 < 0.05"
     );
     assert!(out[1].takeover && !out[0].takeover);
+}
+
+#[test]
+fn egpos_margin_is_where_the_teachers_density_meets_the_threshold() {
+    let mut rule = RuleConfig::egpo().build::<f64>().unwrap();
+    // Two action dims; EGPO's switch never evaluates the ensemble.
+    let config = EnsembleConfig {
+        members: 1,
+        hidden: vec![1],
+        ..EnsembleConfig::default()
+    };
+    let mut ens = QEnsemble::<f64>::new(1, 2, config, 0).unwrap();
+    let mut out = Vec::new();
+    for std in [[0.3, 0.5], [0.1, 0.9], [0.6, 0.6]] {
+        let d = egpo_margin(&std, 0.95).expect("a peak above 0.05");
+        // A student at the teacher's mean + d in both dims sits on the threshold
+        // (a hair inside: not unlikely; a hair outside: unlikely).
+        let mean = [0.2, -0.4];
+        for (shift, unlikely) in [(d * (1.0 - 1e-6), false), (d * (1.0 + 1e-6), true)] {
+            let student = [(mean[0] + shift).tanh(), (mean[1] + shift).tanh()];
+            let mut q = query(&[0.0], &student, &[0.0, 0.0]);
+            q.teacher_gaussian = Some(TeacherGaussian {
+                mean: &mean,
+                std: &std,
+            });
+            rule.decide(&mut ens, &q, &mut out).unwrap();
+            assert!(
+                (out[0].action_density.unwrap() - 0.05).abs() < 1e-4,
+                "{std:?}"
+            );
+            assert_eq!(out[0].takeover, unlikely, "{std:?} shift {shift}");
+        }
+    }
+    // Two dims of std 1.0: the peak density 1 / (2 pi) = 0.16 leaves room; of std
+    // 1.8, 0.049 < 0.05: even the teacher's own mean action is taken over.
+    assert!(egpo_margin(&[1.0, 1.0], 0.95).is_some());
+    assert_eq!(egpo_margin(&[1.8, 1.8], 0.95), None);
 }
 
 #[test]

@@ -1,5 +1,6 @@
 //! `ts2c teacher serve`: an external teacher process that dials into an arbiter;
-//! `ts2c teacher train` lives in `teacher_train.rs`.
+//! `ts2c teacher inspect`: how spread a policy teacher is, as EGPO's switch
+//! sees it; `ts2c teacher train` lives in `teacher_train.rs`.
 
 use std::path::PathBuf;
 
@@ -21,6 +22,32 @@ enum TeacherCommand {
     Serve(ServeArgs),
     /// Train a teacher with PPO, keeping a scored policy checkpoint every `--save-every` steps.
     Train(crate::teacher_train::TrainTeacherArgs),
+    /// Drive held-out episodes with a policy teacher and report how spread its Gaussian is
+    /// on the states it visits, and how often EGPO's switch would take over even its own
+    /// mean action there.
+    Inspect(InspectArgs),
+}
+
+#[derive(Args)]
+struct InspectArgs {
+    /// Policy checkpoint (safetensors).
+    #[arg(long)]
+    policy: PathBuf,
+    /// Task: `driving` or `pendulum`.
+    #[arg(long, default_value = "driving", value_parser = crate::cli::parse_task)]
+    env: ts2c_server::run::Task,
+    /// Seeds, `START..END`, one episode each (default: the first 10 held-out test seeds).
+    #[arg(long, value_parser = crate::eval::parse_seeds)]
+    seeds: Option<std::ops::Range<u64>>,
+    /// Episode horizon in steps (driving; default 1000, the test horizon).
+    #[arg(long)]
+    horizon: Option<u32>,
+    /// EGPO's free level: its switch takes over below density `1 - free_level`.
+    #[arg(long, default_value_t = 0.95)]
+    free_level: f64,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -47,6 +74,7 @@ pub(crate) fn run(args: &TeacherArgs) -> anyhow::Result<()> {
     match &args.command {
         TeacherCommand::Serve(args) => serve(args),
         TeacherCommand::Train(args) => crate::teacher_train::run(args),
+        TeacherCommand::Inspect(args) => inspect(args),
     }
 }
 
@@ -98,5 +126,30 @@ fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             .run(&args.arbiter, crate::cli::shutdown_signal())
             .await;
     });
+    Ok(())
+}
+
+fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
+    if !(0.0..1.0).contains(&args.free_level) {
+        anyhow::bail!("--free-level {} is not in [0, 1)", args.free_level);
+    }
+    let policy = SquashedGaussian::<f32>::load(&args.policy)
+        .with_context(|| format!("loading policy {}", args.policy.display()))?;
+    let seeds = args
+        .seeds
+        .clone()
+        .unwrap_or_else(|| ts2c_server::run::evaluate::test_seeds(args.env, 10));
+    let spread = ts2c_server::run::evaluate::inspect_teacher(
+        args.env,
+        &policy,
+        seeds,
+        args.horizon,
+        args.free_level,
+    )?;
+    if args.json {
+        println!("{}", serde_json::to_string(&spread)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&spread)?);
+    }
     Ok(())
 }

@@ -126,6 +126,48 @@ fn eval_policy_checkpoint_and_clear_errors() {
 }
 
 #[test]
+fn teacher_inspect_reports_the_spread_that_egpos_switch_sees() {
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+    let inspect = |policy: &str, env: &str, seeds: &str| {
+        let path = format!("{root}/teachers/{policy}.safetensors");
+        let out = ts2c(&[
+            "teacher",
+            "inspect",
+            "--policy",
+            &path,
+            "--env",
+            env,
+            "--seeds",
+            seeds,
+            "--horizon",
+            "100",
+            "--json",
+        ]);
+        json_lines(&out).remove(0)
+    };
+    // The Pendulum teacher's Gaussian is narrow: EGPO leaves the student room.
+    let pendulum = inspect("pendulum-low", "pendulum", "10000..10002");
+    assert_eq!(
+        (pendulum["episodes"].as_u64(), pendulum["states"].as_u64()),
+        (Some(2), Some(400))
+    );
+    assert_eq!(pendulum["own_mean_taken_over"], 0.0);
+    let margin = pendulum["margin_quantiles"][1].as_f64().unwrap();
+    assert!(margin > 0.5, "{pendulum}");
+    // The PPO teacher saved at 2.2M steps sits at the log-std clamp (e^2 before the
+    // squash) on every state: even its own mean action is below EGPO's 0.05.
+    let high = inspect("driving-high", "driving", "100..101");
+    let std = high["std_quantiles"][0][1].as_f64().unwrap();
+    assert!((std - 2f64.exp()).abs() < 1e-3, "{high}");
+    assert_eq!(high["own_mean_taken_over"], 1.0, "{high}");
+    assert!(high["margin_quantiles"].is_null());
+    // A free level outside [0, 1) is refused by name.
+    let out = ts2c(&["teacher", "inspect", "--policy", "x", "--free-level", "1.5"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--free-level 1.5"));
+}
+
+#[test]
 fn render_writes_png_and_gif() {
     let dir = tempfile::tempdir().unwrap();
     let png = dir.path().join("scene.png");
