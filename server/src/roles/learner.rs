@@ -455,9 +455,9 @@ mod tests {
         assert_eq!(cfg.updates_for(3_000), 1_000);
     }
 
-    #[test]
-    fn stored_transitions_count_a_persons_actions_and_takeovers() {
-        let mut learner = Learner::new(LearnerConfig {
+    /// A learner over obs 2, act 1 with tiny nets, updating from `learning_starts`.
+    fn small_learner(learning_starts: u64, sync_every: u64) -> Learner {
+        Learner::new(LearnerConfig {
             obs_dim: 2,
             act_dim: 1,
             sac: SacConfig {
@@ -466,10 +466,16 @@ mod tests {
                 ..SacConfig::default()
             },
             replay_capacity: 64,
-            learning_starts: 1_000,
+            learning_starts,
+            sync_every,
             ..LearnerConfig::default()
         })
-        .unwrap();
+        .unwrap()
+    }
+
+    #[test]
+    fn stored_transitions_count_a_persons_actions_and_takeovers() {
+        let mut learner = small_learner(1_000, LearnerConfig::default().sync_every);
         let marks = [(false, false), (true, false), (true, true), (false, false)];
         let transitions = marks
             .iter()
@@ -503,20 +509,7 @@ mod tests {
 
     #[test]
     fn one_policy_version_names_one_set_of_weights() {
-        let mut learner = Learner::new(LearnerConfig {
-            obs_dim: 2,
-            act_dim: 1,
-            sac: SacConfig {
-                hidden: vec![8],
-                batch_size: 4,
-                ..SacConfig::default()
-            },
-            replay_capacity: 64,
-            learning_starts: 0,
-            sync_every: 3,
-            ..LearnerConfig::default()
-        })
-        .unwrap();
+        let mut learner = small_learner(0, 3);
         let transitions = (0..16)
             .map(|seq| OwnedTransition {
                 worker_id: "w".into(),
