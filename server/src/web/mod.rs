@@ -189,7 +189,7 @@ async fn recording_list(
     if let Err(refused) = admitted(&state, &headers, params.token.as_deref()) {
         return refused;
     }
-    axum::Json(state.recordings.list()).into_response()
+    axum::Json(state.recordings.list().await).into_response()
 }
 
 async fn recording(
@@ -245,16 +245,20 @@ async fn live(
 
 /// Holds a watch token on (worker, env) while the socket is open and forwards
 /// the newest scene at most [`MAX_SCENE_RATE_HZ`] times a second; the road
-/// of a scene skipped on the way goes with the next one sent. Every scene
-/// received goes to the recordings.
+/// of a scene skipped on the way goes with the next one sent. While anyone
+/// watches, the env is recorded ([`Recordings`]).
 async fn watch(state: Arc<WebState>, socket: WebSocket, worker: usize, env: usize) -> Result<()> {
-    state.recordings.joined(worker, env);
+    let key = state.keys.scene(worker, env);
+    state
+        .recordings
+        .joined(&state.session, &key, worker, env)
+        .await;
     let watched = forward_scenes(&state, socket, worker, env).await;
     state.recordings.left(worker, env).await;
     watched
 }
 
-/// [`watch`]'s loop: every scene received goes to the recordings, the newest to the socket.
+/// [`watch`]'s loop: the newest scene to the socket, the socket's messages to the teaching.
 async fn forward_scenes(
     state: &WebState,
     mut socket: WebSocket,
@@ -275,9 +279,8 @@ async fn forward_scenes(
         .declare_token(state.keys.watch_token(worker, env, &viewer))
         .await
         .map_err(transport("declaring the viewer's token"))?;
-    // Every scene is taken in as it comes (the recordings keep them all); the
-    // socket gets the newest, at most MAX_SCENE_RATE_HZ a second, with the road
-    // of any skipped on the way.
+    // Every scene is taken in as it comes; the socket gets the newest, at most
+    // MAX_SCENE_RATE_HZ a second, with the road of any skipped on the way.
     let mut send_due = tokio::time::interval(Duration::from_secs_f64(1.0 / MAX_SCENE_RATE_HZ));
     send_due.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let (mut newest, mut road): (Option<serde_json::Value>, Option<serde_json::Value>) =
@@ -289,9 +292,6 @@ async fn forward_scenes(
                 let Ok(sample) = sample else { return Ok(()) };
                 let bytes = sample.payload().to_bytes();
                 let Ok(scene) = serde_json::from_slice::<serde_json::Value>(&bytes) else { continue };
-                if let Ok(line) = std::str::from_utf8(&bytes) {
-                    state.recordings.scene(&scene, line).await;
-                }
                 if let Some(r) = scene.get("road").filter(|r| !r.is_null()) {
                     road = Some(r.clone());
                 }

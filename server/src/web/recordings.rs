@@ -1,8 +1,8 @@
-//! Episodes watched on the page, kept for replay: every scene a viewer's feed
-//! brings in is appended to the recording of its (worker, env), once however
-//! many people watch it; when the episode ends (the next one's first scene
-//! comes), or its last viewer leaves, the recording is written to one file of
-//! the recordings folder (`<run dir>/recordings` unless `ts2c web
+//! Episodes watched on the page, kept for replay: while anyone watches a
+//! (worker, env), one recorder task subscribes to its scenes (apart from the
+//! viewers' feeds, which skip scenes) and cuts them into episodes; when an
+//! episode ends (the next one's first scene comes), or the last viewer leaves,
+//! its recording is written to one file of the recordings folder (`<run dir>/recordings` unless `ts2c web
 //! --recordings DIR`): a header line, then the scenes as the live view got
 //! them, one JSON object a line. The page lists them and replays one in the
 //! same view. The folder keeps the newest [`MAX_RECORDINGS`].
@@ -101,21 +101,73 @@ impl Recording {
     }
 }
 
-/// Where recordings go and the ones under way.
+/// The scenes of one (worker, env), cut into episodes: what a recorder
+/// task keeps, apart from zenoh so that it can be tested alone.
+#[derive(Debug)]
+pub struct EpisodeCutter {
+    task: String,
+    worker: usize,
+    env: usize,
+    current: Option<Recording>,
+}
+
+impl EpisodeCutter {
+    /// Cuts the scenes of `worker`'s env `env` of a `task` run.
+    pub fn new(task: &str, worker: usize, env: usize) -> Self {
+        Self {
+            task: task.into(),
+            worker,
+            env,
+            current: None,
+        }
+    }
+
+    /// Takes in one scene (`line` its JSON text); a scene of another episode
+    /// ends the one under way, which is returned (complete when the next
+    /// episode followed it). A scene without its episode and step is skipped.
+    fn take(&mut self, scene: &serde_json::Value, line: &str) -> Option<Recording> {
+        let (Some(episode), Some(step)) = (scene["episode"].as_u64(), scene["step"].as_u64())
+        else {
+            return None;
+        };
+        let ended = match &self.current {
+            Some(r) if r.header.episode != episode => self.current.take().map(|mut r| {
+                r.header.complete = episode == r.header.episode + 1;
+                r
+            }),
+            _ => None,
+        };
+        self.current
+            .get_or_insert_with(|| Recording::new(&self.task, self.worker, self.env, episode, step))
+            .push(step, scene, line.to_owned());
+        ended
+    }
+
+    /// The episode under way, not complete (its viewers left, or the page stops).
+    fn rest(&mut self) -> Option<Recording> {
+        self.current.take()
+    }
+}
+
+/// Scenes a recorder's subscriber holds while a recording is written.
+const RECORD_QUEUE: usize = 4096;
+
+/// Where recordings go, and a recorder per watched (worker, env).
 #[derive(Debug)]
 pub struct Recordings {
     /// `None`: recording is off (the reason is in `why_off`).
     dir: Option<PathBuf>,
     why_off: String,
     task: String,
-    live: Mutex<HashMap<(usize, usize), Live>>,
+    live: Mutex<HashMap<(usize, usize), Recorder>>,
 }
 
-/// One watched (worker, env): its viewers and its recording.
-#[derive(Debug, Default)]
-struct Live {
+/// One watched (worker, env): its viewers and the task recording it.
+#[derive(Debug)]
+struct Recorder {
     viewers: usize,
-    recording: Option<Recording>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    done: Option<tokio::task::JoinHandle<()>>,
 }
 
 impl Recordings {
@@ -149,124 +201,116 @@ impl Recordings {
         self.dir.as_deref()
     }
 
-    /// A viewer began watching (worker, env).
-    pub fn joined(&self, worker: usize, env: usize) {
-        if let Ok(mut live) = self.live.lock() {
-            live.entry((worker, env)).or_default().viewers += 1;
+    /// A viewer begins watching (worker, env) on `key`: the first one starts
+    /// a recorder there with a subscriber of its own (declared before this
+    /// returns, so before the viewer's token brings the first scene).
+    pub async fn joined(&self, session: &zenoh::Session, key: &str, worker: usize, env: usize) {
+        let Some(dir) = self.dir.clone() else { return };
+        let first = self.live.lock().is_ok_and(|mut live| {
+            let r = live.entry((worker, env)).or_insert(Recorder {
+                viewers: 0,
+                stop: None,
+                done: None,
+            });
+            r.viewers += 1;
+            r.viewers == 1
+        });
+        if !first {
+            return;
+        }
+        let scenes = match session
+            .declare_subscriber(key)
+            .with(zenoh::handlers::RingChannel::new(RECORD_QUEUE))
+            .await
+        {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::warn!(%key, error = %e, "cannot record the watched env");
+                return;
+            }
+        };
+        let (stop, mut stopped) = tokio::sync::oneshot::channel();
+        let mut cutter = EpisodeCutter::new(&self.task, worker, env);
+        let done = tokio::spawn(async move {
+            let mut take = |sample: zenoh::sample::Sample| {
+                let bytes = sample.payload().to_bytes();
+                match (
+                    std::str::from_utf8(&bytes),
+                    serde_json::from_slice::<serde_json::Value>(&bytes),
+                ) {
+                    (Ok(line), Ok(scene)) => cutter.take(&scene, line),
+                    _ => None,
+                }
+            };
+            loop {
+                tokio::select! {
+                    _ = &mut stopped => break,
+                    sample = scenes.recv_async() => {
+                        let Ok(sample) = sample else { break };
+                        if let Some(ended) = take(sample) {
+                            write(&dir, ended).await;
+                        }
+                    }
+                }
+            }
+            // What came before the stop is kept too.
+            while let Ok(Some(sample)) = scenes.try_recv() {
+                if let Some(ended) = take(sample) {
+                    write(&dir, ended).await;
+                }
+            }
+            if let Some(rest) = cutter.rest() {
+                write(&dir, rest).await;
+            }
+        });
+        if let Ok(mut live) = self.live.lock()
+            && let Some(r) = live.get_mut(&(worker, env))
+        {
+            r.stop = Some(stop);
+            r.done = Some(done);
         }
     }
 
-    /// A viewer stopped watching (worker, env); the last one's leaving ends
-    /// the recording there (as not complete).
+    /// A viewer stopped watching (worker, env); the last one's leaving stops
+    /// the recorder, which writes the episode under way (not complete).
     pub async fn left(&self, worker: usize, env: usize) {
-        let done = self.live.lock().ok().and_then(|mut live| {
-            let entry = live.get_mut(&(worker, env))?;
-            entry.viewers = entry.viewers.saturating_sub(1);
-            if entry.viewers > 0 {
+        let gone = self.live.lock().ok().and_then(|mut live| {
+            let r = live.get_mut(&(worker, env))?;
+            r.viewers = r.viewers.saturating_sub(1);
+            if r.viewers > 0 {
                 return None;
             }
-            live.remove(&(worker, env)).and_then(|l| l.recording)
+            live.remove(&(worker, env))
         });
-        if let Some(done) = done {
-            self.write(done).await;
+        if let Some(r) = gone {
+            stop_recorder(r).await;
         }
     }
 
-    /// Takes in one scene as a viewer's feed got it (`line` its JSON text).
-    /// The same scene from a second viewer is skipped; a scene of a new
-    /// episode ends the one recorded before.
-    pub async fn scene(&self, scene: &serde_json::Value, line: &str) {
-        if self.dir.is_none() {
-            return;
-        }
-        let field = |k: &str| scene[k].as_u64();
-        let (Some(worker), Some(env), Some(episode), Some(step)) = (
-            field("worker"),
-            field("env"),
-            field("episode"),
-            field("step"),
-        ) else {
-            return;
-        };
-        let (worker, env) = (worker as usize, env as usize);
-        let done = {
-            let Ok(mut live) = self.live.lock() else {
-                return;
-            };
-            let entry = live.entry((worker, env)).or_default();
-            let under_way = entry
-                .recording
-                .as_ref()
-                .map(|r| (r.header.episode, r.header.last_step));
-            let done = match under_way {
-                Some((e, last)) if e == episode && step <= last => return, // another viewer's copy
-                Some((e, _)) if e != episode => entry.recording.take().map(|mut r| {
-                    // Its successor began: the episode ended while watched.
-                    r.header.complete = episode == e + 1;
-                    r
-                }),
-                _ => None,
-            };
-            let recording = entry
-                .recording
-                .get_or_insert_with(|| Recording::new(&self.task, worker, env, episode, step));
-            recording.push(step, scene, line.to_owned());
-            done
-        };
-        if let Some(done) = done {
-            self.write(done).await;
-        }
-    }
-
-    /// Ends every recording under way (the page's server is stopping).
+    /// Stops every recorder, each writing its episode under way (the page's
+    /// server is stopping).
     pub async fn finish(&self) {
-        let under_way: Vec<Recording> = self
+        let all: Vec<Recorder> = self
             .live
             .lock()
-            .map(|mut live| live.drain().filter_map(|(_, l)| l.recording).collect())
+            .map(|mut live| live.drain().map(|(_, r)| r).collect())
             .unwrap_or_default();
-        for r in under_way {
-            self.write(r).await;
-        }
-    }
-
-    async fn write(&self, mut recording: Recording) {
-        let Some(dir) = self.dir.clone() else { return };
-        if recording.lines.is_empty() {
-            return;
-        }
-        let h = &mut recording.header;
-        h.name = format!(
-            "{}-w{}-e{}-ep{}.jsonl",
-            h.started_ms, h.worker, h.env, h.episode
-        );
-        let name = h.name.clone();
-        let written = tokio::task::spawn_blocking(move || {
-            let mut text = serde_json::to_string(&recording.header).unwrap_or_default();
-            text.push('\n');
-            for line in &recording.lines {
-                text.push_str(line);
-                text.push('\n');
-            }
-            std::fs::write(dir.join(&recording.header.name), text)?;
-            prune(&dir, MAX_RECORDINGS)
-        })
-        .await;
-        match written {
-            Ok(Ok(())) => tracing::debug!(%name, "episode recorded"),
-            Ok(Err(e)) => tracing::warn!(%name, error = %e, "could not write a recording"),
-            Err(e) => tracing::warn!(%name, error = %e, "could not write a recording"),
+        for r in all {
+            stop_recorder(r).await;
         }
     }
 
     /// The recordings in the folder, newest first, with why there are none
     /// when recording is off.
-    pub fn list(&self) -> serde_json::Value {
-        let episodes = self
-            .dir
-            .as_deref()
-            .map(|d| read_headers(d).unwrap_or_default())
-            .unwrap_or_default();
+    pub async fn list(&self) -> serde_json::Value {
+        let dir = self.dir.clone();
+        let episodes = tokio::task::spawn_blocking(move || {
+            dir.as_deref()
+                .map(|d| read_headers(d).unwrap_or_default())
+                .unwrap_or_default()
+        })
+        .await
+        .unwrap_or_default();
         serde_json::json!({
             "recording": self.dir.is_some(),
             "dir": self.dir.as_ref().map(|d| d.display().to_string()),
@@ -289,6 +333,48 @@ impl Recordings {
         tokio::fs::read_to_string(dir.join(name))
             .await
             .map_err(|_| None)
+    }
+}
+
+async fn stop_recorder(mut r: Recorder) {
+    if let Some(stop) = r.stop.take() {
+        let _ = stop.send(());
+    }
+    if let Some(done) = r.done.take() {
+        let _ = done.await;
+    }
+}
+
+/// Writes `recording` into `dir` (to a hidden file first, then renamed, so a
+/// reader never sees half of it) and prunes the folder to [`MAX_RECORDINGS`].
+async fn write(dir: &Path, mut recording: Recording) {
+    if recording.lines.is_empty() {
+        return;
+    }
+    let h = &mut recording.header;
+    h.name = format!(
+        "{}-w{}-e{}-ep{}.jsonl",
+        h.started_ms, h.worker, h.env, h.episode
+    );
+    let name = h.name.clone();
+    let dir = dir.to_path_buf();
+    let written = tokio::task::spawn_blocking(move || {
+        let mut text = serde_json::to_string(&recording.header).unwrap_or_default();
+        text.push('\n');
+        for line in &recording.lines {
+            text.push_str(line);
+            text.push('\n');
+        }
+        let partial = dir.join(format!(".{}.part", recording.header.name));
+        std::fs::write(&partial, text)?;
+        std::fs::rename(&partial, dir.join(&recording.header.name))?;
+        prune(&dir, MAX_RECORDINGS)
+    })
+    .await;
+    match written {
+        Ok(Ok(())) => tracing::debug!(%name, "episode recorded"),
+        Ok(Err(e)) => tracing::warn!(%name, error = %e, "could not write a recording"),
+        Err(e) => tracing::warn!(%name, error = %e, "could not write a recording"),
     }
 }
 
@@ -341,7 +427,11 @@ fn read_headers(dir: &Path) -> std::io::Result<Vec<RecordingHeader>> {
 /// Removes the oldest recordings beyond `keep`.
 fn prune(dir: &Path, keep: usize) -> std::io::Result<()> {
     for old in read_headers(dir)?.iter().skip(keep) {
-        std::fs::remove_file(dir.join(&old.name))?;
+        match std::fs::remove_file(dir.join(&old.name)) {
+            // Pruned by another recorder's write meanwhile.
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            other => other?,
+        }
     }
     Ok(())
 }
@@ -356,7 +446,8 @@ fn unix_ms() -> u64 {
 mod tests {
     use super::*;
 
-    fn scene(episode: u64, step: u64, takeover: bool) -> (serde_json::Value, String) {
+    fn scene(episode: u64, step: u64) -> (serde_json::Value, String) {
+        let takeover = step.is_multiple_of(4);
         let v = serde_json::json!({
             "type": "scene", "task": "pendulum", "worker": 1, "env": 2,
             "episode": episode, "step": step,
@@ -367,56 +458,89 @@ mod tests {
         (v, line)
     }
 
-    async fn feed(r: &Recordings, episode: u64, steps: std::ops::Range<u64>) {
-        for step in steps {
-            let (v, line) = scene(episode, step, step % 4 == 0);
-            r.scene(&v, &line).await;
-        }
-    }
-
-    fn names(r: &Recordings) -> Vec<RecordingHeader> {
-        serde_json::from_value(r.list()["episodes"].clone()).unwrap()
+    async fn headers(r: &Recordings) -> Vec<RecordingHeader> {
+        serde_json::from_value(r.list().await["episodes"].clone()).unwrap()
     }
 
     #[tokio::test]
-    async fn an_episode_is_written_once_when_the_next_begins_however_many_watch() {
-        let dir = tempfile::tempdir().unwrap();
-        let r = Recordings::open(Some(dir.path().join("rec")), "pendulum");
-        r.joined(1, 2);
-        r.joined(1, 2);
-        feed(&r, 3, 5..10).await;
-        feed(&r, 3, 5..10).await; // the second viewer's copies
-        assert!(names(&r).is_empty(), "nothing is written mid-episode");
-        feed(&r, 4, 0..2).await;
-        let list = names(&r);
-        assert_eq!(list.len(), 1);
-        let h = &list[0];
+    async fn scenes_are_cut_into_episodes_and_written_whole() {
+        let mut cutter = EpisodeCutter::new("pendulum", 1, 2);
+        for step in 5..10 {
+            let (v, line) = scene(3, step);
+            assert!(cutter.take(&v, &line).is_none(), "nothing ends mid-episode");
+        }
+        let (v, line) = scene(4, 0);
+        let ended = cutter.take(&v, &line).expect("episode 3 ended");
+        let h = &ended.header;
         assert_eq!((h.worker, h.env, h.episode, h.scenes), (1, 2, 3, 5));
         assert_eq!((h.first_step, h.last_step), (5, 9));
         assert_eq!((h.takeovers, h.human), (1, 1), "step 8 only");
         assert!(h.complete && !h.cut);
-        let text = r.read(&h.name).await.unwrap();
+        let rest = cutter.rest().expect("episode 4 under way");
+        assert!(!rest.header.complete && rest.header.scenes == 1);
+        let dir = tempfile::tempdir().unwrap();
+        write(dir.path(), ended).await;
+        write(dir.path(), rest).await;
+        let r = Recordings::open(Some(dir.path().to_path_buf()), "pendulum");
+        let list = headers(&r).await;
+        assert_eq!(
+            list.iter().map(|h| h.episode).collect::<Vec<_>>(),
+            [4, 3],
+            "newest first"
+        );
+        let text = r.read(&list[1].name).await.unwrap();
         let lines: Vec<serde_json::Value> = text
             .lines()
             .map(|l| serde_json::from_str(l).unwrap())
             .collect();
-        assert_eq!(lines.len(), 6, "the header, then the scenes");
-        assert_eq!(lines[0]["type"], "recording");
+        assert_eq!(lines[0]["type"], "recording", "the header, then the scenes");
         let steps: Vec<u64> = lines[1..]
             .iter()
             .map(|l| l["step"].as_u64().unwrap())
             .collect();
         assert_eq!(steps, [5, 6, 7, 8, 9]);
-        // One viewer leaving keeps it going; the last one ends it, not complete.
+        let hidden = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter(|e| {
+                e.as_ref()
+                    .unwrap()
+                    .file_name()
+                    .to_string_lossy()
+                    .starts_with('.')
+            })
+            .count();
+        assert_eq!(hidden, 0, "no partial file is left behind");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn two_viewers_share_one_recorder_that_the_last_one_stops() {
+        let session = crate::zenoh::open_session(&[], &[]).await.unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let r = Recordings::open(Some(dir.path().to_path_buf()), "pendulum");
+        let key = "ts2c/recordings-test/scene/1/2";
+        r.joined(&session, key, 1, 2).await;
+        r.joined(&session, key, 1, 2).await;
+        let publisher = session.declare_publisher(key).await.unwrap();
+        for (episode, steps) in [(3, 0..6), (4, 0..3)] {
+            for step in steps {
+                publisher.put(scene(episode, step).1).await.unwrap();
+            }
+        }
+        // Episode 3 is written once, when episode 4 begins.
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while headers(&r).await.is_empty() && std::time::Instant::now() < deadline {
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
         r.left(1, 2).await;
-        assert_eq!(names(&r).len(), 1);
+        assert_eq!(headers(&r).await.len(), 1, "one viewer is still there");
         r.left(1, 2).await;
-        let list = names(&r);
-        assert_eq!(list.len(), 2);
-        assert!(
-            list.iter()
-                .any(|h| h.episode == 4 && !h.complete && h.scenes == 2)
-        );
+        let list = headers(&r).await;
+        let got: Vec<(u64, usize, bool)> = list
+            .iter()
+            .map(|h| (h.episode, h.scenes, h.complete))
+            .collect();
+        assert_eq!(got, [(4, 3, false), (3, 6, true)]);
+        session.close().await.unwrap();
     }
 
     #[tokio::test]
@@ -436,24 +560,29 @@ mod tests {
         assert_eq!(r.read("nothing.jsonl").await, Err(None));
         // A file without a recording's header is not listed.
         std::fs::write(dir.path().join("rec/other.jsonl"), "{\"type\":\"scene\"}\n").unwrap();
-        assert!(names(&r).is_empty());
+        assert!(headers(&r).await.is_empty());
     }
 
     #[tokio::test]
     async fn the_folder_keeps_the_newest_and_off_keeps_nothing() {
         let dir = tempfile::tempdir().unwrap();
-        let r = Recordings::open(Some(dir.path().to_path_buf()), "pendulum");
-        r.joined(1, 2);
+        let mut cutter = EpisodeCutter::new("pendulum", 1, 2);
         for episode in 0..(MAX_RECORDINGS as u64 + 3) {
-            feed(&r, episode, 0..2).await;
+            for step in 0..2 {
+                let (v, line) = scene(episode, step);
+                if let Some(ended) = cutter.take(&v, &line) {
+                    write(dir.path(), ended).await;
+                }
+            }
         }
-        let list = names(&r);
+        let r = Recordings::open(Some(dir.path().to_path_buf()), "pendulum");
+        let list = headers(&r).await;
         assert_eq!(list.len(), MAX_RECORDINGS);
         assert!(list.iter().all(|h| h.episode >= 2), "the oldest went first");
         let off = Recordings::open(None, "pendulum");
-        feed(&off, 0, 0..3).await;
         off.finish().await;
-        assert_eq!(off.list()["recording"], false);
-        assert!(off.list()["why"].as_str().unwrap().contains("off"));
+        let listed = off.list().await;
+        assert_eq!(listed["recording"], false);
+        assert!(listed["why"].as_str().unwrap().contains("off"));
     }
 }

@@ -1215,6 +1215,9 @@ function start() {
   $('replay-pos').addEventListener('pointerdown', onScrubStart);
   $('replay-pos').addEventListener('change', onScrubEnd);
   window.addEventListener('pointerup', onScrubEnd);
+  // Let go outside the window, or the pointer taken away: the slider is not held any more.
+  window.addEventListener('pointercancel', onScrubEnd);
+  window.addEventListener('blur', onScrubEnd);
   window.addEventListener('keydown', onKey);
   window.addEventListener('keyup', onKey);
   window.addEventListener('blur', onBlur);
