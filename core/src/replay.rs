@@ -2,11 +2,11 @@
 //! into reused batch buffers, saved to and restored from safetensors files.
 //!
 //! Bytes per transition for scalar size `s` (4 for `f32`):
-//! `s * (2 obs_dim + 4 act_dim + 2) + 4` — observations and next observations,
+//! `s * (2 obs_dim + 4 act_dim + 2) + 1` — observations and next observations,
 //! behaviour, student and teacher actions, the teacher's action at `s'`, reward
-//! and cost, plus four one-byte flags. With the driving task (obs 259, act 2,
-//! f32) that is 2,116 bytes, so the default capacity of 1e6 takes 2.1 GB;
-//! Pendulum (obs 3, act 1) takes 52 bytes.
+//! and cost, plus one byte of flags. With the driving task (obs 259, act 2,
+//! f32) that is 2,113 bytes, so the default capacity of 1e6 takes 2.1 GB;
+//! Pendulum (obs 3, act 1) takes 49 bytes.
 
 use std::borrow::Cow;
 use std::collections::HashMap;
@@ -122,7 +122,7 @@ impl<T: Real> ReplayStore<T> {
 
     /// Bytes one transition occupies.
     pub fn bytes_per_transition(obs_dim: usize, act_dim: usize) -> usize {
-        std::mem::size_of::<T>() * (2 * obs_dim + 4 * act_dim + 2) + 4
+        std::mem::size_of::<T>() * (2 * obs_dim + 4 * act_dim + 2) + 1
     }
 
     /// Transitions held.

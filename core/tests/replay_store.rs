@@ -216,5 +216,6 @@ fn save_and_restore_round_trip() {
         (7.0, 8.0)
     );
     assert!(ReplayStore::<f64>::load(&path, 6).is_err());
-    assert_eq!(ReplayStore::<f32>::bytes_per_transition(259, 2), 2116);
+    assert_eq!(ReplayStore::<f32>::bytes_per_transition(259, 2), 2113);
+    assert_eq!(ReplayStore::<f32>::bytes_per_transition(3, 1), 49);
 }
