@@ -75,6 +75,20 @@ def points(page, chart: str) -> int:
     return int(page.eval_on_selector(f"#chart-{chart}", "e => e.dataset.points || 0"))
 
 
+def colours(page) -> int:
+    """Distinct colours (4 bits a channel) on a sample of the live canvas: above a few, the
+    road and the cars are drawn, not just the background."""
+    return page.evaluate(
+        """() => {
+            const c = document.querySelector('#live');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            const seen = new Set();
+            for (let i = 0; i < d.length; i += 4 * 97) seen.add(d[i] >> 4 << 8 | d[i + 1] >> 4 << 4 | d[i + 2] >> 4);
+            return seen.size;
+        }"""
+    )
+
+
 def test_the_live_view_and_the_dashboard_of_a_pendulum_run(browser, tmp_path):
     server, url = web_server(tmp_path, "web-pendulum")
     try:
@@ -121,17 +135,20 @@ def test_the_live_view_draws_the_road_and_the_cars_of_a_driving_run(browser, tmp
         assert {"ego", "bodies", "decision"} <= set(scene)
         assert len(scene["decision"]["teacher_action"]) == 2
         # The road came with the first scene and is drawn: the canvas is not all grass.
-        colours = page.evaluate(
-            """() => {
-                const c = document.querySelector('#live');
-                const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-                const seen = new Set();
-                for (let i = 0; i < d.length; i += 4 * 97) seen.add(d[i] >> 4 << 8 | d[i + 1] >> 4 << 4 | d[i + 2] >> 4);
-                return seen.size;
-            }"""
-        )
-        assert colours > 4, f"{colours} colours drawn"
+        drawn = colours(page)
+        assert drawn > 4, f"{drawn} colours drawn"
         shot(page, "web-driving.png", tmp_path)
+        # The viewer leaves: the episode so far is kept, and replays with its road.
+        page.close()
+        again = browser.new_page(viewport={"width": 1280, "height": 800})
+        again.goto(url)
+        again.wait_for_function("window.ts2c.recordings && window.ts2c.recordings.length > 0", timeout=30_000)
+        name = again.evaluate("window.ts2c.recordings[window.ts2c.recordings.length - 1].name")
+        again.select_option("#sel-replay", name)
+        again.wait_for_function("window.ts2c.replay && window.ts2c.replay.index > 3", timeout=10_000)
+        assert again.evaluate("window.ts2c.lastScene.task") == "driving"
+        replayed = colours(again)
+        assert replayed > 4, f"{replayed} colours drawn in the replay"
     finally:
         server.stop()
 
