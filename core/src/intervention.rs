@@ -541,6 +541,13 @@ fn gaussian_density(dims: impl Iterator<Item = (f64, f64, f64)>) -> f64 {
     .product()
 }
 
+/// The density of a Gaussian with per-dimension `std` at its own mean,
+/// `prod_j 1 / (std_j sqrt(2 pi))`: the most any action can have under it.
+pub fn peak_density(std: &[f64]) -> f64 {
+    let norm = (2.0 * std::f64::consts::PI).sqrt();
+    std.iter().map(|s| 1.0 / (s * norm)).product()
+}
+
 /// How far EGPO's switch lets the student stray from the teacher: the largest
 /// offset `d`, the same in every pre-tanh action dimension, at which the
 /// teacher's Gaussian (per-dimension `std`) still has density `1 - free_level`,
@@ -548,8 +555,7 @@ fn gaussian_density(dims: impl Iterator<Item = (f64, f64, f64)>) -> f64 {
 /// teacher's own mean has less: EGPO then takes over whatever the student does.
 /// A teacher's spread, not its skill, sets how often EGPO intervenes.
 pub fn egpo_margin(std: &[f64], free_level: f64) -> Option<f64> {
-    let norm = (2.0 * std::f64::consts::PI).sqrt();
-    let log_peak: f64 = std.iter().map(|s| -(s * norm).ln()).sum();
+    let log_peak = peak_density(std).ln();
     let log_threshold = (1.0 - free_level).ln();
     let precision: f64 = std.iter().map(|s| 1.0 / (s * s)).sum();
     (log_peak >= log_threshold).then(|| (2.0 * (log_peak - log_threshold) / precision).sqrt())

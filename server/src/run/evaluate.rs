@@ -55,14 +55,8 @@ pub fn evaluate(
     horizon: Option<u32>,
 ) -> Result<EvalSummary> {
     let (od, ad) = task.native_dims()?;
-    if let Actor::Policy(p) = actor
-        && (p.obs_dim(), p.act_dim()) != (od, ad)
-    {
-        return Err(bad(format!(
-            "policy is obs {} / act {}, {task} needs obs {od} / act {ad}",
-            p.obs_dim(),
-            p.act_dim(),
-        )));
+    if let Actor::Policy(p) = actor {
+        check_policy(task, p)?;
     }
     if let Actor::Teacher(name) = actor {
         task.check_teacher(name, (od, ad))?;
@@ -74,15 +68,34 @@ pub fn evaluate(
     }
 }
 
+/// Refuses a policy of other dimensions than `task`'s.
+fn check_policy(task: Task, policy: &SquashedGaussian<f32>) -> Result<()> {
+    let (od, ad) = task.native_dims()?;
+    if (policy.obs_dim(), policy.act_dim()) != (od, ad) {
+        return Err(bad(format!(
+            "policy is obs {} / act {}, {task} needs obs {od} / act {ad}",
+            policy.obs_dim(),
+            policy.act_dim(),
+        )));
+    }
+    Ok(())
+}
+
+/// The driving test scenes, with `horizon` instead of the test horizon when given.
+fn driving_test_config(horizon: Option<u32>) -> DrivingConfig {
+    let mut cfg = DrivingConfig::test();
+    if let Some(h) = horizon {
+        cfg.horizon = h;
+    }
+    cfg
+}
+
 fn evaluate_driving(
     actor: &Actor<'_>,
     seeds: Range<u64>,
     horizon: Option<u32>,
 ) -> Result<EvalSummary> {
-    let mut cfg = DrivingConfig::test();
-    if let Some(h) = horizon {
-        cfg.horizon = h;
-    }
+    let cfg = driving_test_config(horizon);
     match actor {
         Actor::Teacher(name) => {
             let teacher = RefCell::new(RuleTeacher::named(name).map_err(bad)?);
@@ -201,14 +214,8 @@ pub fn inspect_teacher(
     horizon: Option<u32>,
     free_level: f64,
 ) -> Result<TeacherSpread> {
-    let (od, ad) = task.native_dims()?;
-    if (policy.obs_dim(), policy.act_dim()) != (od, ad) {
-        return Err(bad(format!(
-            "policy is obs {} / act {}, {task} needs obs {od} / act {ad}",
-            policy.obs_dim(),
-            policy.act_dim(),
-        )));
-    }
+    check_policy(task, policy)?;
+    let ad = policy.act_dim();
     let mut stds: Vec<Vec<f64>> = vec![Vec::new(); ad];
     let (mut peaks, mut margins) = (Vec::new(), Vec::new());
     let (mut cache, mut mean, mut std) = (PolicyCache::default(), Vec::new(), Vec::new());
@@ -218,18 +225,14 @@ pub fn inspect_teacher(
         for (j, &s) in std64.iter().enumerate() {
             stds[j].push(s);
         }
-        let norm = (2.0 * std::f64::consts::PI).sqrt();
-        peaks.push(std64.iter().map(|s| 1.0 / (s * norm)).product::<f64>());
+        peaks.push(ts2c_core::intervention::peak_density(&std64));
         margins.push(ts2c_core::intervention::egpo_margin(&std64, free_level));
         policy.deterministic(obs, 1, &mut cache, out);
     };
     let episodes = seeds.clone().count();
     let score = match task {
         Task::Driving => {
-            let mut cfg = DrivingConfig::test();
-            if let Some(h) = horizon {
-                cfg.horizon = h;
-            }
+            let cfg = driving_test_config(horizon);
             let summary =
                 driving::evaluate(&cfg, seeds, |_, obs, a| act(obs, a), || {}).map_err(bad)?;
             Score::from(&summary)
