@@ -141,6 +141,21 @@ pub struct ArbiterDecision {
     pub human: bool,
 }
 
+impl DecideQuery {
+    /// State `i`'s teacher action is a person's.
+    fn is_human(&self, i: usize) -> bool {
+        self.human.get(i).copied().unwrap_or(false)
+    }
+}
+
+/// Copies the rows of `src` (`width` values each) over those of `dst` where
+/// `mask` is set: one teacher's actions standing in for another's per state.
+pub(crate) fn copy_rows_where(dst: &mut [f32], src: &[f32], width: usize, mask: &[bool]) {
+    for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
+        dst[i * width..(i + 1) * width].copy_from_slice(&src[i * width..(i + 1) * width]);
+    }
+}
+
 impl ArbiterDecision {
     /// The fallback drove: the teacher's action was used, and it came from the fallback.
     pub fn fallback_drove(&self) -> bool {
@@ -427,10 +442,7 @@ impl Arbiter {
         );
         // Where an external teacher answered, its action stands.
         if let Some(given) = &q.teacher_action {
-            let ad = self.config.act_dim;
-            for (i, _) in q.teacher_given.iter().enumerate().filter(|(_, g)| **g) {
-                out[i * ad..(i + 1) * ad].copy_from_slice(&given[i * ad..(i + 1) * ad]);
-            }
+            copy_rows_where(&mut out, given, self.config.act_dim, &q.teacher_given);
         }
         Ok(out)
     }
@@ -442,7 +454,7 @@ impl Arbiter {
             .enumerate()
             .map(|(i, t)| {
                 // A person's action drives as given; a program's gets the noise.
-                let std = if q.human.get(i).copied().unwrap_or(false) {
+                let std = if q.is_human(i) {
                     0.0
                 } else {
                     self.config.warmup_noise_std
@@ -460,7 +472,7 @@ impl Arbiter {
                     decision: Decision::plain(true, ts2c_core::Branch::Always),
                     warmup: true,
                     fallback: q.fallback,
-                    human: q.human.get(i).copied().unwrap_or(false),
+                    human: q.is_human(i),
                 }
             })
             .collect()
@@ -506,7 +518,7 @@ impl Arbiter {
                 decision: *d,
                 warmup: false,
                 fallback: q.fallback,
-                human: q.human.get(i).copied().unwrap_or(false),
+                human: q.is_human(i),
             })
             .collect())
     }

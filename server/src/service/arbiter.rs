@@ -14,7 +14,9 @@ use super::teacher_link::{TeacherAnswer, TeacherAsk, TeacherCounters, TeacherLin
 use super::thread::{self, QUEUE_DEPTH};
 use super::{Limits, Refusals};
 use crate::error::{Result, ServiceError};
-use crate::roles::arbiter::{Arbiter, ArbiterCounters, ArbiterDecision, DecideQuery};
+use crate::roles::arbiter::{
+    Arbiter, ArbiterCounters, ArbiterDecision, DecideQuery, copy_rows_where,
+};
 use crate::roles::checkpoint::RoleCheckpoint;
 use crate::roles::transition::OwnedTransition;
 
@@ -380,11 +382,7 @@ impl ArbiterHandle {
         }
         match &mut q.teacher_action {
             // The envs' own teacher answers where the external one abstains.
-            Some(own) => {
-                for (i, _) in answered.iter().enumerate().filter(|(_, a)| **a) {
-                    own[i * ad..(i + 1) * ad].copy_from_slice(&answer.action[i * ad..(i + 1) * ad]);
-                }
-            }
+            Some(own) => copy_rows_where(own, &answer.action, ad, &answered),
             // The hosted teacher does (the arbiter thread fills those states).
             None if self.hosted => {
                 q.teacher_action = Some(answer.action);
