@@ -48,7 +48,9 @@ pub struct RecordingHeader {
     pub takeovers: usize,
     /// Scenes a person drove (as the teacher, or with the takeover key).
     pub human: usize,
-    /// The episode's end was seen (its next episode began while watched).
+    /// The whole episode was seen: its first scene (step 0) and the start
+    /// of the next. A recorder that joins mid-episode keeps the rest as
+    /// not complete.
     pub complete: bool,
     /// Cut at [`MAX_SCENES`].
     pub cut: bool,
@@ -123,8 +125,9 @@ impl EpisodeCutter {
     }
 
     /// Takes in one scene (`line` its JSON text); a scene of another episode
-    /// ends the one under way, which is returned (complete when the next
-    /// episode followed it). A scene without its episode and step is skipped.
+    /// ends the one under way, which is returned (complete when it was seen
+    /// from its first step and the next episode followed it). A scene without
+    /// its episode and step is skipped.
     fn take(&mut self, scene: &serde_json::Value, line: &str) -> Option<Recording> {
         let (Some(episode), Some(step)) = (scene["episode"].as_u64(), scene["step"].as_u64())
         else {
@@ -132,7 +135,7 @@ impl EpisodeCutter {
         };
         let ended = match &self.current {
             Some(r) if r.header.episode != episode => self.current.take().map(|mut r| {
-                r.header.complete = episode == r.header.episode + 1;
+                r.header.complete = r.header.first_step == 0 && episode == r.header.episode + 1;
                 r
             }),
             _ => None,
@@ -470,25 +473,41 @@ mod tests {
             assert!(cutter.take(&v, &line).is_none(), "nothing ends mid-episode");
         }
         let (v, line) = scene(4, 0);
-        let ended = cutter.take(&v, &line).expect("episode 3 ended");
-        let h = &ended.header;
+        let joined_late = cutter.take(&v, &line).expect("episode 3 ended");
+        let h = &joined_late.header;
         assert_eq!((h.worker, h.env, h.episode, h.scenes), (1, 2, 3, 5));
         assert_eq!((h.first_step, h.last_step), (5, 9));
         assert_eq!((h.takeovers, h.human), (1, 1), "step 8 only");
-        assert!(h.complete && !h.cut);
-        let rest = cutter.rest().expect("episode 4 under way");
+        assert!(!h.complete, "seen from step 5 only: its start was missed");
+        for step in 1..4 {
+            let (v, line) = scene(4, step);
+            assert!(cutter.take(&v, &line).is_none());
+        }
+        let (v, line) = scene(5, 0);
+        let ended = cutter.take(&v, &line).expect("episode 4 ended");
+        let h = &ended.header;
+        assert_eq!(
+            (h.episode, h.scenes, h.first_step, h.last_step),
+            (4, 4, 0, 3)
+        );
+        assert!(
+            h.complete && !h.cut,
+            "seen from its first step to the next episode"
+        );
+        let rest = cutter.rest().expect("episode 5 under way");
         assert!(!rest.header.complete && rest.header.scenes == 1);
         let dir = tempfile::tempdir().unwrap();
+        write(dir.path(), joined_late).await;
         write(dir.path(), ended).await;
         write(dir.path(), rest).await;
         let r = Recordings::open(Some(dir.path().to_path_buf()), "pendulum");
         let list = headers(&r).await;
         assert_eq!(
             list.iter().map(|h| h.episode).collect::<Vec<_>>(),
-            [4, 3],
+            [5, 4, 3],
             "newest first"
         );
-        let text = r.read(&list[1].name).await.unwrap();
+        let text = r.read(&list[2].name).await.unwrap();
         let lines: Vec<serde_json::Value> = text
             .lines()
             .map(|l| serde_json::from_str(l).unwrap())
