@@ -122,16 +122,46 @@ fn a_killed_sweep_continues_without_rerunning_finished_runs() {
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(second.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["env_steps"], 3000, "{report}");
+    // And every step's decision is counted once across the resume (the learner
+    // counts the transitions it stored; the resumed worker's own counters start at 0).
+    let decided: u64 = report["decisions"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .filter(|(branch, _)| *branch != "fallback")
+        .map(|(_, n)| n.as_u64().unwrap())
+        .sum();
+    assert_eq!(decided, 3000, "{report}");
     for run in [&second, &stale] {
         let csv = std::fs::read_to_string(run.join("metrics.csv")).unwrap();
-        let steps: Vec<u64> = csv
+        let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+        let rows: Vec<Vec<f64>> = csv
             .lines()
             .skip(1)
-            .map(|l| l.split(',').next().unwrap().parse().unwrap())
+            .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
             .collect();
+        let steps: Vec<f64> = rows.iter().map(|r| r[0]).collect();
         assert!(
             steps.windows(2).all(|w| w[0] < w[1]) && steps.len() >= 3,
             "{}: one row per evaluation, none twice: {steps:?}",
+            run.display()
+        );
+        let decided: Vec<f64> = rows
+            .iter()
+            .map(|r| {
+                header
+                    .iter()
+                    .zip(r)
+                    .filter(|(name, _)| {
+                        name.starts_with("decided_") && **name != "decided_fallback"
+                    })
+                    .map(|(_, v)| v)
+                    .sum()
+            })
+            .collect();
+        assert!(
+            decided.iter().zip(&steps).all(|(d, s)| d == s),
+            "{}: a row's decisions are its stored steps: {decided:?} for {steps:?}",
             run.display()
         );
     }

@@ -157,6 +157,15 @@ pub(crate) fn copy_rows_where(dst: &mut [f32], src: &[f32], width: usize, mask: 
 }
 
 impl ArbiterDecision {
+    /// What decided the action, as the transition it drives carries it.
+    pub fn decided_by(&self) -> crate::roles::transition::DecidedBy {
+        crate::roles::transition::DecidedBy {
+            warmup: self.warmup,
+            branch: self.decision.branch,
+            fallback: self.fallback_drove(),
+        }
+    }
+
     /// The fallback drove: the teacher's action was used, and it came from the fallback.
     pub fn fallback_drove(&self) -> bool {
         self.fallback && self.decision.takeover

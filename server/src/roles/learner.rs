@@ -21,6 +21,7 @@ use ts2c_core::{Batch, Checkpoint, ReplayStore, Sac, SacConfig, SacStats, Transi
 use crate::error::{Result, ServiceError};
 use crate::roles::checkpoint::{self, RoleCheckpoint};
 use crate::roles::transition::OwnedTransition;
+use crate::roles::worker::DecisionCounts;
 
 /// Settings of a learner.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -104,6 +105,16 @@ pub struct LearnerCounters {
     /// Stored transitions a person took over with the takeover key.
     #[serde(default)]
     pub human_takeovers: u64,
+    /// Stored transitions by what decided them: the run's decision counts,
+    /// exact across restarts (workers' own counters start again at zero).
+    #[serde(default)]
+    pub decided: DecisionCounts,
+    /// Training cost summed over the stored transitions decided in warmup.
+    #[serde(default)]
+    pub cost_warmup: f64,
+    /// Training cost summed over the stored transitions decided after warmup.
+    #[serde(default)]
+    pub cost_after_warmup: f64,
 }
 
 /// Where one (worker, env) stream stands in its current episode.
@@ -261,6 +272,13 @@ impl Learner {
             self.counters.takeover_starts += u64::from(takeover_start);
             self.counters.human_actions += u64::from(t.human_action);
             self.counters.human_takeovers += u64::from(t.human_takeover);
+            self.counters.decided.count(t.decided_by);
+            let cost = f64::from(t.cost);
+            if t.decided_by.warmup {
+                self.counters.cost_warmup += cost;
+            } else {
+                self.counters.cost_after_warmup += cost;
+            }
             self.counters.accepted += 1;
             pushed.stored.push(t);
         }
@@ -473,6 +491,20 @@ mod tests {
         .unwrap()
     }
 
+    /// Step `seq` of worker `w`'s env 0, with nothing marked.
+    fn one_step(seq: u64) -> OwnedTransition {
+        OwnedTransition {
+            worker_id: "w".into(),
+            seq,
+            obs: vec![0.1, 1.0],
+            next_obs: vec![0.2, 1.0],
+            behavior_action: vec![0.5],
+            student_action: vec![0.5],
+            teacher_action: vec![0.5],
+            ..OwnedTransition::default()
+        }
+    }
+
     #[test]
     fn stored_transitions_count_a_persons_actions_and_takeovers() {
         let mut learner = small_learner(1_000, LearnerConfig::default().sync_every);
@@ -481,17 +513,10 @@ mod tests {
             .iter()
             .enumerate()
             .map(|(seq, &(human_action, human_takeover))| OwnedTransition {
-                worker_id: "w".into(),
-                seq: seq as u64,
-                obs: vec![0.1, 1.0],
-                next_obs: vec![0.2, 1.0],
-                behavior_action: vec![0.5],
-                student_action: vec![0.5],
-                teacher_action: vec![0.5],
                 takeover: human_action,
                 human_action,
                 human_takeover,
-                ..OwnedTransition::default()
+                ..one_step(seq as u64)
             })
             .collect();
         learner.push(transitions).unwrap();
@@ -504,6 +529,57 @@ mod tests {
             stored,
             [false, false, true, false],
             "the mark is kept in the replay"
+        );
+    }
+
+    #[test]
+    fn stored_transitions_are_counted_by_what_decided_them_once_and_across_a_restore() {
+        use crate::roles::transition::DecidedBy;
+        use ts2c_core::Branch;
+        let by = |warmup, branch, fallback| DecidedBy {
+            warmup,
+            branch,
+            fallback,
+        };
+        let decided = [
+            (by(true, Branch::Student, false), 1.0),
+            (by(true, Branch::Student, false), 0.5),
+            (by(false, Branch::Student, false), 0.25),
+            (by(false, Branch::ValueGap, false), 0.0),
+            (by(false, Branch::Uncertainty, true), 2.0),
+        ];
+        let transitions: Vec<OwnedTransition> = decided
+            .iter()
+            .enumerate()
+            .map(|(seq, &(decided_by, cost))| OwnedTransition {
+                cost,
+                decided_by,
+                ..one_step(seq as u64)
+            })
+            .collect();
+        let mut learner = small_learner(1_000, LearnerConfig::default().sync_every);
+        learner.push(transitions[..3].to_vec()).unwrap();
+        // Re-sent after a lost ack: the duplicates are not counted again.
+        learner.push(transitions.clone()).unwrap();
+        let c = learner.counters();
+        let expected = DecisionCounts {
+            warmup: 2,
+            student: 1,
+            value_gap: 1,
+            uncertainty: 1,
+            fallback: 1,
+            ..DecisionCounts::default()
+        };
+        assert_eq!((c.accepted, c.duplicates, c.decided), (5, 3, expected));
+        assert_eq!((c.cost_warmup, c.cost_after_warmup), (1.5, 2.25));
+        let dir = tempfile::tempdir().unwrap();
+        learner.save(dir.path()).unwrap();
+        let mut restarted = small_learner(1_000, LearnerConfig::default().sync_every);
+        restarted.restore(dir.path()).unwrap();
+        assert_eq!(
+            restarted.counters(),
+            c,
+            "a restart counts on from the checkpoint"
         );
     }
 

@@ -189,6 +189,7 @@ impl TransitionStreams {
             takeover_next: false,
             human_action: decision.human,
             human_takeover: decision.decision.branch == Branch::Human,
+            decided_by: decision.decided_by(),
         };
         self.seq[i] += 1;
         let ep = &mut self.episode[i];

@@ -1,7 +1,30 @@
 //! A transition as the roles pass it around: owned, checked, tagged with
 //! `(worker, env, seq)` so the learner can drop duplicates after a reconnect.
 
+use ts2c_core::Branch;
 use ts2c_core::Transition;
+
+/// What decided a transition's action: what the learner counts the run's
+/// decisions by, from the transitions it stores once each.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DecidedBy {
+    /// Decided in warmup (the teacher drove, with noise).
+    pub warmup: bool,
+    /// The rule's branch after warmup (or a person's takeover key).
+    pub branch: Branch,
+    /// The fallback drove a takeover for a late or absent teacher.
+    pub fallback: bool,
+}
+
+impl Default for DecidedBy {
+    fn default() -> Self {
+        Self {
+            warmup: false,
+            branch: Branch::Student,
+            fallback: false,
+        }
+    }
+}
 
 /// One transition in owned form, already checked.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -40,6 +63,8 @@ pub struct OwnedTransition {
     pub human_action: bool,
     /// A person took `s` over with the takeover key.
     pub human_takeover: bool,
+    /// What decided `a_b`.
+    pub decided_by: DecidedBy,
 }
 
 impl OwnedTransition {

@@ -11,7 +11,7 @@ use ts2c_sim::{BatchedEnv, Pendulum, StepBatch};
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::{ArbiterDecision, DecideQuery};
 use crate::roles::streams::{EnvOutcome, TransitionStreams};
-use crate::roles::transition::OwnedTransition;
+use crate::roles::transition::{DecidedBy, OwnedTransition};
 
 pub use crate::roles::streams::EpisodeStats;
 
@@ -199,22 +199,27 @@ impl DecisionCounts {
     /// Counts one step's decisions.
     pub fn add(&mut self, decisions: &[ArbiterDecision]) {
         for d in decisions {
-            self.fallback += u64::from(d.fallback_drove());
-            let count = if d.warmup {
-                &mut self.warmup
-            } else {
-                match d.decision.branch {
-                    Branch::Student => &mut self.student,
-                    Branch::ValueGap => &mut self.value_gap,
-                    Branch::Uncertainty => &mut self.uncertainty,
-                    Branch::ActionUnlikely => &mut self.action_unlikely,
-                    Branch::ValueRange => &mut self.value_range,
-                    Branch::Always => &mut self.always,
-                    Branch::Human => &mut self.human,
-                }
-            };
-            *count += 1;
+            self.count(d.decided_by());
         }
+    }
+
+    /// Counts one action by what decided it.
+    pub fn count(&mut self, by: DecidedBy) {
+        self.fallback += u64::from(by.fallback);
+        let count = if by.warmup {
+            &mut self.warmup
+        } else {
+            match by.branch {
+                Branch::Student => &mut self.student,
+                Branch::ValueGap => &mut self.value_gap,
+                Branch::Uncertainty => &mut self.uncertainty,
+                Branch::ActionUnlikely => &mut self.action_unlikely,
+                Branch::ValueRange => &mut self.value_range,
+                Branch::Always => &mut self.always,
+                Branch::Human => &mut self.human,
+            }
+        };
+        *count += 1;
     }
 
     /// Env steps counted (every step is in one of the seven deciders).

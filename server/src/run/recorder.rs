@@ -435,14 +435,13 @@ impl<'a> Recorder<'a> {
         Ok(())
     }
 
-    /// The row of a test at `stats`: the score with the last training episodes
-    /// and the workers' counters.
+    /// The row of a test at `stats`: the score with the last training episodes,
+    /// and the learner's counts of the transitions it stored.
     fn row(&self, stats: &pb::LearnerStats, test: Score) -> Row {
         let recent = &self.episodes[self.episodes.len().saturating_sub(RECENT_EPISODES)..];
         let mean = |f: fn(&EpisodeStats) -> f64| {
             recent.iter().map(f).sum::<f64>() / recent.len().max(1) as f64
         };
-        let totals = self.worker_totals();
         Row {
             step: stats.env_steps,
             train_reward: mean(|e| e.reward),
@@ -452,9 +451,9 @@ impl<'a> Recorder<'a> {
             alpha: stats.alpha,
             critic_loss: stats.critic_loss,
             actor_loss: stats.actor_loss,
-            cost_warmup: totals.cost_warmup,
-            cost_after_warmup: totals.cost_after_warmup,
-            decisions: totals.decisions,
+            cost_warmup: stats.cost_warmup,
+            cost_after_warmup: stats.cost_after_warmup,
+            decisions: wire::status::learner_decisions(stats),
         }
     }
 
@@ -533,21 +532,24 @@ impl<'a> Recorder<'a> {
         teacher: Score,
     ) -> RunReport {
         let totals = self.worker_totals();
-        let after = totals.steps_after_warmup;
+        // Counted by the learner over the transitions it stored (once each,
+        // across restarts and resumes); the workers' counters start again at zero.
+        let decisions = wire::status::learner_decisions(&self.last);
+        let after = decisions.steps() - decisions.warmup;
         RunReport {
             env_steps: self.last.env_steps,
             updates: self.last.updates,
             wall_s: start.elapsed().as_secs_f64(),
             steps_per_s_after_warmup: self.speed.steps_per_s(),
             takeover_rate_after_warmup: if after > 0 {
-                totals.takeovers_after_warmup as f64 / after as f64
+                decisions.interventions() as f64 / after as f64
             } else {
                 0.0
             },
             train_cost: self.episodes.iter().map(|e| e.cost).sum(),
-            train_cost_warmup: totals.cost_warmup,
-            train_cost_after_warmup: totals.cost_after_warmup,
-            decisions: totals.decisions,
+            train_cost_warmup: self.last.cost_warmup,
+            train_cost_after_warmup: self.last.cost_after_warmup,
+            decisions,
             penalised_transitions: self.last.takeover_next,
             takeover_starts: self.last.takeover_starts,
             human_actions: self.last.human_actions,

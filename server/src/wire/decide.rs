@@ -178,6 +178,23 @@ pub fn branch_name(branch: Branch) -> &'static str {
     }
 }
 
+/// The branch of wire name `name` ([`branch_name`]'s inverse; empty is `student`).
+pub fn branch_from_name(name: &str) -> Option<Branch> {
+    const BRANCHES: [Branch; 7] = [
+        Branch::Student,
+        Branch::ValueGap,
+        Branch::Uncertainty,
+        Branch::ActionUnlikely,
+        Branch::ValueRange,
+        Branch::Always,
+        Branch::Human,
+    ];
+    if name.is_empty() {
+        return Some(Branch::Student);
+    }
+    BRANCHES.into_iter().find(|b| branch_name(*b) == name)
+}
+
 /// The wire form of one decision.
 pub fn decision(d: ArbiterDecision) -> pb::Decision {
     pb::Decision {

@@ -5,6 +5,7 @@ use ts2c_core::{Checkpoint, SquashedGaussian};
 use ts2c_proto::v1 as pb;
 
 use crate::error::Result;
+use crate::roles::worker::DecisionCounts;
 use crate::service::{ArbiterStatus, LearnerStatus};
 
 /// The `Policy` message for version `version`; its bytes are left out when the
@@ -48,7 +49,24 @@ pub fn learner_stats(s: &LearnerStatus, finished: bool) -> pb::LearnerStats {
         stored_by_worker: s.stored_by_worker.clone().into_iter().collect(),
         human_actions: c.human_actions,
         human_takeovers: c.human_takeovers,
+        decided: c
+            .decided
+            .named()
+            .into_iter()
+            .map(|(name, n)| (name.to_owned(), n))
+            .collect(),
+        cost_warmup: c.cost_warmup,
+        cost_after_warmup: c.cost_after_warmup,
     }
+}
+
+/// The stored transitions' decision counts in `stats` (missing names count 0).
+pub fn learner_decisions(stats: &pb::LearnerStats) -> DecisionCounts {
+    DecisionCounts::from_values(
+        DecisionCounts::default()
+            .named()
+            .map(|(name, _)| stats.decided.get(name).copied().unwrap_or(0)),
+    )
 }
 
 /// The arbiter's status as `ArbiterStats`.

@@ -5,7 +5,7 @@ use ts2c_proto::v1 as pb;
 
 use super::{check_count, check_floats, check_run, check_unit, check_worker_id};
 use crate::error::{Result, ServiceError};
-use crate::roles::transition::OwnedTransition;
+use crate::roles::transition::{DecidedBy, OwnedTransition};
 use crate::service::{LearnerHandle, Limits};
 
 /// Checks a push from outside against `handle`'s run (a refusal is counted
@@ -92,6 +92,13 @@ fn transition(
             )));
         }
     }
+    let branch = super::decide::branch_from_name(&t.branch).ok_or_else(|| {
+        ServiceError::InvalidArgument(format!(
+            "item {i}: branch {:?} is none of the rule's (student, value_gap, uncertainty, \
+             action_unlikely, value_range, always, human)",
+            t.branch
+        ))
+    })?;
     Ok(OwnedTransition {
         worker_id: t.worker_id.clone(),
         env_id: t.env_id,
@@ -110,6 +117,11 @@ fn transition(
         takeover_next: t.takeover_next,
         human_action: t.human_action,
         human_takeover: t.human_takeover,
+        decided_by: DecidedBy {
+            warmup: t.warmup,
+            branch,
+            fallback: t.fallback,
+        },
     })
 }
 
@@ -147,6 +159,9 @@ pub fn to_wire(t: &OwnedTransition) -> pb::Transition {
         next_teacher_action: t.next_teacher_action.clone(),
         human_action: t.human_action,
         human_takeover: t.human_takeover,
+        branch: super::decide::branch_name(t.decided_by.branch).into(),
+        warmup: t.decided_by.warmup,
+        fallback: t.decided_by.fallback,
     }
 }
 
@@ -189,5 +204,31 @@ mod tests {
         assert_eq!(transitions(&anonymous, "r", LIMITS).unwrap().len(), 2);
         let unnamed_item = push_request("r", "", &[one("")]);
         assert!(transitions(&unnamed_item, "r", LIMITS).is_err());
+    }
+
+    #[test]
+    fn what_decided_a_transition_goes_over_the_wire_and_an_unknown_branch_is_refused() {
+        let decided = OwnedTransition {
+            decided_by: DecidedBy {
+                warmup: false,
+                branch: ts2c_core::Branch::ValueGap,
+                fallback: true,
+            },
+            ..one("w-1")
+        };
+        let push = push_request("r", "w-1", std::slice::from_ref(&decided));
+        assert_eq!(push.transitions[0].branch, "value_gap");
+        assert_eq!(transitions(&push, "r", LIMITS).unwrap(), [decided]);
+        let mut unnamed = push_request("r", "w-1", &[one("w-1")]);
+        unnamed.transitions[0].branch.clear();
+        let back = transitions(&unnamed, "r", LIMITS).unwrap();
+        assert_eq!(
+            back[0].decided_by,
+            DecidedBy::default(),
+            "empty is the student's"
+        );
+        unnamed.transitions[0].branch = "teacher".into();
+        let e = transitions(&unnamed, "r", LIMITS).unwrap_err();
+        assert!(e.to_string().contains("item 0: branch \"teacher\""), "{e}");
     }
 }

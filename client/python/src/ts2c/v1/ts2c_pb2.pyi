@@ -83,7 +83,7 @@ class DecideResponse(_message.Message):
     def __init__(self, decisions: _Optional[_Iterable[_Union[Decision, _Mapping]]] = ..., warmup: _Optional[bool] = ..., ensemble_updates: _Optional[int] = ..., eps1: _Optional[float] = ..., eps2: _Optional[float] = ...) -> None: ...
 
 class Transition(_message.Message):
-    __slots__ = ("worker_id", "env_id", "seq", "obs", "next_obs", "behavior_action", "student_action", "teacher_action", "reward", "cost", "terminated", "truncated", "takeover", "takeover_next", "next_teacher_action", "human_action", "human_takeover")
+    __slots__ = ("worker_id", "env_id", "seq", "obs", "next_obs", "behavior_action", "student_action", "teacher_action", "reward", "cost", "terminated", "truncated", "takeover", "takeover_next", "next_teacher_action", "human_action", "human_takeover", "branch", "warmup", "fallback")
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
@@ -101,6 +101,9 @@ class Transition(_message.Message):
     NEXT_TEACHER_ACTION_FIELD_NUMBER: _ClassVar[int]
     HUMAN_ACTION_FIELD_NUMBER: _ClassVar[int]
     HUMAN_TAKEOVER_FIELD_NUMBER: _ClassVar[int]
+    BRANCH_FIELD_NUMBER: _ClassVar[int]
+    WARMUP_FIELD_NUMBER: _ClassVar[int]
+    FALLBACK_FIELD_NUMBER: _ClassVar[int]
     worker_id: str
     env_id: int
     seq: int
@@ -118,7 +121,10 @@ class Transition(_message.Message):
     next_teacher_action: _containers.RepeatedScalarFieldContainer[float]
     human_action: bool
     human_takeover: bool
-    def __init__(self, worker_id: _Optional[str] = ..., env_id: _Optional[int] = ..., seq: _Optional[int] = ..., obs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., behavior_action: _Optional[_Iterable[float]] = ..., student_action: _Optional[_Iterable[float]] = ..., teacher_action: _Optional[_Iterable[float]] = ..., reward: _Optional[float] = ..., cost: _Optional[float] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., takeover: _Optional[bool] = ..., takeover_next: _Optional[bool] = ..., next_teacher_action: _Optional[_Iterable[float]] = ..., human_action: _Optional[bool] = ..., human_takeover: _Optional[bool] = ...) -> None: ...
+    branch: str
+    warmup: bool
+    fallback: bool
+    def __init__(self, worker_id: _Optional[str] = ..., env_id: _Optional[int] = ..., seq: _Optional[int] = ..., obs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., behavior_action: _Optional[_Iterable[float]] = ..., student_action: _Optional[_Iterable[float]] = ..., teacher_action: _Optional[_Iterable[float]] = ..., reward: _Optional[float] = ..., cost: _Optional[float] = ..., terminated: _Optional[bool] = ..., truncated: _Optional[bool] = ..., takeover: _Optional[bool] = ..., takeover_next: _Optional[bool] = ..., next_teacher_action: _Optional[_Iterable[float]] = ..., human_action: _Optional[bool] = ..., human_takeover: _Optional[bool] = ..., branch: _Optional[str] = ..., warmup: _Optional[bool] = ..., fallback: _Optional[bool] = ...) -> None: ...
 
 class PushTransitionsRequest(_message.Message):
     __slots__ = ("run_id", "transitions", "worker_id", "batch")
@@ -177,8 +183,15 @@ class StatsRequest(_message.Message):
     def __init__(self, run_id: _Optional[str] = ...) -> None: ...
 
 class LearnerStats(_message.Message):
-    __slots__ = ("updates", "env_steps", "replay_len", "critic_loss", "actor_loss", "alpha", "rejected", "takeover_next", "policy_version", "updates_owed", "finished", "undecodable", "takeover_starts", "episodes", "egpo_lambda", "stored_by_worker", "human_actions", "human_takeovers")
+    __slots__ = ("updates", "env_steps", "replay_len", "critic_loss", "actor_loss", "alpha", "rejected", "takeover_next", "policy_version", "updates_owed", "finished", "undecodable", "takeover_starts", "episodes", "egpo_lambda", "stored_by_worker", "human_actions", "human_takeovers", "decided", "cost_warmup", "cost_after_warmup")
     class StoredByWorkerEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: int
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+    class DecidedEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
         VALUE_FIELD_NUMBER: _ClassVar[int]
@@ -203,6 +216,9 @@ class LearnerStats(_message.Message):
     STORED_BY_WORKER_FIELD_NUMBER: _ClassVar[int]
     HUMAN_ACTIONS_FIELD_NUMBER: _ClassVar[int]
     HUMAN_TAKEOVERS_FIELD_NUMBER: _ClassVar[int]
+    DECIDED_FIELD_NUMBER: _ClassVar[int]
+    COST_WARMUP_FIELD_NUMBER: _ClassVar[int]
+    COST_AFTER_WARMUP_FIELD_NUMBER: _ClassVar[int]
     updates: int
     env_steps: int
     replay_len: int
@@ -221,7 +237,10 @@ class LearnerStats(_message.Message):
     stored_by_worker: _containers.ScalarMap[str, int]
     human_actions: int
     human_takeovers: int
-    def __init__(self, updates: _Optional[int] = ..., env_steps: _Optional[int] = ..., replay_len: _Optional[int] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., alpha: _Optional[float] = ..., rejected: _Optional[int] = ..., takeover_next: _Optional[int] = ..., policy_version: _Optional[int] = ..., updates_owed: _Optional[int] = ..., finished: _Optional[bool] = ..., undecodable: _Optional[int] = ..., takeover_starts: _Optional[int] = ..., episodes: _Optional[int] = ..., egpo_lambda: _Optional[float] = ..., stored_by_worker: _Optional[_Mapping[str, int]] = ..., human_actions: _Optional[int] = ..., human_takeovers: _Optional[int] = ...) -> None: ...
+    decided: _containers.ScalarMap[str, int]
+    cost_warmup: float
+    cost_after_warmup: float
+    def __init__(self, updates: _Optional[int] = ..., env_steps: _Optional[int] = ..., replay_len: _Optional[int] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., alpha: _Optional[float] = ..., rejected: _Optional[int] = ..., takeover_next: _Optional[int] = ..., policy_version: _Optional[int] = ..., updates_owed: _Optional[int] = ..., finished: _Optional[bool] = ..., undecodable: _Optional[int] = ..., takeover_starts: _Optional[int] = ..., episodes: _Optional[int] = ..., egpo_lambda: _Optional[float] = ..., stored_by_worker: _Optional[_Mapping[str, int]] = ..., human_actions: _Optional[int] = ..., human_takeovers: _Optional[int] = ..., decided: _Optional[_Mapping[str, int]] = ..., cost_warmup: _Optional[float] = ..., cost_after_warmup: _Optional[float] = ...) -> None: ...
 
 class ArbiterStats(_message.Message):
     __slots__ = ("decided", "takeovers", "transitions", "ensemble_updates", "fallbacks", "refused_invalid_argument", "refused_resource_exhausted", "refused_not_found", "teacher_answered", "teacher_late", "teacher_absent", "teacher_invalid", "teacher_connections", "undecodable")
