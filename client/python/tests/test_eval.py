@@ -46,3 +46,24 @@ def test_a_missing_policy_file_is_a_clear_error():
         text=True,
     )
     assert out.returncode == 2 and "no-such.safetensors" in out.stderr
+
+
+def test_a_teachers_spread_is_inspected_as_egpo_reads_it():
+    # The margin is where the teacher's density falls to EGPO's threshold.
+    std = np.array([0.2, 0.5, 0.3])
+    d = ts2c.egpo_margin(std, 0.95)
+    density = np.prod(np.exp(-0.5 * (d / std) ** 2) / (std * np.sqrt(2 * np.pi)))
+    assert abs(density - 0.05) < 1e-12
+    assert ts2c.egpo_margin(np.full(2, 7.39), 0.95) is None, "the PPO teachers' clamp: no room at all"
+    cmd = [sys.executable, "-m", "ts2c", "inspect", "Pendulum-v1", "--policy", str(TEACHER), "--episodes", "2"]
+    spread = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+    assert spread["states"] == 400 and spread["free_level"] == 0.95
+    (low, mid, high), = spread["std_quantiles"]
+    assert 0 < low <= mid <= high
+    policy = ts2c.Policy.from_safetensors(TEACHER.read_bytes())
+    assert spread["returns"] == ts2c.score(gym.make("Pendulum-v1"), policy, 2), "the episodes eval drives"
+    assert spread["own_mean_taken_over"] == 0.0 and spread["margin_quantiles"][0] > 0
+    strict = subprocess.run(cmd + ["--free-level", "0.0"], check=True, capture_output=True, text=True)
+    assert json.loads(strict.stdout)["own_mean_taken_over"] > 0, "at free level 0 (threshold density 1) some states leave no room"
+    bad = subprocess.run(cmd + ["--free-level", "1.5"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--free-level 1.5" in bad.stderr

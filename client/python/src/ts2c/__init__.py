@@ -33,7 +33,7 @@ from .errors import (
     Unauthenticated,
     Unavailable,
 )
-from .gym import Episodes, episodes, evaluate, run, score, train
+from .gym import Episodes, egpo_margin, episodes, evaluate, inspect_teacher, run, score, train
 from .policy import LocalPolicy, Policy
 from .session import Action, EvalDue, Report, Session
 from .teacher import ServedTeacher, serve_teacher
@@ -56,8 +56,10 @@ __all__ = [
     "Ts2cError",
     "Unauthenticated",
     "Unavailable",
+    "egpo_margin",
     "episodes",
     "evaluate",
+    "inspect_teacher",
     "run",
     "score",
     "serve_teacher",

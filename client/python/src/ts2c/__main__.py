@@ -43,9 +43,19 @@ def main(argv: list[str] | None = None) -> int:
     score.add_argument("--policy", required=True, help="a policy safetensors file (a run's checkpoints/policy-*.safetensors)")
     score.add_argument("--episodes", type=int, default=10)
     score.add_argument("--seed", type=int, default=1_000_000, help="seed of the first episode (then +1 each)")
+    inspect = sub.add_parser("inspect", help="what EGPO's switch makes of a saved policy teacher, here")
+    inspect.add_argument("env", help="gymnasium env id, e.g. Hopper-v5")
+    inspect.add_argument("--policy", required=True, help="the teacher's policy safetensors file")
+    inspect.add_argument("--episodes", type=int, default=3)
+    inspect.add_argument("--seed", type=int, default=1_000_000, help="seed of the first episode (then +1 each)")
+    inspect.add_argument(
+        "--free-level", type=float, default=0.95, help="EGPO's free level: it takes over below density 1 - this"
+    )
     args = parser.parse_args(argv)
     if args.command == "eval":
         return _eval(args)
+    if args.command == "inspect":
+        return _inspect(args)
     from .credentials import Credentials
 
     try:
@@ -92,18 +102,42 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _policy(path: str):
+    """The policy in file ``path``, or None with the reason printed."""
+    from .policy import Policy
+
+    try:
+        with open(path, "rb") as f:
+            return Policy.from_safetensors(f.read())
+    except (OSError, ValueError, KeyError) as e:
+        print(f"ts2c: {path}: {e}", file=sys.stderr)
+        return None
+
+
+def _inspect(args) -> int:
+    import gymnasium as gym
+
+    from .gym import inspect_teacher
+
+    if not 0.0 <= args.free_level < 1.0:
+        print(f"ts2c: --free-level {args.free_level} is not in [0, 1)", file=sys.stderr)
+        return 2
+    policy = _policy(args.policy)
+    if policy is None:
+        return 2
+    spread = inspect_teacher(gym.make(args.env), policy, args.episodes, args.seed, args.free_level)
+    print(json.dumps({"env": args.env, "policy": args.policy, **spread}))
+    return 0
+
+
 def _eval(args) -> int:
     import gymnasium as gym
     import numpy as np
 
     from .gym import score
-    from .policy import Policy
 
-    try:
-        with open(args.policy, "rb") as f:
-            policy = Policy.from_safetensors(f.read())
-    except (OSError, ValueError, KeyError) as e:
-        print(f"ts2c: {args.policy}: {e}", file=sys.stderr)
+    policy = _policy(args.policy)
+    if policy is None:
         return 2
     returns = score(gym.make(args.env), policy, args.episodes, args.seed)
     print(

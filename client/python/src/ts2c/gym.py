@@ -70,18 +70,73 @@ def score(env, policy: Policy, n: int, seed: int = 1_000_000) -> list[float]:
     """Runs ``n`` episodes of ``env`` with ``policy``'s deterministic action,
     here, without a server (episode ``k`` seeded ``seed + k``, as the runs'
     evaluations are); their returns. Scores a saved policy, e.g. a teacher."""
+    return _drive(env, policy, n, seed, lambda obs: None)
+
+
+def _drive(env, policy: Policy, n: int, seed: int, seen: Callable[[np.ndarray], None]) -> list[float]:
+    """:func:`score`'s episodes, showing ``seen`` every state the policy acts in."""
     low, high = _bounds(env)
     returns = []
     for k in range(n):
         obs, _ = env.reset(seed=seed + k)
         ret, done = 0.0, False
         while not done:
-            action = policy.deterministic(np.asarray(obs, dtype=np.float32)[None, :])[0]
+            state = np.asarray(obs, dtype=np.float32)[None, :]
+            seen(state)
+            action = policy.deterministic(state)[0]
             obs, reward, terminated, truncated, _ = env.step(low + (action + 1.0) * 0.5 * (high - low))
             ret += float(reward)
             done = terminated or truncated
         returns.append(ret)
     return returns
+
+
+def egpo_margin(std: np.ndarray, free_level: float) -> float | None:
+    """How far EGPO's switch lets a student stray from a teacher of pre-tanh
+    ``std`` (one per action dim): the offset ``d``, the same in every dim, at
+    which the teacher's density falls to ``1 - free_level``, from
+    ``prod_j N(m_j + d; m_j, std_j^2) = 1 - free_level``; ``None`` when even
+    the teacher's own mean has less (EGPO then takes over whatever the student
+    does). ``ts2c teacher inspect``'s formula, for the tasks that live in Python."""
+    std = np.asarray(std, dtype=np.float64)
+    log_peak = float(np.sum(-np.log(std * np.sqrt(2.0 * np.pi))))
+    log_threshold = float(np.log(1.0 - free_level))
+    if log_peak < log_threshold:
+        return None
+    return float(np.sqrt(2.0 * (log_peak - log_threshold) / np.sum(1.0 / std**2)))
+
+
+def _quantiles(values: list[float]) -> list[float]:
+    """The 5th, 50th and 95th percentiles by nearest rank (as ts2c's own)."""
+    v = sorted(values)
+    return [v[round((len(v) - 1) * p)] for p in (0.05, 0.5, 0.95)]
+
+
+def inspect_teacher(env, policy: Policy, n: int, seed: int = 1_000_000, free_level: float = 0.95) -> dict:
+    """What EGPO's switch makes of a policy teacher on ``n`` episodes it
+    drives itself (as :func:`score`): quantiles of its pre-tanh std per action
+    dim, of the density at its own mean, the share of its states where even
+    that mean is below ``1 - free_level`` (EGPO takes them all over), and the
+    margin :func:`egpo_margin` leaves elsewhere. The keys of ``ts2c teacher
+    inspect --json``, for the MuJoCo teachers."""
+    stds: list[np.ndarray] = []
+    returns = _drive(env, policy, n, seed, lambda state: stds.append(policy.gaussian(state)[1][0]))
+    per_dim = np.asarray(stds, dtype=np.float64)
+    peaks = np.prod(1.0 / (per_dim * np.sqrt(2.0 * np.pi)), axis=1)
+    margins = [egpo_margin(s, free_level) for s in per_dim]
+    allowed = [m for m in margins if m is not None]
+    return {
+        "episodes": n,
+        "states": len(stds),
+        "free_level": free_level,
+        "std_quantiles": [_quantiles(per_dim[:, j].tolist()) for j in range(per_dim.shape[1])],
+        "peak_density_quantiles": _quantiles(peaks.tolist()),
+        "own_mean_taken_over": 1.0 - len(allowed) / max(len(stds), 1),
+        "margin_quantiles": _quantiles(allowed) if allowed else None,
+        "returns": returns,
+        "mean": float(np.mean(returns)),
+        "std": float(np.std(returns)),
+    }
 
 
 def evaluate(

@@ -76,6 +76,12 @@ class Policy:
         mean, log_std = x[:, : self.act_dim], x[:, self.act_dim :]
         return mean, np.clip(log_std, self.log_std_min, self.log_std_max)
 
+    def gaussian(self, obs) -> tuple[np.ndarray, np.ndarray]:
+        """The pre-tanh Gaussian per row of ``obs``: ``(mean, std)``, each
+        [batch, act_dim] (what EGPO's switch reads of a teacher)."""
+        mean, log_std = self._head(obs)
+        return mean, np.exp(log_std)
+
     def deterministic(self, obs) -> np.ndarray:
         """``tanh(mean)`` per row of ``obs`` ([batch, act_dim])."""
         mean, _ = self._head(obs)
