@@ -29,15 +29,17 @@ pub struct RunReport {
     pub wall_s: f64,
     /// Env steps per second after warmup (all workers).
     pub steps_per_s_after_warmup: f64,
-    /// Teacher takeovers after warmup over steps after warmup (all workers).
+    /// Teacher takeovers after warmup over steps after warmup (every stored step).
     pub takeover_rate_after_warmup: f64,
-    /// Summed training cost of the finished episodes.
+    /// Summed training cost of the finished episodes the recorder heard of
+    /// (a resumed run: those since the resume).
     pub train_cost: f64,
-    /// Training cost of the steps decided in warmup (all workers, every step).
+    /// Training cost of the stored steps decided in warmup (the learner's count:
+    /// every step once, across restarts and resumes).
     pub train_cost_warmup: f64,
-    /// Training cost of the steps decided after warmup (all workers, every step).
+    /// Training cost of the stored steps decided after warmup (as `train_cost_warmup`).
     pub train_cost_after_warmup: f64,
-    /// The run's env steps by what decided them (all workers).
+    /// The run's stored env steps by what decided them (the learner's count).
     pub decisions: DecisionCounts,
     /// Transitions the learner stored with `takeover(s')`: penalised for an
     /// intervention of the rule at `s'` (never for warmup).
