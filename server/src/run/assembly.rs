@@ -232,6 +232,9 @@ pub async fn start_metrics(
 /// with the arbiter's external teacher slot when this process hosts it (a
 /// person at the page may teach); returns the bound address.
 ///
+/// The task ends once `stop` fires and the page's server has written the
+/// episodes its viewers were watching: await it before the process exits.
+///
 /// # Errors
 /// [`ServiceError::InvalidArgument`] for an address that does not parse;
 /// [`ServiceError::Transport`] when it cannot be bound.
@@ -241,21 +244,21 @@ pub async fn start_web(
     cfg: &TrainConfig,
     teacher: Option<crate::web::teach::TeacherSlot>,
     stop: &Stop,
-) -> Result<SocketAddr> {
+) -> Result<(SocketAddr, tokio::task::JoinHandle<()>)> {
     let addr: SocketAddr = addr
         .parse()
         .map_err(|e| ServiceError::InvalidArgument(format!("web address {addr:?}: {e}")))?;
     let (listener, local) = crate::web::bind(addr).await?;
     let (session, cfg, stop) = (session.clone(), cfg.clone(), stop.clone());
     let recordings = Some(crate::web::default_recordings(&cfg.run_dir()));
-    tokio::spawn(async move {
+    let task = tokio::spawn(async move {
         if let Err(e) =
             crate::web::serve_web(&session, &cfg, listener, teacher, recordings, stop).await
         {
             tracing::warn!(error = %e, "the web page stopped");
         }
     });
-    Ok(local)
+    Ok((local, task))
 }
 
 /// How long a finished learner process stays up for workers that have not

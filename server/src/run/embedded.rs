@@ -16,6 +16,8 @@ use crate::zenoh::open_session;
 
 /// How long a worker may take to stop once the run is over.
 const WORKER_STOP_WAIT: Duration = Duration::from_secs(30);
+/// How long the end of a run waits for its web page to write its recordings.
+const WEB_FINISH: Duration = Duration::from_secs(10);
 
 /// Runs all roles in this process until the learner has `total_steps` and has
 /// trained on them, writing the run directory, or until `shutdown` resolves
@@ -72,16 +74,18 @@ pub async fn train(
             "metrics on http://{local}/metrics"
         )));
     }
+    let mut web = None;
     if !cfg.web.is_empty() {
         let teacher = arbiter
             .handle
             .teacher_link()
             .cloned()
             .map(crate::web::teach::TeacherSlot::Local);
-        let local = assembly::start_web(&cfg.web, &session, cfg, teacher, &stop).await?;
+        let (local, task) = assembly::start_web(&cfg.web, &session, cfg, teacher, &stop).await?;
         progress(Progress::Line(&format!(
             "web page on http://{local}/ (live view, dashboard)"
         )));
+        web = Some(task);
     }
     let workers: Vec<_> = (0..cfg.workers)
         .map(|i| assembly::start_worker(&session, cfg, i))
@@ -105,6 +109,13 @@ pub async fn train(
     let learner_task = (!learner_failed).then_some(learner_task);
     let first_error =
         join_roles(workers, arbiter.task, learner_task, grpc, recorded.is_err()).await;
+    // The page's server writes the episodes being watched as it stops (a page
+    // left open keeps its socket: the wait is bounded).
+    if let Some(web) = web
+        && tokio::time::timeout(WEB_FINISH, web).await.is_err()
+    {
+        tracing::warn!("the web page did not stop within {WEB_FINISH:?}");
+    }
     let _ = session.close().await;
     match (recorded, first_error) {
         (Ok(report), None) => Ok(report),

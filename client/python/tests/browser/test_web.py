@@ -195,6 +195,24 @@ def test_a_watched_episode_is_recorded_and_replays_in_the_same_view(browser, tmp
         server.stop()
 
 
+def test_an_episode_watched_when_the_run_ends_is_kept(browser, tmp_path):
+    # 1300 steps of 200-step episodes: the run ends 100 steps into its seventh.
+    server, url = web_server(tmp_path, "web-end", {"total_steps": 1300})
+    try:
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(url)
+        page.wait_for_function("Number(document.querySelector('#live').dataset.frames || 0) > 5", timeout=30_000)
+        assert server.proc.wait(timeout=120) == 0, server.output()
+        folder = tmp_path / "web-end" / "recordings"
+        headers = [json.loads(f.read_text().splitlines()[0]) for f in folder.glob("*.jsonl")]
+        last = max(headers, key=lambda h: h["episode"])
+        assert last["episode"] == 6 and not last["complete"], headers
+        assert last["scenes"] > 10 and last["first_step"] == 0, last
+        assert any(h["complete"] for h in headers), "the whole episodes before it are kept too"
+    finally:
+        server.stop()
+
+
 def test_a_run_with_a_token_asks_for_it(browser, tmp_path):
     token = tmp_path / "token"
     token.write_text("s3cret\n")
