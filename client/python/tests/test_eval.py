@@ -67,3 +67,5 @@ def test_a_teachers_spread_is_inspected_as_egpo_reads_it():
     assert json.loads(strict.stdout)["own_mean_taken_over"] > 0, "at free level 0 (threshold density 1) some states leave no room"
     bad = subprocess.run(cmd + ["--free-level", "1.5"], capture_output=True, text=True)
     assert bad.returncode == 2 and "--free-level 1.5" in bad.stderr
+    none = subprocess.run(cmd + ["--episodes", "0"], capture_output=True, text=True)
+    assert none.returncode == 2 and "--episodes 0" in none.stderr

@@ -6,7 +6,7 @@
 //! `metrics.csv` is the mean, over the last 20 training episodes, of each
 //! episode's share of teacher steps (warmup episodes included);
 //! `takeover_rate_after_warmup` in the report is post-warmup takeovers over
-//! post-warmup steps, summed over all workers.
+//! post-warmup steps, over every stored step (the learner's count).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -94,11 +94,11 @@ pub struct Row {
     pub critic_loss: f64,
     /// Last actor loss.
     pub actor_loss: f64,
-    /// Training cost so far over the steps decided in warmup (all workers).
+    /// Training cost so far over the stored steps decided in warmup (the learner's count).
     pub cost_warmup: f64,
-    /// Training cost so far over the steps decided after warmup (all workers).
+    /// Training cost so far over the stored steps decided after warmup (the learner's count).
     pub cost_after_warmup: f64,
-    /// The run's env steps so far by what decided them (all workers).
+    /// The run's stored env steps so far by what decided them (the learner's count).
     pub decisions: DecisionCounts,
 }
 
@@ -383,7 +383,7 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
         "# Run {name}\n\n\
          Task {task}, teacher `{teacher}`, rule {rule:?}, {steps} env steps ({warmup} warmup), \
          {updates} student updates, {wall:.0} s wall ({sps:.1} env steps/s after warmup).\n\n\
-         Training: takeover rate after warmup {to:.3} (takeovers over steps, all workers), \
+         Training: takeover rate after warmup {to:.3} (takeovers over stored steps), \
          training cost {cost_w:.1} in warmup and {cost_a:.1} after, {pen} transitions marked \
          takeover(s') for an intervention of the rule at s' and penalised by lambda = {lambda} \
          ({iv} interventions after warmup; warmup steps are not interventions and carry no penalty).\n\n\

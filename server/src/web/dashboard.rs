@@ -142,22 +142,17 @@ impl Dashboard {
         }
     }
 
-    /// A point from the counters now, when the learner has stored more since the last.
+    /// A point from the learner's counts now (those of `metrics.csv`, exact
+    /// across restarts), when it has stored more since the last.
     fn sample(&mut self) {
         let Some(l) = &self.learner else { return };
         if self.train.last().is_some_and(|p| p.step >= l.env_steps) {
             return;
         }
-        let mut decisions = DecisionCounts::default();
-        let mut cost = 0.0;
-        for w in self.workers.values() {
-            decisions = decisions.plus(w.decisions);
-            cost += w.cost_warmup + w.cost_after_warmup;
-        }
         let point = TrainPoint::new(
             l.env_steps,
-            &decisions,
-            cost,
+            &wire::status::learner_decisions(l),
+            l.cost_warmup + l.cost_after_warmup,
             (l.alpha, l.critic_loss, l.actor_loss),
         );
         push(&mut self.train, point);
@@ -315,17 +310,35 @@ mod tests {
         d.heard(&eval);
         d.heard(&eval);
         assert_eq!(d.evals.len(), 1, "an evaluation heard twice counts once");
-        d.learner = Some(pb::LearnerStats {
-            env_steps: 400,
-            alpha: 0.2,
+        // A worker's own counters (here: restarted, counting from zero) do not make
+        // the curve; the learner's counts of what it stored do.
+        d.heard(&wire::metrics::worker(
+            "r",
+            "w-0",
+            &WorkerCounters::default(),
+        ));
+        let mut learner = pb::LearnerStats {
+            env_steps: 200,
+            alpha: 0.1,
+            critic_loss: 2.0,
+            actor_loss: -1.0,
+            cost_warmup: 1.0,
+            cost_after_warmup: 2.0,
             ..Default::default()
-        });
+        };
+        learner.decided = decisions
+            .named()
+            .into_iter()
+            .map(|(name, n)| (name.to_owned(), n))
+            .collect();
+        d.learner = Some(learner);
         d.sample();
         d.sample();
         assert_eq!(d.train.len(), 1, "no new point without new steps");
+        assert_eq!(d.train[0], p, "the point of the learner's counts");
         let json = d.to_json();
         assert_eq!(json["evals"][0]["test_reward"], -150.0);
-        assert_eq!(json["train"][0]["alpha"], 0.2);
+        assert_eq!(json["train"][0]["alpha"], 0.1);
     }
 
     #[test]

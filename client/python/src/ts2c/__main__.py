@@ -122,6 +122,9 @@ def _inspect(args) -> int:
     if not 0.0 <= args.free_level < 1.0:
         print(f"ts2c: --free-level {args.free_level} is not in [0, 1)", file=sys.stderr)
         return 2
+    if args.episodes < 1:
+        print(f"ts2c: --episodes {args.episodes}: at least one episode", file=sys.stderr)
+        return 2
     policy = _policy(args.policy)
     if policy is None:
         return 2

@@ -107,9 +107,10 @@ def egpo_margin(std: np.ndarray, free_level: float) -> float | None:
 
 
 def _quantiles(values: list[float]) -> list[float]:
-    """The 5th, 50th and 95th percentiles by nearest rank (as ts2c's own)."""
+    """The 5th, 50th and 95th percentiles by nearest rank (as ts2c's own,
+    halves rounded away from zero as Rust's ``f64::round``)."""
     v = sorted(values)
-    return [v[round((len(v) - 1) * p)] for p in (0.05, 0.5, 0.95)]
+    return [v[int((len(v) - 1) * p + 0.5)] for p in (0.05, 0.5, 0.95)]
 
 
 def inspect_teacher(env, policy: Policy, n: int, seed: int = 1_000_000, free_level: float = 0.95) -> dict:
@@ -117,8 +118,10 @@ def inspect_teacher(env, policy: Policy, n: int, seed: int = 1_000_000, free_lev
     drives itself (as :func:`score`): quantiles of its pre-tanh std per action
     dim, of the density at its own mean, the share of its states where even
     that mean is below ``1 - free_level`` (EGPO takes them all over), and the
-    margin :func:`egpo_margin` leaves elsewhere. The keys of ``ts2c teacher
-    inspect --json``, for the MuJoCo teachers."""
+    margin :func:`egpo_margin` leaves elsewhere: the spread keys of ``ts2c
+    teacher inspect --json``, with the episodes' returns, for the MuJoCo teachers."""
+    if n < 1:
+        raise ValueError(f"inspecting a teacher needs at least one episode, not {n}")
     stds: list[np.ndarray] = []
     returns = _drive(env, policy, n, seed, lambda state: stds.append(policy.gaussian(state)[1][0]))
     per_dim = np.asarray(stds, dtype=np.float64)
@@ -131,7 +134,7 @@ def inspect_teacher(env, policy: Policy, n: int, seed: int = 1_000_000, free_lev
         "free_level": free_level,
         "std_quantiles": [_quantiles(per_dim[:, j].tolist()) for j in range(per_dim.shape[1])],
         "peak_density_quantiles": _quantiles(peaks.tolist()),
-        "own_mean_taken_over": 1.0 - len(allowed) / max(len(stds), 1),
+        "own_mean_taken_over": (len(stds) - len(allowed)) / max(len(stds), 1),
         "margin_quantiles": _quantiles(allowed) if allowed else None,
         "returns": returns,
         "mean": float(np.mean(returns)),
