@@ -317,21 +317,16 @@ mod tests {
             "w-0",
             &WorkerCounters::default(),
         ));
-        let mut learner = pb::LearnerStats {
+        d.learner = Some(pb::LearnerStats {
             env_steps: 200,
             alpha: 0.1,
             critic_loss: 2.0,
             actor_loss: -1.0,
             cost_warmup: 1.0,
             cost_after_warmup: 2.0,
+            decided: wire::status::decided_map(&decisions),
             ..Default::default()
-        };
-        learner.decided = decisions
-            .named()
-            .into_iter()
-            .map(|(name, n)| (name.to_owned(), n))
-            .collect();
-        d.learner = Some(learner);
+        });
         d.sample();
         d.sample();
         assert_eq!(d.train.len(), 1, "no new point without new steps");

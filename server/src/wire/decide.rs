@@ -178,8 +178,8 @@ pub fn branch_name(branch: Branch) -> &'static str {
     }
 }
 
-/// The branch of wire name `name` ([`branch_name`]'s inverse; empty is `student`).
-pub fn branch_from_name(name: &str) -> Option<Branch> {
+/// The branch of wire name `name` ([`branch_name`]'s inverse).
+pub fn branch_named(name: &str) -> Option<Branch> {
     const BRANCHES: [Branch; 7] = [
         Branch::Student,
         Branch::ValueGap,
@@ -189,9 +189,6 @@ pub fn branch_from_name(name: &str) -> Option<Branch> {
         Branch::Always,
         Branch::Human,
     ];
-    if name.is_empty() {
-        return Some(Branch::Student);
-    }
     BRANCHES.into_iter().find(|b| branch_name(*b) == name)
 }
 
@@ -228,17 +225,8 @@ pub fn outcome(resp: pb::DecideResponse, batch: usize, act_dim: usize) -> Result
         .map(|(i, d)| {
             check_floats("action", i, &d.action, act_dim)?;
             check_floats("teacher_action", i, &d.teacher_action, act_dim)?;
-            let branch = [
-                Branch::Student,
-                Branch::ValueGap,
-                Branch::Uncertainty,
-                Branch::ActionUnlikely,
-                Branch::ValueRange,
-                Branch::Human,
-            ]
-            .into_iter()
-            .find(|b| branch_name(*b) == d.reason)
-            .unwrap_or(Branch::Always);
+            // "warmup" and "fallback" name no branch: the teacher drove (`Always`).
+            let branch = branch_named(&d.reason).unwrap_or(Branch::Always);
             Ok(ArbiterDecision {
                 warmup: resp.warmup,
                 fallback: d.reason == REASON_FALLBACK,

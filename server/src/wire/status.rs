@@ -49,15 +49,18 @@ pub fn learner_stats(s: &LearnerStatus, finished: bool) -> pb::LearnerStats {
         stored_by_worker: s.stored_by_worker.clone().into_iter().collect(),
         human_actions: c.human_actions,
         human_takeovers: c.human_takeovers,
-        decided: c
-            .decided
-            .named()
-            .into_iter()
-            .map(|(name, n)| (name.to_owned(), n))
-            .collect(),
+        decided: decided_map(&c.decided),
         cost_warmup: c.cost_warmup,
         cost_after_warmup: c.cost_after_warmup,
     }
+}
+
+/// `LearnerStats.decided`: the counts by their `metrics.csv` names.
+pub fn decided_map(d: &DecisionCounts) -> std::collections::HashMap<String, u64> {
+    d.named()
+        .into_iter()
+        .map(|(name, n)| (name.to_owned(), n))
+        .collect()
 }
 
 /// The stored transitions' decision counts in `stats` (missing names count 0).

@@ -92,7 +92,13 @@ fn transition(
             )));
         }
     }
-    let branch = super::decide::branch_from_name(&t.branch).ok_or_else(|| {
+    // Unset (empty) is the student's, as proto3 leaves a field nobody set.
+    let branch = if t.branch.is_empty() {
+        Some(ts2c_core::Branch::Student)
+    } else {
+        super::decide::branch_named(&t.branch)
+    };
+    let branch = branch.ok_or_else(|| {
         ServiceError::InvalidArgument(format!(
             "item {i}: branch {:?} is none of the rule's (student, value_gap, uncertainty, \
              action_unlikely, value_range, always, human)",

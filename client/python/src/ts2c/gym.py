@@ -91,6 +91,12 @@ def _drive(env, policy: Policy, n: int, seed: int, seen: Callable[[np.ndarray], 
     return returns
 
 
+def peak_density(std: np.ndarray) -> np.ndarray:
+    """The density of a Gaussian with pre-tanh ``std`` (last axis: action dims)
+    at its own mean, ``prod_j 1 / (std_j sqrt(2 pi))``: the most any action has."""
+    return np.prod(1.0 / (np.asarray(std, dtype=np.float64) * np.sqrt(2.0 * np.pi)), axis=-1)
+
+
 def egpo_margin(std: np.ndarray, free_level: float) -> float | None:
     """How far EGPO's switch lets a student stray from a teacher of pre-tanh
     ``std`` (one per action dim): the offset ``d``, the same in every dim, at
@@ -99,7 +105,7 @@ def egpo_margin(std: np.ndarray, free_level: float) -> float | None:
     the teacher's own mean has less (EGPO then takes over whatever the student
     does). ``ts2c teacher inspect``'s formula, for the tasks that live in Python."""
     std = np.asarray(std, dtype=np.float64)
-    log_peak = float(np.sum(-np.log(std * np.sqrt(2.0 * np.pi))))
+    log_peak = float(np.log(peak_density(std)))
     log_threshold = float(np.log(1.0 - free_level))
     if log_peak < log_threshold:
         return None
@@ -125,7 +131,7 @@ def inspect_teacher(env, policy: Policy, n: int, seed: int = 1_000_000, free_lev
     stds: list[np.ndarray] = []
     returns = _drive(env, policy, n, seed, lambda state: stds.append(policy.gaussian(state)[1][0]))
     per_dim = np.asarray(stds, dtype=np.float64)
-    peaks = np.prod(1.0 / (per_dim * np.sqrt(2.0 * np.pi)), axis=1)
+    peaks = peak_density(per_dim)
     margins = [egpo_margin(s, free_level) for s in per_dim]
     allowed = [m for m in margins if m is not None]
     return {
