@@ -210,6 +210,115 @@ fn the_summary_of_known_runs_matches_a_hand_computation() {
     );
 }
 
+/// Another experiment beside `known.toml` that shares its runs: SAC as there,
+/// and TS2C with the rule teacher but another ensemble size (not the same config).
+fn write_sharing_file(dir: &Path, share: &str) -> PathBuf {
+    let configs = root().join("deploy/configs");
+    let text = format!(
+        r#"
+tasks = ["pendulum"]
+seeds = [0, 1]
+set = {{ total_steps = 900, sac = {{ batch_size = 32 }} }}
+share = ["{share}"]
+
+[[methods]]
+name = "sac"
+config = "{c}/{{task}}-sac.toml"
+teachers = false
+
+[[methods]]
+name = "ts2c"
+config = "{c}/{{task}}-ts2c.toml"
+set = {{ "ensemble.members" = 5 }}
+
+[[teachers]]
+name = "rule"
+teacher = "pendulum-rule"
+"#,
+        c = configs.display()
+    );
+    let path = dir.join("sharing.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn a_cell_of_the_same_config_takes_a_shared_experiments_finished_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let known = Experiment::load(&write_file(tmp.path(), 900)).unwrap();
+    let cell =
+        |exp: &Experiment, name: &str| exp.cells.iter().find(|c| c.name == name).unwrap().clone();
+    // In `known`: SAC seed 0 and TS2C (rule, seed 0) finished, SAC seed 1 stopped.
+    let finished = RunReport {
+        env_steps: 900,
+        wall_s: 42.0,
+        student: Score {
+            reward: -123.5,
+            ..Score::default()
+        },
+        ..RunReport::default()
+    };
+    for name in ["pendulum-sac-s0", "pendulum-ts2c-rule-s0"] {
+        let c = cell(&known, name);
+        c.write_config().unwrap();
+        let path = c.dir().join("metrics.csv");
+        let mut csv = report::open_csv(&path, &[]).unwrap();
+        report::append_row(&mut csv, &path, &row(900, -123.5, 0.0, 800, 0)).unwrap();
+        report::write_report_json(&c.dir(), &finished).unwrap();
+        std::fs::create_dir_all(c.dir().join("checkpoints")).unwrap();
+        std::fs::write(c.dir().join("checkpoints/learner.safetensors"), b"x").unwrap();
+        std::fs::write(c.dir().join("train.log"), b"log").unwrap();
+    }
+    cell(&known, "pendulum-sac-s1").write_config().unwrap();
+
+    let sharing = Experiment::load(&write_sharing_file(tmp.path(), "known")).unwrap();
+    let sac0 = cell(&sharing, "pendulum-sac-s0");
+    let from = known.runs_dir().join("pendulum-sac-s0");
+    assert_eq!(sharing.shared_run(&sac0).unwrap(), Some(from.clone()));
+    assert_eq!(
+        sharing
+            .shared_run(&cell(&sharing, "pendulum-sac-s1"))
+            .unwrap(),
+        None,
+        "an unfinished run is not shared"
+    );
+    assert_eq!(
+        sharing
+            .shared_run(&cell(&sharing, "pendulum-ts2c-rule-s0"))
+            .unwrap(),
+        None,
+        "the same name with another config is not the same run"
+    );
+
+    // A stopped run of the cell gives way to the finished twin.
+    sac0.write_config().unwrap();
+    std::fs::write(sac0.dir().join("stale.txt"), b"old").unwrap();
+    let taken = sac0.take_shared(&from).unwrap();
+    assert_eq!(taken.student.reward, -123.5);
+    assert!(matches!(sac0.state().unwrap(), CellState::Finished(r) if r.wall_s == 42.0));
+    assert_eq!(
+        std::fs::read(sac0.dir().join("metrics.csv")).unwrap(),
+        std::fs::read(from.join("metrics.csv")).unwrap()
+    );
+    for left in ["checkpoints", "train.log", "stale.txt"] {
+        assert!(!sac0.dir().join(left).exists(), "{left} copied or kept");
+    }
+    assert_eq!(sac0.shared_from(), Some(from.display().to_string()));
+    sharing.write_summary().unwrap();
+    let md = std::fs::read_to_string(sharing.dir.join("summary.md")).unwrap();
+    assert!(
+        md.contains("Shared with other experiments") && md.contains("`pendulum-sac-s0`"),
+        "{md}"
+    );
+
+    for bad in ["missing", "sharing"] {
+        let err = Experiment::load(&write_sharing_file(tmp.path(), bad))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(&format!("share = {bad:?}")), "{err}");
+    }
+}
+
 #[test]
 fn every_committed_summary_is_reproduced_from_its_committed_runs() {
     // Experiment files name configs and teachers from the repository's root, as
@@ -242,19 +351,24 @@ fn every_committed_summary_is_reproduced_from_its_committed_runs() {
 fn every_experiment_file_of_both_profiles_loads_with_three_seeds() {
     let root = root();
     for sub in ["experiments", "experiments/paper"] {
+        // Paths in the files are the repository root's; resolve them here without
+        // chdir, in copies side by side (the experiments a file shares are beside it).
+        let tmp = tempfile::tempdir().unwrap();
+        let mut copies = Vec::new();
         for entry in std::fs::read_dir(root.join(sub)).unwrap() {
             let path = entry.unwrap().path();
             if path.extension().is_none_or(|e| e != "toml") {
                 continue;
             }
             let text = std::fs::read_to_string(&path).unwrap();
-            // Paths in the files are the repository root's; resolve them here without chdir.
             let abs = text
                 .replace("\"deploy/", &format!("\"{}/deploy/", root.display()))
                 .replace("\"teachers/", &format!("\"{}/teachers/", root.display()));
-            let tmp = tempfile::tempdir().unwrap();
             let copy = tmp.path().join(path.file_name().unwrap());
             std::fs::write(&copy, abs).unwrap();
+            copies.push((path, copy));
+        }
+        for (path, copy) in copies {
             let exp = Experiment::load(&copy).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             assert!(exp.file.seeds.len() >= 3, "{}", path.display());
             assert!(

@@ -164,30 +164,45 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
     let jobs = if remote { 1 } else { jobs };
     let mut speed = Speed(Vec::new());
     let (mut todo, mut changed, mut finished) = (Vec::new(), Vec::new(), 0usize);
+    if args.list {
+        for &cell in &cells {
+            let state = match cell.state() {
+                Ok(CellState::Finished(r)) => format!(
+                    "finished: test reward {:.1}, {:.0} s{}",
+                    r.student.reward,
+                    r.wall_s,
+                    cell.shared_from()
+                        .map(|from| format!(" (shared from {from})"))
+                        .unwrap_or_default()
+                ),
+                Ok(state) => match exp.shared_run(cell)? {
+                    Some(from) => format!("to be shared from {}", from.display()),
+                    None if state == CellState::Unfinished => {
+                        format!("stopped at step {}", steps_done(cell))
+                    }
+                    None => "not started".into(),
+                },
+                Err(e) => format!("refused: {e}"),
+            };
+            println!("{}  {state}", cell.name);
+        }
+        return Ok(());
+    }
     for &cell in &cells {
         match cell.state() {
             Ok(CellState::Finished(r)) => {
                 speed.add(cell, &r);
                 finished += 1;
             }
-            Ok(state) => todo.push((cell, state)),
+            Ok(state) => {
+                if take_shared(&exp, cell)? {
+                    finished += 1;
+                } else {
+                    todo.push((cell, state));
+                }
+            }
             Err(e) => changed.push(e.to_string()),
         }
-    }
-    if args.list {
-        for &cell in &cells {
-            let state = match cell.state() {
-                Ok(CellState::Finished(r)) => format!(
-                    "finished: test reward {:.1}, {:.0} s",
-                    r.student.reward, r.wall_s
-                ),
-                Ok(CellState::Unfinished) => format!("stopped at step {}", steps_done(cell)),
-                Ok(CellState::New) => "not started".into(),
-                Err(e) => format!("refused: {e}"),
-            };
-            println!("{}  {state}", cell.name);
-        }
-        return Ok(());
     }
     if !changed.is_empty() {
         bail!("{}", changed.join("\n"));
@@ -215,6 +230,12 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
             let Some((cell, state)) = queue.next() else {
                 break;
             };
+            // Its twin may have finished since (another sweep beside this one).
+            if take_shared(&exp, cell)? {
+                finished += 1;
+                exp.write_summary().context("writing the summary")?;
+                continue;
+            }
             running.push(start(&exe, &exp, cell, &state, threads)?);
         }
         if running.is_empty() {
@@ -294,6 +315,24 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
         exp.dir.join("summary.md").display()
     );
     Ok(())
+}
+
+/// Takes the outputs of a shared experiment's finished run of `cell`'s config,
+/// if there is one (the cell is then finished without running).
+fn take_shared(exp: &Experiment, cell: &Cell) -> anyhow::Result<bool> {
+    let Some(from) = exp.shared_run(cell)? else {
+        return Ok(false);
+    };
+    let report = cell
+        .take_shared(&from)
+        .with_context(|| format!("sharing {} with {}", from.display(), cell.name))?;
+    eprintln!(
+        "[ts2c experiment] {}: shared from {} (the same config; test reward {:.1})",
+        cell.name,
+        from.display(),
+        report.student.reward
+    );
+    Ok(true)
 }
 
 /// A remote cell's client that exited: a failure stops the run (it would

@@ -2,7 +2,8 @@
 //! steps each): killed half way, run again, it continues the stopped run from
 //! its checkpoints (taking every step once), starts again one stopped before
 //! its first checkpoint, never reruns a finished one, and its summary is what
-//! `ts2c experiment report` makes of the runs; a changed config is refused. A
+//! `ts2c experiment report` makes of the runs; a changed config is refused;
+//! another experiment sharing its runs takes those of the same config. A
 //! remote cell runs with its client (the Python package) beside it.
 
 use std::path::{Path, PathBuf};
@@ -192,6 +193,48 @@ fn a_killed_sweep_continues_without_rerunning_finished_runs() {
     let again = ts2c().arg("experiment").arg(&file).output().unwrap();
     assert!(again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("4 finished, 0 to run"));
+    // An experiment sharing this one's runs takes its SAC cells without running them.
+    let sharing = std::fs::read_to_string(&file)
+        .unwrap()
+        .replace("seeds = [0, 1]", "seeds = [0, 1]\nshare = [\"tiny\"]")
+        .replace("name = \"ts2c\"", "name = \"ts2c_more\"")
+        .replace(
+            "warmup_steps = 300",
+            "warmup_steps = 300, total_steps = 3100",
+        );
+    let sharing_file = tmp.path().join("sharing.toml");
+    std::fs::write(&sharing_file, sharing).unwrap();
+    let listed = ts2c()
+        .arg("experiment")
+        .arg(&sharing_file)
+        .arg("--list")
+        .output()
+        .unwrap();
+    let list = String::from_utf8_lossy(&listed.stdout);
+    assert!(
+        list.contains("pendulum-sac-s1  to be shared from")
+            && list.contains("pendulum-ts2c_more-s0  not started"),
+        "{list}"
+    );
+    let shared = ts2c()
+        .arg("experiment")
+        .arg(&sharing_file)
+        .args(["--only", "pendulum-sac-*"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&shared.stderr);
+    assert!(shared.status.success(), "{err}");
+    assert!(
+        err.contains("pendulum-sac-s0: shared from") && err.contains("2 finished, 0 to run"),
+        "{err}"
+    );
+    let copied = tmp.path().join("sharing/runs/pendulum-sac-s0");
+    assert_eq!(
+        std::fs::read(copied.join("report.json")).unwrap(),
+        std::fs::read(second.join("report.json")).unwrap()
+    );
+    assert!(!copied.join("checkpoints").exists());
+
     let changed = ts2c()
         .arg("experiment")
         .arg(write_file(tmp.path(), 3100))

@@ -32,6 +32,14 @@
 //! set = { "sac.takeover_penalty" = 0.0 }
 //! ```
 //!
+//! `share = ["driving-teachers"]` names experiments beside this one whose
+//! finished runs stand in for this one's cells of the same config (all but the
+//! run's name and directory): such a cell is not run again, its outputs are
+//! copied into its run directory with [`SHARED_FROM`] saying from where. The
+//! same settings and seed make the same sample, so a comparison that repeats
+//! another's setting (TS2C with the medium teacher is in four figures of the
+//! paper) costs nothing twice; `summary.md` lists the shared runs.
+//!
 //! A cell's config is the method's file, then `set` of the experiment, of the
 //! method, of the teacher and of the variant in that order (dotted paths, merged
 //! field by field), then its name, run directory, seed and `grpc = ""` (no
@@ -145,6 +153,22 @@ pub struct ExperimentFile {
     /// `python3 -m ts2c train Hopper-v5 --url {url} --run {run} --seed {seed}`.
     #[serde(default)]
     pub client: Option<String>,
+    /// Experiments beside this one (by name) whose finished runs of the same
+    /// config stand in for this one's cells (see the module's doc).
+    #[serde(default)]
+    pub share: Vec<String>,
+}
+
+/// The file in a shared cell's run directory that names the run its outputs
+/// were copied from.
+pub const SHARED_FROM: &str = "shared_from.txt";
+
+/// The outputs of a finished run that a shared cell takes: its config is the
+/// cell's own, written anew; checkpoints, replay and logs stay where they are.
+fn is_run_output(name: &str) -> bool {
+    matches!(name, "metrics.csv" | "report.json" | "report.md")
+        || name.ends_with(".png")
+        || name.ends_with(".svg")
 }
 
 fn default_tasks() -> Vec<Task> {
@@ -294,6 +318,20 @@ impl Experiment {
             }
             names.push((what, n));
         }
+        for other in &file.share {
+            check_name("experiment", other)?;
+            let beside = dir
+                .parent()
+                .unwrap_or(Path::new("."))
+                .join(format!("{other}.toml"));
+            if *other == name || !beside.exists() {
+                return Err(invalid(format!(
+                    "{}: share = {other:?}: no other experiment file {} beside this one",
+                    source.display(),
+                    beside.display()
+                )));
+            }
+        }
         let mut exp = Self {
             file,
             name,
@@ -331,6 +369,43 @@ impl Experiment {
     /// Where the cells' run directories are.
     pub fn runs_dir(&self) -> PathBuf {
         self.dir.join("runs")
+    }
+
+    /// The finished run of a shared experiment (`share`) whose config is
+    /// `cell`'s but for the run's name and directory: the first in the order of
+    /// `share`, then of the run directories' names.
+    ///
+    /// # Errors
+    /// [`ServiceError::Io`] for a runs folder that cannot be listed. A run
+    /// directory whose config does not parse is passed over (it is not this
+    /// cell's twin).
+    pub fn shared_run(&self, cell: &Cell) -> Result<Option<PathBuf>> {
+        let beside = self.dir.parent().unwrap_or(Path::new("."));
+        for other in &self.file.share {
+            let runs = beside.join(other).join("runs");
+            let Ok(entries) = std::fs::read_dir(&runs) else {
+                continue;
+            };
+            let mut dirs = Vec::new();
+            for entry in entries {
+                dirs.push(entry.map_err(|e| ServiceError::io(&runs, e))?.path());
+            }
+            dirs.sort();
+            for dir in dirs {
+                if !dir.join("report.json").exists() {
+                    continue;
+                }
+                let Ok(mut config) = read_config(&dir.join("config.toml")) else {
+                    continue;
+                };
+                config.name.clone_from(&cell.config.name);
+                config.runs_dir.clone_from(&cell.config.runs_dir);
+                if config_file::differences(&config, &cell.config)?.is_empty() {
+                    return Ok(Some(dir));
+                }
+            }
+        }
+        Ok(None)
     }
 
     fn expand(&self) -> Result<Vec<Cell>> {
@@ -441,6 +516,17 @@ impl Experiment {
     }
 }
 
+/// A run directory's `config.toml`.
+fn read_config(path: &Path) -> Result<TrainConfig> {
+    config_file::read_table(path)
+        .and_then(|t| {
+            toml::Value::Table(t)
+                .try_into::<TrainConfig>()
+                .map_err(|e| invalid(e.to_string()))
+        })
+        .map_err(|e| invalid(format!("{}: {e}", path.display())))
+}
+
 impl Cell {
     /// The cell's run directory.
     pub fn dir(&self) -> PathBuf {
@@ -467,13 +553,7 @@ impl Cell {
         if !path.exists() {
             return Ok(CellState::New);
         }
-        let on_disk = config_file::read_table(&path)
-            .and_then(|t| {
-                toml::Value::Table(t)
-                    .try_into::<TrainConfig>()
-                    .map_err(|e| invalid(e.to_string()))
-            })
-            .map_err(|e| invalid(format!("{}: {e}", path.display())))?;
+        let on_disk = read_config(&path)?;
         let changed = config_file::differences(&on_disk, &self.config)?;
         if !changed.is_empty() {
             let fields: Vec<String> = changed
@@ -491,6 +571,48 @@ impl Cell {
             Some(r) => CellState::Finished(Box::new(r)),
             None => CellState::Unfinished,
         })
+    }
+
+    /// Takes the outputs of `from`, a finished run of the same config (see
+    /// [`Experiment::shared_run`]), as this cell's: a stopped run of the cell
+    /// is cleared first, the cell's own config written, and [`SHARED_FROM`]
+    /// names `from`.
+    ///
+    /// # Errors
+    /// [`ServiceError::Io`]; [`ServiceError::InvalidArgument`] when `from` has
+    /// no readable `report.json`.
+    pub fn take_shared(&self, from: &Path) -> Result<RunReport> {
+        let report = report::read_report_json(from)?.ok_or_else(|| {
+            invalid(format!(
+                "{}: not a finished run (no report.json)",
+                from.display()
+            ))
+        })?;
+        let dir = self.dir();
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).map_err(|e| ServiceError::io(&dir, e))?;
+        }
+        self.write_config()?;
+        let entries = std::fs::read_dir(from).map_err(|e| ServiceError::io(from, e))?;
+        for entry in entries {
+            let entry = entry.map_err(|e| ServiceError::io(from, e))?;
+            let name = entry.file_name();
+            let Some(text) = name.to_str() else { continue };
+            if is_run_output(text) && entry.path().is_file() {
+                std::fs::copy(entry.path(), dir.join(&name))
+                    .map_err(|e| ServiceError::io(entry.path(), e))?;
+            }
+        }
+        let note = dir.join(SHARED_FROM);
+        std::fs::write(&note, format!("{}\n", from.display()))
+            .map_err(|e| ServiceError::io(&note, e))?;
+        Ok(report)
+    }
+
+    /// The run this cell's outputs were copied from, when they were.
+    pub fn shared_from(&self) -> Option<String> {
+        let text = std::fs::read_to_string(self.dir().join(SHARED_FROM)).ok()?;
+        Some(text.trim().to_string())
     }
 
     /// Writes the cell's config where `ts2c train --config` reads it (its run

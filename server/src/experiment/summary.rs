@@ -507,6 +507,22 @@ impl Experiment {
             src = self.source.display(),
             dir = self.dir.display(),
         );
+        let shared: Vec<String> = self
+            .cells
+            .iter()
+            .filter_map(|c| {
+                c.shared_from()
+                    .map(|from| format!("`{}` (`{from}`)", c.name))
+            })
+            .collect();
+        if !shared.is_empty() {
+            let _ = writeln!(
+                md,
+                "Shared with other experiments (the same runs, copied, not run again; their wall \
+                 time is counted above): {}.\n",
+                shared.join(", ")
+            );
+        }
         md.push_str(
             "## At the end\n\nMean +- std over seeds (population std). Test scores are the \
              final evaluation's; training cost is summed over every training step (warmup \
