@@ -1,6 +1,7 @@
 //! `ts2c teacher serve`: an external teacher process that dials into an arbiter;
 //! `ts2c teacher inspect`: how spread a policy teacher is, as EGPO's switch
-//! sees it; `ts2c teacher train` lives in `teacher_train.rs`.
+//! sees it; `ts2c teacher values`: how well a run's Q-ensemble knows its
+//! teacher; `ts2c teacher train` lives in `teacher_train.rs`.
 
 use std::path::PathBuf;
 
@@ -26,6 +27,34 @@ enum TeacherCommand {
     /// on the states it visits, and how often EGPO's switch would take over even its own
     /// mean action there.
     Inspect(InspectArgs),
+    /// How well a finished driving run's Q-ensemble knows its teacher (its values against
+    /// the returns on held-out episodes the teacher drives) and what the TS2C rule makes of
+    /// it (branches, and where in the episode takeovers and costs fall, with the student
+    /// driving): the analysis of a takeover rate.
+    Values(ValuesArgs),
+}
+
+#[derive(Args)]
+struct ValuesArgs {
+    /// A finished run's directory (its `config.toml`, `checkpoints/arbiter/` and
+    /// `checkpoints/policy.safetensors`).
+    #[arg(long)]
+    run: PathBuf,
+    /// The student's policy instead of the run's final one.
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// Seeds, `START..END`, one episode of each kind each (default: the first 10 held-out seeds).
+    #[arg(long, value_parser = crate::eval::parse_seeds)]
+    seeds: Option<std::ops::Range<u64>>,
+    /// Episode horizon in steps (default 1000, the test horizon).
+    #[arg(long)]
+    horizon: Option<u32>,
+    /// Seed of the student's sampled proposals.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print one JSON object.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -75,6 +104,7 @@ pub(crate) fn run(args: &TeacherArgs) -> anyhow::Result<()> {
         TeacherCommand::Serve(args) => serve(args),
         TeacherCommand::Train(args) => crate::teacher_train::run(args),
         TeacherCommand::Inspect(args) => inspect(args),
+        TeacherCommand::Values(args) => values(args),
     }
 }
 
@@ -150,6 +180,44 @@ fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&spread)?);
     } else {
         println!("{}", serde_json::to_string_pretty(&spread)?);
+    }
+    Ok(())
+}
+
+fn values(args: &ValuesArgs) -> anyhow::Result<()> {
+    use ts2c_server::roles::checkpoint::RoleCheckpoint;
+    let config_path = args.run.join("config.toml");
+    let cfg = ts2c_server::run::config_file::from_table(ts2c_server::run::config_file::read_table(
+        &config_path,
+    )?)
+    .with_context(|| format!("reading {}", config_path.display()))?;
+    let mut arbiter = cfg.arbiter()?;
+    let ckpt = args.run.join("checkpoints").join("arbiter");
+    arbiter
+        .restore(&ckpt)
+        .with_context(|| format!("restoring the arbiter from {}", ckpt.display()))?;
+    let policy_path = args
+        .policy
+        .clone()
+        .unwrap_or_else(|| args.run.join("checkpoints").join("policy.safetensors"));
+    let student = SquashedGaussian::<f32>::load(&policy_path)
+        .with_context(|| format!("loading the student policy {}", policy_path.display()))?;
+    let seeds = args
+        .seeds
+        .clone()
+        .unwrap_or_else(|| ts2c_server::run::evaluate::test_seeds(cfg.task, 10));
+    let check = ts2c_server::run::value_check::check_values(
+        &cfg,
+        &mut arbiter,
+        &student,
+        seeds,
+        args.horizon,
+        args.seed,
+    )?;
+    if args.json {
+        println!("{}", serde_json::to_string(&check)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&check)?);
     }
     Ok(())
 }

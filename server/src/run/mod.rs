@@ -20,6 +20,7 @@ pub mod remote_envs;
 pub mod report;
 pub mod scene_feed;
 pub mod slots;
+pub mod value_check;
 pub mod worker;
 
 pub use config::{Method, MissingWorker, Task, TrainConfig};

@@ -1,0 +1,549 @@
+//! How well a run's teacher Q-ensemble knows its teacher, and what the TS2C
+//! rule makes of it: the measurement behind `ts2c teacher values`, for the
+//! analysis of a takeover rate that misses the paper's (Xue et al., ICLR 2023,
+//! Eq. 8 for the ensemble's target, Eq. 9 for the rule).
+//!
+//! Two kinds of held-out driving episodes:
+//! - **the teacher drives** (its action as in training): the ensemble's mean
+//!   `Q(s, a_t)` against the discounted return that followed, `G_t`, which is
+//!   what Eq. 8 regresses to; the ensemble's variance at the teacher's own
+//!   action and at the student's proposal there; the value gap between them;
+//! - **the student drives under the run's rule** (shared control, the student's
+//!   proposal sampled as in training): which branch hands over how many steps,
+//!   and where in the episode (by phase of 100 steps) takeovers and costs fall.
+//!
+//! The teacher's episodes run past the test horizon by the steps after which
+//! `gamma^k` is below 1%, so every `G_t` of a step within the horizon is known
+//! to 1% of its reward scale (a truncated episode's value is bootstrapped in
+//! training: the ensemble's `Q` includes rewards beyond the cut).
+
+use std::collections::BTreeMap;
+use std::ops::Range;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use ts2c_core::intervention::Branch;
+use ts2c_core::{EnsembleValues, PolicyCache, QEnsemble, SquashedGaussian};
+use ts2c_sim::driving::{DrivingConfig, DrivingEnv, OBS_DIM, RuleTeacher, Teacher};
+use ts2c_sim::{BatchedEnv, StepBatch};
+
+use crate::error::{Result, ServiceError};
+use crate::roles::arbiter::{Arbiter, DecideQuery};
+use crate::roles::calibration::quantile;
+use crate::roles::task::{Score, Task, is_policy_file};
+use crate::run::TrainConfig;
+use crate::wire::decide::branch_name;
+
+fn bad(e: impl std::fmt::Display) -> ServiceError {
+    ServiceError::InvalidArgument(e.to_string())
+}
+
+/// Steps per phase of an episode in [`SharedControl::phases`].
+pub const PHASE_STEPS: u32 = 100;
+
+/// The ensemble's values against the returns, on the teacher's own path.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TeacherDrives {
+    /// Steps within the test horizon.
+    pub steps: usize,
+    /// The teacher's score over them (reward and cost within the horizon).
+    pub score: Score,
+    /// Steps whose `G_t` is known (all within the horizon, the episode run on
+    /// past it): those compared below.
+    pub compared: usize,
+    /// `mean(Q(s, a_t) - G_t)`: positive when the ensemble overestimates.
+    pub q_bias: f64,
+    /// `sqrt(mean((Q(s, a_t) - G_t)^2))`.
+    pub q_rmse: f64,
+    /// Pearson correlation of `Q(s, a_t)` and `G_t` over the steps.
+    pub q_corr: f64,
+    /// Std of `G_t` over the steps (the scale `q_rmse` compares with).
+    pub return_std: f64,
+    /// `G_t` at the 5th, 50th and 95th percentile of the steps.
+    pub return_quantiles: [f64; 3],
+    /// `Q(s, a_t)`, same percentiles.
+    pub q_quantiles: [f64; 3],
+    /// The ensemble's variance at the teacher's own action, same percentiles.
+    pub teacher_var_quantiles: [f64; 3],
+    /// Share of the steps where that variance exceeds eps2: the uncertainty
+    /// branch would take over even a student that copied the teacher.
+    pub teacher_var_above_eps2: f64,
+    /// The variance at the student's proposal on these states, same percentiles.
+    pub student_var_quantiles: [f64; 3],
+    /// Share of the steps where the student's variance exceeds eps2.
+    pub student_var_above_eps2: f64,
+    /// `Q(s, a_t) - Q(s, a_s)` for the student's proposal, same percentiles.
+    pub gap_quantiles: [f64; 3],
+    /// Share of the steps where the gap exceeds eps1.
+    pub gap_above_eps1: f64,
+    /// What the run's rule decided for the student's proposals on these states, by branch.
+    pub rule_decisions: BTreeMap<String, u64>,
+}
+
+/// One phase of the shared-control episodes.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Phase {
+    /// First episode step of the phase.
+    pub from: u32,
+    /// One past its last.
+    pub to: u32,
+    /// Steps driven in the phase (all episodes).
+    pub steps: u64,
+    /// Share of them the teacher took over.
+    pub takeover: f64,
+    /// Share taken over by the value-gap branch.
+    pub value_gap: f64,
+    /// Share taken over by the uncertainty branch.
+    pub uncertainty: f64,
+    /// Safety cost paid in the phase (all episodes).
+    pub cost: f64,
+}
+
+/// The student under the run's rule on held-out episodes.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct SharedControl {
+    /// Steps driven.
+    pub steps: usize,
+    /// The shared-control episodes' score.
+    pub score: Score,
+    /// Decisions by branch.
+    pub decisions: BTreeMap<String, u64>,
+    /// Share of the steps the teacher took over.
+    pub takeover: f64,
+    /// The ensemble's variance at the student's proposals, 5th / 50th / 95th percentile.
+    pub student_var_quantiles: [f64; 3],
+    /// `Q(s, a_t) - Q(s, a_s)`, same percentiles.
+    pub gap_quantiles: [f64; 3],
+    /// By phase of [`PHASE_STEPS`] episode steps.
+    pub phases: Vec<Phase>,
+}
+
+/// What `ts2c teacher values` reports.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ValueCheck {
+    /// The run's teacher.
+    pub teacher: String,
+    /// Held-out seeds, one episode of each kind per seed.
+    pub seeds: Range<u64>,
+    /// The ensemble's discount.
+    pub gamma: f64,
+    /// TS2C's eps1 and eps2 as the arbiter decides with them (calibrated or configured).
+    pub eps1: f64,
+    /// See `eps1`.
+    pub eps2: f64,
+    /// Ensemble members.
+    pub members: usize,
+    /// The teacher's episodes.
+    pub teacher_drives: TeacherDrives,
+    /// The shared-control episodes.
+    pub shared_control: SharedControl,
+}
+
+/// `G_t = r_t + gamma G_{t+1}`, with 0 after the last step.
+pub fn returns_to_go(rewards: &[f64], gamma: f64) -> Vec<f64> {
+    let mut out = vec![0.0; rewards.len()];
+    let mut g = 0.0;
+    for (t, r) in rewards.iter().enumerate().rev() {
+        g = r + gamma * g;
+        out[t] = g;
+    }
+    out
+}
+
+/// Steps after which `gamma^k` is below `tolerance`: how far past a step an
+/// episode must go for its return to be known to that share.
+pub fn steps_to_tolerance(gamma: f64, tolerance: f64) -> u32 {
+    if gamma <= 0.0 {
+        return 1;
+    }
+    (tolerance.ln() / gamma.ln()).ceil().max(1.0) as u32
+}
+
+/// Bias, RMSE and Pearson correlation of `estimates` against `truth`.
+pub fn fit(estimates: &[f64], truth: &[f64]) -> (f64, f64, f64) {
+    let n = estimates.len().min(truth.len());
+    if n == 0 {
+        return (0.0, 0.0, 0.0);
+    }
+    let k = n as f64;
+    let (mut bias, mut sq) = (0.0, 0.0);
+    for (q, g) in estimates.iter().zip(truth) {
+        bias += q - g;
+        sq += (q - g).powi(2);
+    }
+    let mq = estimates[..n].iter().sum::<f64>() / k;
+    let mg = truth[..n].iter().sum::<f64>() / k;
+    let (mut cov, mut vq, mut vg) = (0.0, 0.0, 0.0);
+    for (q, g) in estimates.iter().zip(truth) {
+        cov += (q - mq) * (g - mg);
+        vq += (q - mq).powi(2);
+        vg += (g - mg).powi(2);
+    }
+    let corr = if vq > 0.0 && vg > 0.0 {
+        cov / (vq * vg).sqrt()
+    } else {
+        0.0
+    };
+    (bias / k, (sq / k).sqrt(), corr)
+}
+
+fn percentiles(values: &[f64]) -> [f64; 3] {
+    if values.is_empty() {
+        return [0.0; 3];
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    [0.05, 0.5, 0.95].map(|p| quantile(&v, p))
+}
+
+fn share(values: &[f64], above: f64) -> f64 {
+    values.iter().filter(|v| **v > above).count() as f64 / values.len().max(1) as f64
+}
+
+/// Who proposes and who answers at each step, shared by both kinds of episode.
+struct Players<'a> {
+    arbiter: &'a mut Arbiter,
+    ensemble: QEnsemble<f32>,
+    student: &'a SquashedGaussian<f32>,
+    rule_teacher: Option<RuleTeacher>,
+    cache: PolicyCache<f32>,
+    rng: ChaCha8Rng,
+    values: EnsembleValues,
+}
+
+/// One step's answers: the rule's decision on the student's proposal, and the
+/// ensemble at the teacher's action and at the proposal.
+struct Answer {
+    takeover: bool,
+    branch: Branch,
+    behaviour: Vec<f32>,
+    teacher_action: Vec<f32>,
+    q_teacher: f64,
+    var_teacher: f64,
+    var_student: f64,
+    /// `Q(s, a_t) - Q(s, a_s)` (means over members).
+    gap: f64,
+}
+
+impl Players<'_> {
+    fn answer(&mut self, env: &DrivingEnv, obs: &[f32], step: u32) -> Result<Answer> {
+        self.student.sample(obs, 1, &mut self.cache, &mut self.rng);
+        let proposal = self.cache.action().to_vec();
+        let teacher_action = self.rule_teacher.as_mut().map(|t| {
+            let mut a = vec![0.0f32; proposal.len()];
+            t.act(env.scene(0), &mut a);
+            a
+        });
+        let q = DecideQuery {
+            batch: 1,
+            obs: obs.to_vec(),
+            student_action: proposal.clone(),
+            episode_step: vec![u64::from(step)],
+            teacher_action,
+            env_steps: false,
+            ..DecideQuery::default()
+        };
+        let d = self
+            .arbiter
+            .decide(&q)?
+            .pop()
+            .ok_or_else(|| bad("the arbiter answered no decision"))?;
+        let pairs_obs = [obs, obs].concat();
+        let pairs_act = [d.teacher_action.as_slice(), proposal.as_slice()].concat();
+        self.ensemble
+            .evaluate(&pairs_obs, &pairs_act, 2, &mut self.values)
+            .map_err(bad)?;
+        Ok(Answer {
+            takeover: d.decision.takeover,
+            branch: d.decision.branch,
+            behaviour: d.action,
+            teacher_action: d.teacher_action,
+            q_teacher: self.values.mean[0],
+            var_teacher: self.values.var[0],
+            var_student: self.values.var[1],
+            gap: self.values.mean[0] - self.values.mean[1],
+        })
+    }
+
+    fn reset(&mut self) {
+        if let Some(t) = &mut self.rule_teacher {
+            t.reset();
+        }
+    }
+}
+
+/// Drives `seeds` of the driving test scenes twice each (the teacher, then
+/// the student under the rule) with `arbiter` (restored from a run past its
+/// warmup) and `student`, to `horizon` (default the test horizon); `seed`
+/// seeds the student's sampling.
+///
+/// # Errors
+/// [`ServiceError::InvalidArgument`] for a task other than driving, a rule
+/// other than TS2C, an arbiter still in warmup, a policy of other dimensions,
+/// or an env error.
+pub fn check_values(
+    cfg: &TrainConfig,
+    arbiter: &mut Arbiter,
+    student: &SquashedGaussian<f32>,
+    seeds: Range<u64>,
+    horizon: Option<u32>,
+    seed: u64,
+) -> Result<ValueCheck> {
+    if cfg.task != Task::Driving {
+        return Err(bad(format!(
+            "values are checked on the driving scenes only ({} given): Pendulum's env \
+             restarts at its 200-step horizon, so the returns beyond it are not observed",
+            cfg.task
+        )));
+    }
+    let Some((eps1, eps2)) = arbiter.thresholds() else {
+        return Err(bad("the run's rule is not TS2C's: it has no eps1 / eps2"));
+    };
+    if arbiter.in_warmup() {
+        return Err(bad(
+            "the arbiter's checkpoint is still in warmup: its decisions are the warmup's",
+        ));
+    }
+    let (od, ad) = Task::Driving.native_dims()?;
+    if (student.obs_dim(), student.act_dim()) != (od, ad) {
+        return Err(bad(format!(
+            "policy is obs {} / act {}, driving needs obs {od} / act {ad}",
+            student.obs_dim(),
+            student.act_dim()
+        )));
+    }
+    let gamma = cfg.ensemble.gamma;
+    let horizon = horizon.unwrap_or(DrivingConfig::test().horizon).max(1);
+    let beyond = steps_to_tolerance(gamma, 0.01);
+    let ensemble = arbiter.ensemble().clone();
+    let members = ensemble.members.len();
+    let rule_teacher = if is_policy_file(&cfg.teacher) {
+        None
+    } else {
+        Some(RuleTeacher::named(&cfg.teacher).map_err(bad)?)
+    };
+    let mut players = Players {
+        arbiter,
+        ensemble,
+        student,
+        rule_teacher,
+        cache: PolicyCache::default(),
+        rng: ChaCha8Rng::seed_from_u64(seed),
+        values: EnsembleValues::default(),
+    };
+    let teacher_drives = teacher_episodes(&mut players, seeds.clone(), horizon, beyond, gamma)?;
+    let shared_control = shared_episodes(&mut players, seeds.clone(), horizon)?;
+    Ok(ValueCheck {
+        teacher: cfg.teacher.clone(),
+        seeds,
+        gamma,
+        eps1,
+        eps2,
+        members,
+        teacher_drives: summarise_teacher(teacher_drives, eps1, eps2),
+        shared_control,
+    })
+}
+
+/// A driving env of the test scenes over `seeds`, run to `horizon`.
+fn test_env(seeds: &Range<u64>, horizon: u32) -> Result<DrivingEnv> {
+    let mut env = DrivingEnv::new(
+        1,
+        DrivingConfig {
+            seeds: seeds.clone(),
+            horizon,
+            ..DrivingConfig::test()
+        },
+    )
+    .map_err(bad)?;
+    env.reset(seeds.start, &mut vec![0.0; OBS_DIM]);
+    Ok(env)
+}
+
+/// The teacher's steps within the horizon, with the returns that followed them.
+#[derive(Default)]
+struct TeacherSteps {
+    q: Vec<f64>,
+    returns: Vec<f64>,
+    var_teacher: Vec<f64>,
+    var_student: Vec<f64>,
+    gap: Vec<f64>,
+    decisions: BTreeMap<String, u64>,
+    reward: f64,
+    cost: f64,
+    arrived: usize,
+    episodes: usize,
+}
+
+fn teacher_episodes(
+    p: &mut Players<'_>,
+    seeds: Range<u64>,
+    horizon: u32,
+    beyond: u32,
+    gamma: f64,
+) -> Result<TeacherSteps> {
+    let mut env = test_env(&seeds, horizon + beyond)?;
+    let (mut obs, mut out) = (vec![0.0f32; OBS_DIM], StepBatch::default());
+    let mut acc = TeacherSteps::default();
+    for s in seeds {
+        env.reset_scene(0, s, &mut obs).map_err(bad)?;
+        p.reset();
+        let mut rewards = Vec::new();
+        let mut step = 0u32;
+        loop {
+            let a = p.answer(&env, &obs, step)?;
+            env.step(&a.teacher_action, &mut out).map_err(bad)?;
+            let info = *env.last_info(0);
+            rewards.push(f64::from(info.reward));
+            if step < horizon {
+                acc.q.push(a.q_teacher);
+                acc.var_teacher.push(a.var_teacher);
+                acc.var_student.push(a.var_student);
+                acc.gap.push(a.gap);
+                *acc.decisions
+                    .entry(branch_name(a.branch).to_string())
+                    .or_default() += 1;
+                acc.reward += f64::from(info.reward);
+                acc.cost += f64::from(info.cost);
+                acc.arrived += usize::from(info.arrive_dest);
+            }
+            step += 1;
+            if out.terminated[0] || out.truncated[0] {
+                break;
+            }
+            obs.copy_from_slice(&out.obs);
+        }
+        let within = rewards.len().min(horizon as usize);
+        acc.returns
+            .extend_from_slice(&returns_to_go(&rewards, gamma)[..within]);
+        acc.episodes += 1;
+    }
+    Ok(acc)
+}
+
+fn summarise_teacher(t: TeacherSteps, eps1: f64, eps2: f64) -> TeacherDrives {
+    let (q_bias, q_rmse, q_corr) = fit(&t.q, &t.returns);
+    let n = t.episodes.max(1) as f64;
+    TeacherDrives {
+        steps: t.q.len(),
+        score: Score {
+            reward: t.reward / n,
+            success: t.arrived as f64 / n,
+            cost: t.cost / n,
+        },
+        compared: t.returns.len(),
+        q_bias,
+        q_rmse,
+        q_corr,
+        return_std: crate::experiment::summary::mean_std(&t.returns).std,
+        return_quantiles: percentiles(&t.returns),
+        q_quantiles: percentiles(&t.q),
+        teacher_var_quantiles: percentiles(&t.var_teacher),
+        teacher_var_above_eps2: share(&t.var_teacher, eps2),
+        student_var_quantiles: percentiles(&t.var_student),
+        student_var_above_eps2: share(&t.var_student, eps2),
+        gap_quantiles: percentiles(&t.gap),
+        gap_above_eps1: share(&t.gap, eps1),
+        rule_decisions: t.decisions,
+    }
+}
+
+fn shared_episodes(p: &mut Players<'_>, seeds: Range<u64>, horizon: u32) -> Result<SharedControl> {
+    let mut env = test_env(&seeds, horizon)?;
+    let (mut obs, mut out) = (vec![0.0f32; OBS_DIM], StepBatch::default());
+    let phases = horizon.div_ceil(PHASE_STEPS) as usize;
+    // Per phase: steps, takeovers, value gap, uncertainty, cost.
+    let mut by_phase = vec![(0u64, 0u64, 0u64, 0u64, 0.0f64); phases];
+    let (mut decisions, mut var, mut gap) = (BTreeMap::new(), Vec::new(), Vec::new());
+    let (mut reward, mut cost, mut arrived, mut episodes) = (0.0, 0.0, 0usize, 0usize);
+    for s in seeds {
+        env.reset_scene(0, s, &mut obs).map_err(bad)?;
+        p.reset();
+        let mut step = 0u32;
+        loop {
+            let a = p.answer(&env, &obs, step)?;
+            env.step(&a.behaviour, &mut out).map_err(bad)?;
+            let info = *env.last_info(0);
+            var.push(a.var_student);
+            gap.push(a.gap);
+            *decisions
+                .entry(branch_name(a.branch).to_string())
+                .or_default() += 1;
+            let ph = &mut by_phase[((step / PHASE_STEPS) as usize).min(phases - 1)];
+            ph.0 += 1;
+            ph.1 += u64::from(a.takeover);
+            ph.2 += u64::from(a.takeover && a.branch == Branch::ValueGap);
+            ph.3 += u64::from(a.takeover && a.branch == Branch::Uncertainty);
+            ph.4 += f64::from(info.cost);
+            reward += f64::from(info.reward);
+            cost += f64::from(info.cost);
+            step += 1;
+            if out.terminated[0] || out.truncated[0] {
+                arrived += usize::from(info.arrive_dest);
+                break;
+            }
+            obs.copy_from_slice(&out.obs);
+        }
+        episodes += 1;
+    }
+    let steps = var.len();
+    let takeovers: u64 = by_phase.iter().map(|ph| ph.1).sum();
+    let n = episodes.max(1) as f64;
+    let rate = |k: u64, of: u64| k as f64 / of.max(1) as f64;
+    Ok(SharedControl {
+        steps,
+        score: Score {
+            reward: reward / n,
+            success: arrived as f64 / n,
+            cost: cost / n,
+        },
+        decisions,
+        takeover: rate(takeovers, steps as u64),
+        student_var_quantiles: percentiles(&var),
+        gap_quantiles: percentiles(&gap),
+        phases: by_phase
+            .iter()
+            .enumerate()
+            .filter(|(_, ph)| ph.0 > 0)
+            .map(|(i, ph)| Phase {
+                from: i as u32 * PHASE_STEPS,
+                to: ((i as u32 + 1) * PHASE_STEPS).min(horizon),
+                steps: ph.0,
+                takeover: rate(ph.1, ph.0),
+                value_gap: rate(ph.2, ph.0),
+                uncertainty: rate(ph.3, ph.0),
+                cost: ph.4,
+            })
+            .collect(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn returns_to_go_discount_each_later_reward_once() {
+        let g = returns_to_go(&[1.0, 2.0, 4.0], 0.5);
+        assert_eq!(g, vec![1.0 + 0.5 * 2.0 + 0.25 * 4.0, 2.0 + 0.5 * 4.0, 4.0]);
+    }
+
+    #[test]
+    fn a_return_is_known_to_one_percent_after_459_steps_at_gamma_099() {
+        assert_eq!(steps_to_tolerance(0.99, 0.01), 459);
+        assert!(0.99f64.powi(459) < 0.01 && 0.99f64.powi(458) >= 0.01);
+    }
+
+    #[test]
+    fn the_fit_of_known_values_matches_a_hand_computation() {
+        // Errors +1, -1, +3: bias 1, rmse sqrt(11/3); q = 2g + 1 shifted: corr < 1.
+        let (bias, rmse, corr) = fit(&[2.0, 1.0, 6.0], &[1.0, 2.0, 3.0]);
+        assert!((bias - 1.0).abs() < 1e-12);
+        assert!((rmse - (11.0f64 / 3.0).sqrt()).abs() < 1e-12);
+        // cov = ((-1)(-1) + (-2)(0) + (3)(1)) / 3 = 4/3; var_q = 14/3, var_g = 2/3.
+        let want = (4.0 / 3.0) / ((14.0f64 / 3.0) * (2.0 / 3.0)).sqrt();
+        assert!((corr - want).abs() < 1e-12, "{corr} vs {want}");
+        let (_, _, exact) = fit(&[3.0, 5.0, 7.0], &[1.0, 2.0, 3.0]);
+        assert!((exact - 1.0).abs() < 1e-12);
+    }
+}
