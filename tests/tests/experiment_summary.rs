@@ -269,7 +269,10 @@ fn a_cell_of_the_same_config_takes_a_shared_experiments_finished_run() {
         std::fs::write(c.dir().join("checkpoints/learner.safetensors"), b"x").unwrap();
         std::fs::write(c.dir().join("train.log"), b"log").unwrap();
     }
-    cell(&known, "pendulum-sac-s1").write_config().unwrap();
+    // SAC seed 1's report is damaged (a half-written copy): not shared, and no error.
+    let sac1 = cell(&known, "pendulum-sac-s1");
+    sac1.write_config().unwrap();
+    std::fs::write(sac1.dir().join("report.json"), b"{\"env_steps\": 9").unwrap();
 
     let sharing = Experiment::load(&write_sharing_file(tmp.path(), "known")).unwrap();
     let sac0 = cell(&sharing, "pendulum-sac-s0");
@@ -280,7 +283,7 @@ fn a_cell_of_the_same_config_takes_a_shared_experiments_finished_run() {
             .shared_run(&cell(&sharing, "pendulum-sac-s1"))
             .unwrap(),
         None,
-        "an unfinished run is not shared"
+        "a run without a readable report is not shared"
     );
     assert_eq!(
         sharing

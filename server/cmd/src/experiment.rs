@@ -188,24 +188,26 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
         }
         return Ok(());
     }
+    let mut waiting = Vec::new();
     for &cell in &cells {
         match cell.state() {
             Ok(CellState::Finished(r)) => {
                 speed.add(cell, &r);
                 finished += 1;
             }
-            Ok(state) => {
-                if take_shared(&exp, cell)? {
-                    finished += 1;
-                } else {
-                    todo.push((cell, state));
-                }
-            }
+            Ok(state) => waiting.push((cell, state)),
             Err(e) => changed.push(e.to_string()),
         }
     }
     if !changed.is_empty() {
         bail!("{}", changed.join("\n"));
+    }
+    for (cell, state) in waiting {
+        if take_shared(&exp, cell)? {
+            finished += 1;
+        } else {
+            todo.push((cell, state));
+        }
     }
     let total = cells.len();
     eprintln!(

@@ -220,6 +220,8 @@ pub struct Experiment {
     pub source: PathBuf,
     /// Every cell, seed by seed.
     pub cells: Vec<Cell>,
+    /// The runs folders of the experiments named in `share`, in its order.
+    pub shared_runs: Vec<PathBuf>,
 }
 
 /// Names of methods, teachers and variants are joined by `-` into cell names,
@@ -318,6 +320,7 @@ impl Experiment {
             }
             names.push((what, n));
         }
+        let mut shared_runs = Vec::new();
         for other in &file.share {
             check_name("experiment", other)?;
             let beside = dir
@@ -331,6 +334,13 @@ impl Experiment {
                     beside.display()
                 )));
             }
+            // Its runs are where its own name puts them (a `name` in it may differ from the stem).
+            let text =
+                std::fs::read_to_string(&beside).map_err(|e| ServiceError::io(&beside, e))?;
+            let theirs: ExperimentFile =
+                toml::from_str(&text).map_err(|e| invalid(format!("{}: {e}", beside.display())))?;
+            let their_name = theirs.name.unwrap_or_else(|| other.clone());
+            shared_runs.push(beside.with_file_name(their_name).join("runs"));
         }
         let mut exp = Self {
             file,
@@ -338,6 +348,7 @@ impl Experiment {
             dir,
             source,
             cells: Vec::new(),
+            shared_runs,
         };
         exp.cells = exp.expand()?;
         if exp.file.client.is_none()
@@ -373,26 +384,27 @@ impl Experiment {
 
     /// The finished run of a shared experiment (`share`) whose config is
     /// `cell`'s but for the run's name and directory: the first in the order of
-    /// `share`, then of the run directories' names.
+    /// `share`, then of the run directories' names. Only the config is
+    /// compared: a teacher file replaced under the same name is not noticed
+    /// (teachers are committed files; a new one takes a new name).
     ///
     /// # Errors
-    /// [`ServiceError::Io`] for a runs folder that cannot be listed. A run
-    /// directory whose config does not parse is passed over (it is not this
-    /// cell's twin).
+    /// [`ServiceError::Io`] for a runs folder whose entries cannot be read. A
+    /// run directory whose config or report does not parse is passed over (it
+    /// is not this cell's twin).
     pub fn shared_run(&self, cell: &Cell) -> Result<Option<PathBuf>> {
-        let beside = self.dir.parent().unwrap_or(Path::new("."));
-        for other in &self.file.share {
-            let runs = beside.join(other).join("runs");
-            let Ok(entries) = std::fs::read_dir(&runs) else {
+        for runs in &self.shared_runs {
+            let Ok(entries) = std::fs::read_dir(runs) else {
                 continue;
             };
             let mut dirs = Vec::new();
             for entry in entries {
-                dirs.push(entry.map_err(|e| ServiceError::io(&runs, e))?.path());
+                dirs.push(entry.map_err(|e| ServiceError::io(runs, e))?.path());
             }
             dirs.sort();
             for dir in dirs {
-                if !dir.join("report.json").exists() {
+                // Finished, with a report that reads (a damaged one is not shared).
+                if !matches!(report::read_report_json(&dir), Ok(Some(_))) {
                     continue;
                 }
                 let Ok(mut config) = read_config(&dir.join("config.toml")) else {
@@ -593,19 +605,23 @@ impl Cell {
             std::fs::remove_dir_all(&dir).map_err(|e| ServiceError::io(&dir, e))?;
         }
         self.write_config()?;
+        let note = dir.join(SHARED_FROM);
+        std::fs::write(&note, format!("{}\n", from.display()))
+            .map_err(|e| ServiceError::io(&note, e))?;
         let entries = std::fs::read_dir(from).map_err(|e| ServiceError::io(from, e))?;
         for entry in entries {
             let entry = entry.map_err(|e| ServiceError::io(from, e))?;
             let name = entry.file_name();
             let Some(text) = name.to_str() else { continue };
-            if is_run_output(text) && entry.path().is_file() {
+            if is_run_output(text) && text != "report.json" && entry.path().is_file() {
                 std::fs::copy(entry.path(), dir.join(&name))
                     .map_err(|e| ServiceError::io(entry.path(), e))?;
             }
         }
-        let note = dir.join(SHARED_FROM);
-        std::fs::write(&note, format!("{}\n", from.display()))
-            .map_err(|e| ServiceError::io(&note, e))?;
+        // Last, and whole or not at all: its presence marks the cell finished.
+        let (src, tmp) = (from.join("report.json"), dir.join("report.json.new"));
+        std::fs::copy(&src, &tmp).map_err(|e| ServiceError::io(&src, e))?;
+        std::fs::rename(&tmp, dir.join("report.json")).map_err(|e| ServiceError::io(&tmp, e))?;
         Ok(report)
     }
 

@@ -69,7 +69,7 @@ pub fn evaluate(
 }
 
 /// Refuses a policy of other dimensions than `task`'s.
-fn check_policy(task: Task, policy: &SquashedGaussian<f32>) -> Result<()> {
+pub(crate) fn check_policy(task: Task, policy: &SquashedGaussian<f32>) -> Result<()> {
     let (od, ad) = task.native_dims()?;
     if (policy.obs_dim(), policy.act_dim()) != (od, ad) {
         return Err(bad(format!(
@@ -174,6 +174,17 @@ fn pendulum_summary(returns: &[f64]) -> EvalSummary {
     }
 }
 
+/// `values` at their 5th, 50th and 95th percentile (zeros when empty): the
+/// spread reported by the inspections.
+pub(crate) fn percentiles(values: &[f64]) -> [f64; 3] {
+    if values.is_empty() {
+        return [0.0; 3];
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    [0.05, 0.5, 0.95].map(|p| quantile(&v, p))
+}
+
 /// How spread a policy teacher's Gaussian is on the states it visits driving
 /// alone, and what EGPO's switch (free level `free_level`) makes of that:
 /// the measurement behind `ts2c teacher inspect`.
@@ -241,10 +252,6 @@ pub fn inspect_teacher(
         Task::Remote => return Err(task.not_native()),
     };
     let states = peaks.len();
-    let percentiles = |mut v: Vec<f64>| -> [f64; 3] {
-        v.sort_by(f64::total_cmp);
-        [0.05, 0.5, 0.95].map(|p| quantile(&v, p))
-    };
     let allowed: Vec<f64> = margins.iter().flatten().copied().collect();
     let taken_over = states - allowed.len();
     Ok(TeacherSpread {
@@ -252,10 +259,10 @@ pub fn inspect_teacher(
         episodes,
         states,
         free_level,
-        std_quantiles: stds.into_iter().map(percentiles).collect(),
-        peak_density_quantiles: percentiles(peaks),
+        std_quantiles: stds.iter().map(|v| percentiles(v)).collect(),
+        peak_density_quantiles: percentiles(&peaks),
         own_mean_taken_over: taken_over as f64 / states.max(1) as f64,
-        margin_quantiles: (!allowed.is_empty()).then(|| percentiles(allowed)),
+        margin_quantiles: (!allowed.is_empty()).then(|| percentiles(&allowed)),
         score,
     })
 }

@@ -12,10 +12,13 @@
 //!   proposal sampled as in training): which branch hands over how many steps,
 //!   and where in the episode (by phase of 100 steps) takeovers and costs fall.
 //!
-//! The teacher's episodes run past the test horizon by the steps after which
-//! `gamma^k` is below 1%, so every `G_t` of a step within the horizon is known
-//! to 1% of its reward scale (a truncated episode's value is bootstrapped in
-//! training: the ensemble's `Q` includes rewards beyond the cut).
+//! The teacher's episodes run past the test horizon by the `B` steps after
+//! which `gamma^B` is below 1%, so the rewards left out of a `G_t` within the
+//! horizon weigh at most 1% of the largest discounted return, `max|r| / (1 -
+//! gamma)` (a truncated episode's value is bootstrapped in training: the
+//! ensemble's `Q` includes rewards beyond the cut). The rule decides as in
+//! training: on the student's sampled proposal (and its K draws when the
+//! rule takes an expectation), with the run's (calibrated) thresholds.
 
 use std::collections::BTreeMap;
 use std::ops::Range;
@@ -29,9 +32,9 @@ use ts2c_sim::{BatchedEnv, StepBatch};
 
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::{Arbiter, DecideQuery};
-use crate::roles::calibration::quantile;
 use crate::roles::task::{Score, Task, is_policy_file};
 use crate::run::TrainConfig;
+use crate::run::evaluate::percentiles;
 use crate::wire::decide::branch_name;
 
 fn bad(e: impl std::fmt::Display) -> ServiceError {
@@ -187,15 +190,6 @@ pub fn fit(estimates: &[f64], truth: &[f64]) -> (f64, f64, f64) {
     (bias / k, (sq / k).sqrt(), corr)
 }
 
-fn percentiles(values: &[f64]) -> [f64; 3] {
-    if values.is_empty() {
-        return [0.0; 3];
-    }
-    let mut v = values.to_vec();
-    v.sort_by(f64::total_cmp);
-    [0.05, 0.5, 0.95].map(|p| quantile(&v, p))
-}
-
 fn share(values: &[f64], above: f64) -> f64 {
     values.iter().filter(|v| **v > above).count() as f64 / values.len().max(1) as f64
 }
@@ -209,6 +203,8 @@ struct Players<'a> {
     cache: PolicyCache<f32>,
     rng: ChaCha8Rng,
     values: EnsembleValues,
+    /// K student draws per state the rule averages over (0: the proposal alone).
+    student_samples: usize,
 }
 
 /// One step's answers: the rule's decision on the student's proposal, and the
@@ -234,10 +230,19 @@ impl Players<'_> {
             t.act(env.scene(0), &mut a);
             a
         });
+        // K more draws when the rule takes an expectation, as a worker sends them.
+        let k = self.student_samples;
+        let student_samples = (k > 0).then(|| {
+            let mut out = Vec::new();
+            self.student
+                .sample_k(obs, 1, k, &mut self.cache, &mut self.rng, &mut out);
+            out
+        });
         let q = DecideQuery {
             batch: 1,
             obs: obs.to_vec(),
-            student_action: proposal.clone(),
+            student_action: proposal,
+            student_samples,
             episode_step: vec![u64::from(step)],
             teacher_action,
             env_steps: false,
@@ -248,10 +253,13 @@ impl Players<'_> {
             .decide(&q)?
             .pop()
             .ok_or_else(|| bad("the arbiter answered no decision"))?;
-        let pairs_obs = [obs, obs].concat();
-        let pairs_act = [d.teacher_action.as_slice(), proposal.as_slice()].concat();
+        // The student's side is the rule's own; the teacher's action is asked of the
+        // ensemble apart (the rule compares it with the student's, not with G).
+        let (Some(gap), Some(var_student)) = (d.decision.mean_dq, d.decision.q_student_var) else {
+            return Err(bad("the rule's decision carries no value gap / variance"));
+        };
         self.ensemble
-            .evaluate(&pairs_obs, &pairs_act, 2, &mut self.values)
+            .evaluate(obs, &d.teacher_action, 1, &mut self.values)
             .map_err(bad)?;
         Ok(Answer {
             takeover: d.decision.takeover,
@@ -260,8 +268,8 @@ impl Players<'_> {
             teacher_action: d.teacher_action,
             q_teacher: self.values.mean[0],
             var_teacher: self.values.var[0],
-            var_student: self.values.var[1],
-            gap: self.values.mean[0] - self.values.mean[1],
+            var_student,
+            gap,
         })
     }
 
@@ -304,15 +312,13 @@ pub fn check_values(
             "the arbiter's checkpoint is still in warmup: its decisions are the warmup's",
         ));
     }
-    let (od, ad) = Task::Driving.native_dims()?;
-    if (student.obs_dim(), student.act_dim()) != (od, ad) {
+    crate::run::evaluate::check_policy(Task::Driving, student)?;
+    let gamma = cfg.ensemble.gamma;
+    if !(0.0..1.0).contains(&gamma) {
         return Err(bad(format!(
-            "policy is obs {} / act {}, driving needs obs {od} / act {ad}",
-            student.obs_dim(),
-            student.act_dim()
+            "the ensemble's gamma {gamma} is not below 1: its returns have no finite tail"
         )));
     }
-    let gamma = cfg.ensemble.gamma;
     let horizon = horizon.unwrap_or(DrivingConfig::test().horizon).max(1);
     let beyond = steps_to_tolerance(gamma, 0.01);
     let ensemble = arbiter.ensemble().clone();
@@ -330,6 +336,7 @@ pub fn check_values(
         cache: PolicyCache::default(),
         rng: ChaCha8Rng::seed_from_u64(seed),
         values: EnsembleValues::default(),
+        student_samples: cfg.rule.student_samples(),
     };
     let teacher_drives = teacher_episodes(&mut players, seeds.clone(), horizon, beyond, gamma)?;
     let shared_control = shared_episodes(&mut players, seeds.clone(), horizon)?;
@@ -382,7 +389,7 @@ fn teacher_episodes(
     beyond: u32,
     gamma: f64,
 ) -> Result<TeacherSteps> {
-    let mut env = test_env(&seeds, horizon + beyond)?;
+    let mut env = test_env(&seeds, horizon.saturating_add(beyond))?;
     let (mut obs, mut out) = (vec![0.0f32; OBS_DIM], StepBatch::default());
     let mut acc = TeacherSteps::default();
     for s in seeds {
