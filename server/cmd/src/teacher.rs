@@ -193,6 +193,14 @@ fn values(args: &ValuesArgs) -> anyhow::Result<()> {
     .with_context(|| format!("reading {}", config_path.display()))?;
     let mut arbiter = cfg.arbiter()?;
     let ckpt = args.run.join("checkpoints").join("arbiter");
+    let shared = std::fs::read_to_string(args.run.join(ts2c_server::experiment::SHARED_FROM));
+    if let (false, Ok(from)) = (ckpt.exists(), shared) {
+        anyhow::bail!(
+            "{} holds the outputs of another experiment's run, without its checkpoints: give              --run {}",
+            args.run.display(),
+            from.trim()
+        );
+    }
     arbiter
         .restore(&ckpt)
         .with_context(|| format!("restoring the arbiter from {}", ckpt.display()))?;
