@@ -10,7 +10,8 @@
 //!   action and at the student's proposal there; the value gap between them;
 //! - **the student drives under the run's rule** (shared control, the student's
 //!   proposal sampled as in training): which branch hands over how many steps,
-//!   and where in the episode (by phase of 100 steps) takeovers and costs fall.
+//!   and where in the episode (by phase of 100 steps, and by tenth of the
+//!   route done) takeovers and costs fall.
 //!
 //! The teacher's episodes run past the test horizon by the `B` steps after
 //! which `gamma^B` is below 1%, so the rewards left out of a `G_t` within the
@@ -43,6 +44,9 @@ fn bad(e: impl std::fmt::Display) -> ServiceError {
 
 /// Steps per phase of an episode in [`SharedControl::phases`].
 pub const PHASE_STEPS: u32 = 100;
+
+/// Bins of route completion in [`SharedControl::route`] (tenths).
+pub const ROUTE_BINS: usize = 10;
 
 /// The ensemble's values against the returns, on the teacher's own path.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -81,16 +85,21 @@ pub struct TeacherDrives {
     pub gap_above_eps1: f64,
     /// What the run's rule decided for the student's proposals on these states, by branch.
     pub rule_decisions: BTreeMap<String, u64>,
+    /// The share of its route the teacher completed by the horizon, at the 5th,
+    /// 50th and 95th percentile of its episodes: how far its states (and the
+    /// warmup's, which it drove) reach.
+    pub route_completion_quantiles: [f64; 3],
 }
 
-/// One phase of the shared-control episodes.
+/// One bin of the shared-control steps: by episode step ([`SharedControl::phases`])
+/// or by route completion ([`SharedControl::route`]).
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Phase {
-    /// First episode step of the phase.
-    pub from: u32,
-    /// One past its last.
-    pub to: u32,
-    /// Steps driven in the phase (all episodes).
+    /// The bin's lower bound (episode step, or share of the route done).
+    pub from: f64,
+    /// Its upper bound, excluded.
+    pub to: f64,
+    /// Steps driven in the bin (all episodes).
     pub steps: u64,
     /// Share of them the teacher took over.
     pub takeover: f64,
@@ -98,8 +107,51 @@ pub struct Phase {
     pub value_gap: f64,
     /// Share taken over by the uncertainty branch.
     pub uncertainty: f64,
-    /// Safety cost paid in the phase (all episodes).
+    /// The ensemble's variance at the student's proposals there, median.
+    pub student_var_median: f64,
+    /// Safety cost paid in the bin (all episodes).
     pub cost: f64,
+}
+
+/// What one bin has gathered.
+#[derive(Clone, Default)]
+struct Tally {
+    steps: u64,
+    takeovers: u64,
+    value_gap: u64,
+    uncertainty: u64,
+    var: Vec<f64>,
+    cost: f64,
+}
+
+impl Tally {
+    fn add(&mut self, a: &Answer, cost: f64) {
+        self.steps += 1;
+        self.takeovers += u64::from(a.takeover);
+        self.value_gap += u64::from(a.takeover && a.branch == Branch::ValueGap);
+        self.uncertainty += u64::from(a.takeover && a.branch == Branch::Uncertainty);
+        self.var.push(a.var_student);
+        self.cost += cost;
+    }
+
+    /// The non-empty bins, bin `i` spanning `[i * width, (i + 1) * width)` cut at `end`.
+    fn phases(bins: &[Tally], width: f64, end: f64) -> Vec<Phase> {
+        let rate = |k: u64, of: u64| k as f64 / of.max(1) as f64;
+        bins.iter()
+            .enumerate()
+            .filter(|(_, t)| t.steps > 0)
+            .map(|(i, t)| Phase {
+                from: i as f64 * width,
+                to: ((i + 1) as f64 * width).min(end),
+                steps: t.steps,
+                takeover: rate(t.takeovers, t.steps),
+                value_gap: rate(t.value_gap, t.steps),
+                uncertainty: rate(t.uncertainty, t.steps),
+                student_var_median: percentiles(&t.var)[1],
+                cost: t.cost,
+            })
+            .collect()
+    }
 }
 
 /// The student under the run's rule on held-out episodes.
@@ -119,6 +171,9 @@ pub struct SharedControl {
     pub gap_quantiles: [f64; 3],
     /// By phase of [`PHASE_STEPS`] episode steps.
     pub phases: Vec<Phase>,
+    /// By tenth of the route completed at the step (where the student drives
+    /// beyond the teacher's reach, see [`TeacherDrives::route_completion_quantiles`]).
+    pub route: Vec<Phase>,
 }
 
 /// What `ts2c teacher values` reports.
@@ -380,6 +435,7 @@ struct TeacherSteps {
     cost: f64,
     arrived: usize,
     episodes: usize,
+    completion: Vec<f64>,
 }
 
 fn teacher_episodes(
@@ -395,7 +451,7 @@ fn teacher_episodes(
     for s in seeds {
         env.reset_scene(0, s, &mut obs).map_err(bad)?;
         p.reset();
-        let mut rewards = Vec::new();
+        let (mut rewards, mut completion) = (Vec::new(), 0.0);
         let mut step = 0u32;
         loop {
             let a = p.answer(&env, &obs, step)?;
@@ -413,6 +469,7 @@ fn teacher_episodes(
                 acc.reward += f64::from(info.reward);
                 acc.cost += f64::from(info.cost);
                 acc.arrived += usize::from(info.arrive_dest);
+                completion = f64::from(info.route_completion);
             }
             step += 1;
             if out.terminated[0] || out.truncated[0] {
@@ -424,6 +481,7 @@ fn teacher_episodes(
         acc.returns
             .extend_from_slice(&returns_to_go(&rewards, gamma)[..within]);
         acc.episodes += 1;
+        acc.completion.push(completion);
     }
     Ok(acc)
 }
@@ -452,6 +510,7 @@ fn summarise_teacher(t: TeacherSteps, eps1: f64, eps2: f64) -> TeacherDrives {
         gap_quantiles: percentiles(&t.gap),
         gap_above_eps1: share(&t.gap, eps1),
         rule_decisions: t.decisions,
+        route_completion_quantiles: percentiles(&t.completion),
     }
 }
 
@@ -459,8 +518,8 @@ fn shared_episodes(p: &mut Players<'_>, seeds: Range<u64>, horizon: u32) -> Resu
     let mut env = test_env(&seeds, horizon)?;
     let (mut obs, mut out) = (vec![0.0f32; OBS_DIM], StepBatch::default());
     let phases = horizon.div_ceil(PHASE_STEPS) as usize;
-    // Per phase: steps, takeovers, value gap, uncertainty, cost.
-    let mut by_phase = vec![(0u64, 0u64, 0u64, 0u64, 0.0f64); phases];
+    let mut by_phase = vec![Tally::default(); phases];
+    let mut by_route = vec![Tally::default(); ROUTE_BINS];
     let (mut decisions, mut var, mut gap) = (BTreeMap::new(), Vec::new(), Vec::new());
     let (mut reward, mut cost, mut arrived, mut episodes) = (0.0, 0.0, 0usize, 0usize);
     for s in seeds {
@@ -476,12 +535,10 @@ fn shared_episodes(p: &mut Players<'_>, seeds: Range<u64>, horizon: u32) -> Resu
             *decisions
                 .entry(branch_name(a.branch).to_string())
                 .or_default() += 1;
-            let ph = &mut by_phase[((step / PHASE_STEPS) as usize).min(phases - 1)];
-            ph.0 += 1;
-            ph.1 += u64::from(a.takeover);
-            ph.2 += u64::from(a.takeover && a.branch == Branch::ValueGap);
-            ph.3 += u64::from(a.takeover && a.branch == Branch::Uncertainty);
-            ph.4 += f64::from(info.cost);
+            by_phase[((step / PHASE_STEPS) as usize).min(phases - 1)].add(&a, f64::from(info.cost));
+            let done = f64::from(info.route_completion).clamp(0.0, 1.0);
+            let bin = ((done * ROUTE_BINS as f64) as usize).min(ROUTE_BINS - 1);
+            by_route[bin].add(&a, f64::from(info.cost));
             reward += f64::from(info.reward);
             cost += f64::from(info.cost);
             step += 1;
@@ -494,9 +551,8 @@ fn shared_episodes(p: &mut Players<'_>, seeds: Range<u64>, horizon: u32) -> Resu
         episodes += 1;
     }
     let steps = var.len();
-    let takeovers: u64 = by_phase.iter().map(|ph| ph.1).sum();
+    let takeovers: u64 = by_phase.iter().map(|t| t.takeovers).sum();
     let n = episodes.max(1) as f64;
-    let rate = |k: u64, of: u64| k as f64 / of.max(1) as f64;
     Ok(SharedControl {
         steps,
         score: Score {
@@ -505,23 +561,11 @@ fn shared_episodes(p: &mut Players<'_>, seeds: Range<u64>, horizon: u32) -> Resu
             cost: cost / n,
         },
         decisions,
-        takeover: rate(takeovers, steps as u64),
+        takeover: takeovers as f64 / steps.max(1) as f64,
         student_var_quantiles: percentiles(&var),
         gap_quantiles: percentiles(&gap),
-        phases: by_phase
-            .iter()
-            .enumerate()
-            .filter(|(_, ph)| ph.0 > 0)
-            .map(|(i, ph)| Phase {
-                from: i as u32 * PHASE_STEPS,
-                to: ((i as u32 + 1) * PHASE_STEPS).min(horizon),
-                steps: ph.0,
-                takeover: rate(ph.1, ph.0),
-                value_gap: rate(ph.2, ph.0),
-                uncertainty: rate(ph.3, ph.0),
-                cost: ph.4,
-            })
-            .collect(),
+        phases: Tally::phases(&by_phase, f64::from(PHASE_STEPS), f64::from(horizon)),
+        route: Tally::phases(&by_route, 1.0 / ROUTE_BINS as f64, 1.0),
     })
 }
 
