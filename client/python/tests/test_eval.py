@@ -69,3 +69,29 @@ def test_a_teachers_spread_is_inspected_as_egpo_reads_it():
     assert bad.returncode == 2 and "--free-level 1.5" in bad.stderr
     none = subprocess.run(cmd + ["--episodes", "0"], capture_output=True, text=True)
     assert none.returncode == 2 and "--episodes 0" in none.stderr
+
+
+def test_a_student_beside_the_teacher_is_inspected_as_egpos_switch_reads_it():
+    teacher = ts2c.Policy.from_safetensors(TEACHER.read_bytes())
+    # The teacher as its own student: its deterministic action is tanh(mean), no offset,
+    # and the switch keeps every state the teacher's own mean keeps.
+    same = ts2c.inspect_student(gym.make("Pendulum-v1"), teacher, teacher, 2)
+    own = ts2c.inspect_teacher(gym.make("Pendulum-v1"), teacher, 2)
+    assert same["states"] == own["states"] == 400
+    assert same["returns"] == own["returns"], "the same episodes"
+    assert max(same["offset_quantiles"]) < 1e-3
+    assert same["taken_over_deterministic"] == own["own_mean_taken_over"] == 0.0
+    assert same["margin_quantiles"] == own["margin_quantiles"]
+    # A student whose pre-tanh mean sits 3 units off the teacher's: beyond every margin.
+    shifted = ts2c.Policy(
+        [w.copy() for w in teacher.weights], [b.copy() for b in teacher.biases], teacher.log_std_min, teacher.log_std_max
+    )
+    shifted.biases[-1][0] += 3.0
+    off = ts2c.inspect_student(gym.make("Pendulum-v1"), teacher, shifted, 1)
+    assert off["offset_quantiles"][1] > same["offset_quantiles"][1]
+    assert off["taken_over_deterministic"] > 0.5, off
+    cmd = [sys.executable, "-m", "ts2c", "inspect", "Pendulum-v1", "--policy", str(TEACHER), "--episodes", "2"]
+    out = subprocess.run(cmd + ["--student", str(TEACHER)], check=True, capture_output=True, text=True)
+    assert json.loads(out.stdout)["returns"] == same["returns"]
+    missing = subprocess.run(cmd + ["--student", "no-such.safetensors"], capture_output=True, text=True)
+    assert missing.returncode == 2 and "no-such.safetensors" in missing.stderr

@@ -33,7 +33,7 @@ from .errors import (
     Unauthenticated,
     Unavailable,
 )
-from .gym import Episodes, egpo_margin, episodes, evaluate, inspect_teacher, run, score, train
+from .gym import Episodes, egpo_margin, episodes, evaluate, inspect_student, inspect_teacher, run, score, train
 from .policy import LocalPolicy, Policy
 from .session import Action, EvalDue, Report, Session
 from .teacher import ServedTeacher, serve_teacher
@@ -59,6 +59,7 @@ __all__ = [
     "egpo_margin",
     "episodes",
     "evaluate",
+    "inspect_student",
     "inspect_teacher",
     "run",
     "score",

@@ -51,6 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     inspect.add_argument(
         "--free-level", type=float, default=0.95, help="EGPO's free level: it takes over below density 1 - this"
     )
+    inspect.add_argument(
+        "--student",
+        help="a student's policy file: it drives, and the report says how often EGPO's switch takes it over",
+    )
     args = parser.parse_args(argv)
     if args.command == "eval":
         return _eval(args)
@@ -117,7 +121,7 @@ def _policy(path: str):
 def _inspect(args) -> int:
     import gymnasium as gym
 
-    from .gym import inspect_teacher
+    from .gym import inspect_student, inspect_teacher
 
     if not 0.0 <= args.free_level < 1.0:
         print(f"ts2c: --free-level {args.free_level} is not in [0, 1)", file=sys.stderr)
@@ -128,6 +132,13 @@ def _inspect(args) -> int:
     policy = _policy(args.policy)
     if policy is None:
         return 2
+    if args.student is not None:
+        student = _policy(args.student)
+        if student is None:
+            return 2
+        seen = inspect_student(gym.make(args.env), policy, student, args.episodes, args.seed, args.free_level)
+        print(json.dumps({"env": args.env, "policy": args.policy, "student": args.student, **seen}))
+        return 0
     spread = inspect_teacher(gym.make(args.env), policy, args.episodes, args.seed, args.free_level)
     print(json.dumps({"env": args.env, "policy": args.policy, **spread}))
     return 0

@@ -148,6 +148,66 @@ def inspect_teacher(env, policy: Policy, n: int, seed: int = 1_000_000, free_lev
     }
 
 
+def switch_density(action: np.ndarray, mean: np.ndarray, std: np.ndarray) -> float:
+    """EGPO's switch: the teacher's pre-tanh Gaussian density at ``atanh(action)``
+    (clamped as ts2c's rule clamps a saturated action); the switch takes over
+    below ``1 - free_level``."""
+    u = np.arctanh(np.clip(np.asarray(action, dtype=np.float64), -(1.0 - 1e-6), 1.0 - 1e-6))
+    mean, std = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
+    z = (u - mean) / std
+    return float(np.prod(np.exp(-0.5 * z * z) / (std * np.sqrt(2.0 * np.pi))))
+
+
+def inspect_student(
+    env,
+    teacher: Policy,
+    student: Policy,
+    n: int,
+    seed: int = 1_000_000,
+    free_level: float = 0.95,
+    sample_seed: int = 0,
+) -> dict:
+    """What EGPO's switch makes of a student beside a policy teacher, on ``n``
+    episodes the student drives (its deterministic action, as :func:`score`):
+    the share of its states where the switch takes over its deterministic
+    action and a sampled one (training proposes samples), and how far, in
+    pre-tanh units, its action is from the teacher's mean there (the root mean
+    square over dims, which is :func:`egpo_margin`'s offset when the offsets
+    are equal): the question :func:`inspect_teacher`'s margin leaves open."""
+    if n < 1:
+        raise ValueError(f"inspecting a student needs at least one episode, not {n}")
+    rng = np.random.default_rng(sample_seed)
+    threshold = 1.0 - free_level
+    offsets: list[float] = []
+    margins: list[float] = []
+    taken = {"deterministic": 0, "sampled": 0}
+
+    def seen(state: np.ndarray) -> None:
+        mean, std = (x[0] for x in teacher.gaussian(state))
+        own = student.deterministic(state)[0]
+        u = np.arctanh(np.clip(own.astype(np.float64), -(1.0 - 1e-6), 1.0 - 1e-6))
+        offsets.append(float(np.sqrt(np.mean((u - mean) ** 2))))
+        margin = egpo_margin(std, free_level)
+        margins.append(0.0 if margin is None else margin)
+        taken["deterministic"] += switch_density(own, mean, std) < threshold
+        taken["sampled"] += switch_density(student.sample(state, rng)[0], mean, std) < threshold
+
+    returns = _drive(env, student, n, seed, seen)
+    states = max(len(offsets), 1)
+    return {
+        "episodes": n,
+        "states": len(offsets),
+        "free_level": free_level,
+        "taken_over_deterministic": taken["deterministic"] / states,
+        "taken_over_sampled": taken["sampled"] / states,
+        "offset_quantiles": _quantiles(offsets),
+        "margin_quantiles": _quantiles(margins),
+        "returns": returns,
+        "mean": float(np.mean(returns)),
+        "std": float(np.std(returns)),
+    }
+
+
 def evaluate(
     eval_env,
     url: str,
