@@ -30,6 +30,11 @@ pub(crate) struct ExperimentArgs {
     /// 292 s what one after the other at two threads each took 404 s for).
     #[arg(long)]
     jobs: Option<usize>,
+    /// Math threads of each run. Default: the cores shared out among the `--jobs` runs.
+    /// Give 1 when something else (another sweep) shares the machine: runs with more
+    /// threads than free cores wait on each other's preempted halves.
+    #[arg(long)]
+    threads: Option<usize>,
     /// Only the cells whose name matches this glob (e.g. `driving-ts2c-*-s0`).
     #[arg(long)]
     only: Option<String>,
@@ -162,6 +167,11 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
         eprintln!("[ts2c experiment] remote cells: one run at a time");
     }
     let jobs = if remote { 1 } else { jobs };
+    let threads = match args.threads {
+        Some(0) => bail!("--threads must be at least 1"),
+        Some(t) => t,
+        None => (cores / jobs).max(1),
+    };
     let mut speed = Speed(Vec::new());
     let (mut todo, mut changed, mut finished) = (Vec::new(), Vec::new(), 0usize);
     if args.list {
@@ -211,7 +221,7 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
     }
     let total = cells.len();
     eprintln!(
-        "[ts2c experiment] {}: {total} runs, {finished} finished, {} to run ({} continue from where they stopped), {} at a time",
+        "[ts2c experiment] {}: {total} runs, {finished} finished, {} to run ({} continue from where they stopped), {} at a time, {threads} math threads each",
         exp.name,
         todo.len(),
         todo.iter()
@@ -221,7 +231,6 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
     );
     let stop = Arc::new(AtomicBool::new(false));
     watch_signals(stop.clone())?;
-    let threads = (cores / jobs).max(1);
     let exe = std::env::current_exe().context("locating the ts2c binary")?;
     let mut queue = todo.into_iter();
     let mut running: Vec<Running<'_>> = Vec::new();

@@ -95,11 +95,17 @@ fn a_killed_sweep_continues_without_rerunning_finished_runs() {
     std::fs::write(stale.join("config.toml"), config).unwrap();
     std::fs::copy(first.join("metrics.csv"), stale.join("metrics.csv")).unwrap();
 
-    let out = ts2c().arg("experiment").arg(&file).output().unwrap();
+    let out = ts2c()
+        .arg("experiment")
+        .arg(&file)
+        .args(["--threads", "1"])
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert!(
-        err.contains("4 runs, 1 finished, 3 to run (1 continue"),
+        err.contains("4 runs, 1 finished, 3 to run (1 continue")
+            && err.contains("1 math threads each"),
         "{err}"
     );
     assert!(err.contains("starting pendulum-ts2c-s1"), "{err}");
