@@ -131,45 +131,21 @@ fn the_teachers_episode_is_the_evaluators_and_its_returns_are_summed_past_the_ho
 
 #[test]
 fn runs_in_warmup_other_rules_and_other_tasks_are_refused() {
-    let in_warmup = config(100);
-    let err = check_values(
-        &in_warmup,
-        &mut in_warmup.arbiter().unwrap(),
-        &student(),
-        100..101,
-        None,
-        0,
-    )
-    .unwrap_err();
-    assert!(err.to_string().contains("warmup"), "{err}");
-
     let mut importance = config(0);
     importance.rule = ts2c_core::RuleConfig::Importance {
         eps: 2.8,
         samples: 4,
     };
-    let err = check_values(
-        &importance,
-        &mut importance.arbiter().unwrap(),
-        &student(),
-        100..101,
-        None,
-        0,
-    )
-    .unwrap_err();
-    assert!(err.to_string().contains("not TS2C"), "{err}");
-
     let mut pendulum = config(0);
     pendulum.task = ts2c_server::run::Task::Pendulum;
     pendulum.teacher = "pendulum-mediocre".into();
-    let err = check_values(
-        &pendulum,
-        &mut pendulum.arbiter().unwrap(),
-        &student(),
-        100..101,
-        None,
-        0,
-    )
-    .unwrap_err();
-    assert!(err.to_string().contains("driving scenes only"), "{err}");
+    for (cfg, why) in [
+        (config(100), "warmup"),
+        (importance, "not TS2C"),
+        (pendulum, "driving scenes only"),
+    ] {
+        let mut arbiter = cfg.arbiter().unwrap();
+        let err = check_values(&cfg, &mut arbiter, &student(), 100..101, None, 0).unwrap_err();
+        assert!(err.to_string().contains(why), "{err}");
+    }
 }

@@ -176,12 +176,7 @@ fn inspect(args: &InspectArgs) -> anyhow::Result<()> {
         args.horizon,
         args.free_level,
     )?;
-    if args.json {
-        println!("{}", serde_json::to_string(&spread)?);
-    } else {
-        println!("{}", serde_json::to_string_pretty(&spread)?);
-    }
-    Ok(())
+    print_json(&spread, args.json)
 }
 
 fn values(args: &ValuesArgs) -> anyhow::Result<()> {
@@ -196,7 +191,8 @@ fn values(args: &ValuesArgs) -> anyhow::Result<()> {
     let shared = std::fs::read_to_string(args.run.join(ts2c_server::experiment::SHARED_FROM));
     if let (false, Ok(from)) = (ckpt.exists(), shared) {
         anyhow::bail!(
-            "{} holds the outputs of another experiment's run, without its checkpoints: give              --run {}",
+            "{} holds the outputs of another experiment's run, without its checkpoints: give \
+             --run {}",
             args.run.display(),
             from.trim()
         );
@@ -222,10 +218,16 @@ fn values(args: &ValuesArgs) -> anyhow::Result<()> {
         args.horizon,
         args.seed,
     )?;
-    if args.json {
-        println!("{}", serde_json::to_string(&check)?);
+    print_json(&check, args.json)
+}
+
+/// An inspection's report on stdout: one line with `--json`, indented otherwise.
+fn print_json(report: &impl serde::Serialize, one_line: bool) -> anyhow::Result<()> {
+    let text = if one_line {
+        serde_json::to_string(report)?
     } else {
-        println!("{}", serde_json::to_string_pretty(&check)?);
-    }
+        serde_json::to_string_pretty(report)?
+    };
+    println!("{text}");
     Ok(())
 }

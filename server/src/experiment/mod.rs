@@ -253,6 +253,18 @@ fn apply(table: &mut toml::Table, set: &toml::Table, task: Task) -> Result<()> {
     Ok(())
 }
 
+impl ExperimentFile {
+    /// The file at `path`, as written.
+    ///
+    /// # Errors
+    /// [`ServiceError::Io`]; [`ServiceError::InvalidArgument`] for TOML that
+    /// is not an experiment file (naming the file).
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| ServiceError::io(path, e))?;
+        toml::from_str(&text).map_err(|e| invalid(format!("{}: {e}", path.display())))
+    }
+}
+
 impl MethodEntry {
     /// The legend entry.
     pub fn label(&self) -> &str {
@@ -282,9 +294,7 @@ impl Experiment {
     /// [`ServiceError::Io`]; [`ServiceError::InvalidArgument`] for a bad file,
     /// name or cell config (naming the cell).
     pub fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| ServiceError::io(path, e))?;
-        let file: ExperimentFile =
-            toml::from_str(&text).map_err(|e| invalid(format!("{}: {e}", path.display())))?;
+        let file = ExperimentFile::read(path)?;
         let stem = path
             .file_stem()
             .and_then(|s| s.to_str())
@@ -335,11 +345,9 @@ impl Experiment {
                 )));
             }
             // Its runs are where its own name puts them (a `name` in it may differ from the stem).
-            let text =
-                std::fs::read_to_string(&beside).map_err(|e| ServiceError::io(&beside, e))?;
-            let theirs: ExperimentFile =
-                toml::from_str(&text).map_err(|e| invalid(format!("{}: {e}", beside.display())))?;
-            let their_name = theirs.name.unwrap_or_else(|| other.clone());
+            let their_name = ExperimentFile::read(&beside)?
+                .name
+                .unwrap_or_else(|| other.clone());
             shared_runs.push(beside.with_file_name(their_name).join("runs"));
         }
         let mut exp = Self {

@@ -38,7 +38,7 @@ pub fn test_seeds(task: Task, episodes: u64) -> Range<u64> {
     all.start..(all.start + episodes.max(1))
 }
 
-fn bad(e: impl std::fmt::Display) -> ServiceError {
+pub(crate) fn bad(e: impl std::fmt::Display) -> ServiceError {
     ServiceError::InvalidArgument(e.to_string())
 }
 
@@ -82,7 +82,7 @@ pub(crate) fn check_policy(task: Task, policy: &SquashedGaussian<f32>) -> Result
 }
 
 /// The driving test scenes, with `horizon` instead of the test horizon when given.
-fn driving_test_config(horizon: Option<u32>) -> DrivingConfig {
+pub(crate) fn driving_test_config(horizon: Option<u32>) -> DrivingConfig {
     let mut cfg = DrivingConfig::test();
     if let Some(h) = horizon {
         cfg.horizon = h;

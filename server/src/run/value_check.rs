@@ -31,16 +31,12 @@ use ts2c_core::{EnsembleValues, PolicyCache, QEnsemble, SquashedGaussian};
 use ts2c_sim::driving::{DrivingConfig, DrivingEnv, OBS_DIM, RuleTeacher, Teacher};
 use ts2c_sim::{BatchedEnv, StepBatch};
 
-use crate::error::{Result, ServiceError};
+use crate::error::Result;
 use crate::roles::arbiter::{Arbiter, DecideQuery};
 use crate::roles::task::{Score, Task, is_policy_file};
 use crate::run::TrainConfig;
-use crate::run::evaluate::percentiles;
+use crate::run::evaluate::{bad, driving_test_config, percentiles};
 use crate::wire::decide::branch_name;
-
-fn bad(e: impl std::fmt::Display) -> ServiceError {
-    ServiceError::InvalidArgument(e.to_string())
-}
 
 /// Steps per phase of an episode in [`SharedControl::phases`].
 pub const PHASE_STEPS: u32 = 100;
@@ -245,6 +241,16 @@ pub fn fit(estimates: &[f64], truth: &[f64]) -> (f64, f64, f64) {
     (bias / k, (sq / k).sqrt(), corr)
 }
 
+/// Summed reward, arrivals and cost over `episodes` as a per-episode score.
+fn per_episode(reward: f64, arrived: usize, cost: f64, episodes: usize) -> Score {
+    let n = episodes.max(1) as f64;
+    Score {
+        reward: reward / n,
+        success: arrived as f64 / n,
+        cost: cost / n,
+    }
+}
+
 fn share(values: &[f64], above: f64) -> f64 {
     values.iter().filter(|v| **v > above).count() as f64 / values.len().max(1) as f64
 }
@@ -341,7 +347,7 @@ impl Players<'_> {
 /// seeds the student's sampling.
 ///
 /// # Errors
-/// [`ServiceError::InvalidArgument`] for a task other than driving, a rule
+/// [`crate::error::ServiceError::InvalidArgument`] for a task other than driving, a rule
 /// other than TS2C, an arbiter still in warmup, a policy of other dimensions,
 /// or an env error.
 pub fn check_values(
@@ -409,15 +415,11 @@ pub fn check_values(
 
 /// A driving env of the test scenes over `seeds`, run to `horizon`.
 fn test_env(seeds: &Range<u64>, horizon: u32) -> Result<DrivingEnv> {
-    let mut env = DrivingEnv::new(
-        1,
-        DrivingConfig {
-            seeds: seeds.clone(),
-            horizon,
-            ..DrivingConfig::test()
-        },
-    )
-    .map_err(bad)?;
+    let cfg = DrivingConfig {
+        seeds: seeds.clone(),
+        ..driving_test_config(Some(horizon))
+    };
+    let mut env = DrivingEnv::new(1, cfg).map_err(bad)?;
     env.reset(seeds.start, &mut vec![0.0; OBS_DIM]);
     Ok(env)
 }
@@ -488,14 +490,9 @@ fn teacher_episodes(
 
 fn summarise_teacher(t: TeacherSteps, eps1: f64, eps2: f64) -> TeacherDrives {
     let (q_bias, q_rmse, q_corr) = fit(&t.q, &t.returns);
-    let n = t.episodes.max(1) as f64;
     TeacherDrives {
         steps: t.q.len(),
-        score: Score {
-            reward: t.reward / n,
-            success: t.arrived as f64 / n,
-            cost: t.cost / n,
-        },
+        score: per_episode(t.reward, t.arrived, t.cost, t.episodes),
         compared: t.returns.len(),
         q_bias,
         q_rmse,
@@ -552,14 +549,9 @@ fn shared_episodes(p: &mut Players<'_>, seeds: Range<u64>, horizon: u32) -> Resu
     }
     let steps = var.len();
     let takeovers: u64 = by_phase.iter().map(|t| t.takeovers).sum();
-    let n = episodes.max(1) as f64;
     Ok(SharedControl {
         steps,
-        score: Score {
-            reward: reward / n,
-            success: arrived as f64 / n,
-            cost: cost / n,
-        },
+        score: per_episode(reward, arrived, cost, episodes),
         decisions,
         takeover: takeovers as f64 / steps.max(1) as f64,
         student_var_quantiles: percentiles(&var),
