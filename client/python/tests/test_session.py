@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 
 import ts2c
+from ts2c.v1 import ts2c_pb2 as pb
+from ts2c.v1 import ts2c_pb2_grpc as pb_grpc
 
 
 def test_gymnasium_pendulum_trains_through_a_session(server):
@@ -165,3 +167,67 @@ def test_local_inference_equals_the_servers_to_1e_5(server):
     sampled = local.act(states, deterministic=False, rng=rng)
     assert sampled.shape == (20, 1) and np.all(np.abs(sampled) <= 1.0)
     local.close()
+
+
+class _LateOnceEnv(pb_grpc.EnvServicer):
+    """An Env peer that refuses the first tick it sees as a ts2c server does when
+    its arbiter answers too late (DEADLINE_EXCEEDED, the tick not applied), then
+    answers: it records every stream's requests."""
+
+    def __init__(self, late: int):
+        self.late = late
+        self.streams: list[list[pb.EnvRequest]] = []
+
+    def Run(self, requests, context):
+        seen: list[pb.EnvRequest] = []
+        self.streams.append(seen)
+        for req in requests:
+            seen.append(req)
+            if req.WhichOneof("body") == "open":
+                yield pb.EnvReply(worker_id="env-late", tick=0)
+                continue
+            if self.late > 0:
+                self.late -= 1
+                context.abort(grpc.StatusCode.DEADLINE_EXCEEDED, "arbiter did not answer in time")
+            yield pb.EnvReply(
+                tick=req.tick.tick,
+                envs=[pb.EnvAction(env_id=e.env_id, action=[0.25]) for e in req.tick.envs],
+            )
+
+
+def _serve(servicer):
+    from concurrent import futures
+
+    srv = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
+    pb_grpc.add_EnvServicer_to_server(servicer, srv)
+    port = srv.add_insecure_port("127.0.0.1:0")
+    srv.start()
+    return srv, f"127.0.0.1:{port}"
+
+
+def test_a_tick_refused_for_a_late_decision_is_sent_again_on_a_reopened_stream():
+    env = _LateOnceEnv(late=1)
+    srv, url = _serve(env)
+    try:
+        with ts2c.Session(url, "run", "late", reconnects=2) as s:
+            action = s.reset([0.0, 1.0, 0.0])
+        assert action.action.tolist() == [0.25]
+        # The first stream: open, the refused tick; the second: open, the same tick again.
+        kinds = [[r.WhichOneof("body") for r in stream] for stream in env.streams]
+        assert kinds[:2] == [["open", "tick"], ["open", "tick"]], kinds
+        assert env.streams[0][1].tick == env.streams[1][1].tick
+        assert env.streams[1][0].open.session == "late"
+    finally:
+        srv.stop(0)
+
+
+def test_decisions_late_beyond_the_retries_raise_deadline_exceeded():
+    env = _LateOnceEnv(late=10)
+    srv, url = _serve(env)
+    try:
+        with ts2c.Session(url, "run", "late", reconnects=2) as s:
+            with pytest.raises(ts2c.DeadlineExceeded, match="arbiter did not answer in time"):
+                s.reset([0.0, 1.0, 0.0])
+        assert len(env.streams) == 3, "the first try and two reopens"
+    finally:
+        srv.stop(0)

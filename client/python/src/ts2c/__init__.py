@@ -24,6 +24,7 @@ or, the same loop: ``ts2c.train(env, url, run_id, steps)``. An external teacher
 
 from .credentials import Credentials
 from .errors import (
+    DeadlineExceeded,
     FailedPrecondition,
     InvalidArgument,
     NotFound,
@@ -41,6 +42,7 @@ from .teacher import ServedTeacher, serve_teacher
 __all__ = [
     "Action",
     "Credentials",
+    "DeadlineExceeded",
     "Episodes",
     "EvalDue",
     "FailedPrecondition",

@@ -60,6 +60,13 @@ class Unavailable(Ts2cError):
     code = grpc.StatusCode.UNAVAILABLE
 
 
+class DeadlineExceeded(Ts2cError):
+    """The server could not answer in time (its arbiter or learner was late) and
+    went on doing so after the session's retries."""
+
+    code = grpc.StatusCode.DEADLINE_EXCEEDED
+
+
 class Unauthenticated(Ts2cError):
     """The server requires a bearer token (``[security]``) and got none, or another one."""
 
@@ -75,6 +82,7 @@ _BY_CODE = {
         OutOfOrder,
         ResourceExhausted,
         Unavailable,
+        DeadlineExceeded,
         Unauthenticated,
     )
 }

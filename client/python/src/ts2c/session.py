@@ -3,9 +3,10 @@ server proposes the student's action, asks the arbiter whether the teacher
 takes over, and stores the transitions.
 
 One :class:`Session` is one named session of a run. It survives lost
-connections: on a broken stream it reopens the session under the same name
-and sends its last tick again, which the server answers unchanged and never
-stores twice. A refused request raises a :class:`~ts2c.errors.Ts2cError`
+connections and late decisions: on a broken stream, or a tick the server
+refused because its arbiter answered too late, it reopens the session under
+the same name and sends its last tick again, which the server answers
+unchanged and never stores twice. A refused request raises a :class:`~ts2c.errors.Ts2cError`
 with the server's status and message; the next call reopens the session and
 goes on.
 """
@@ -25,8 +26,15 @@ from .errors import Ts2cError, Unavailable, from_rpc_error
 from .v1 import ts2c_pb2 as pb
 from .v1 import ts2c_pb2_grpc as pb_grpc
 
-#: Status codes after which the stream is reopened and the tick sent again.
-_RECONNECT_CODES = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED)
+#: Status codes after which the stream is reopened and the tick sent again: a
+#: lost connection, and a tick the server could not decide in time, which it
+#: refuses without applying (DEADLINE_EXCEEDED: the arbiter's answer came late,
+#: on a machine stalled or overloaded), so the same tick is safe to send again.
+_RECONNECT_CODES = (
+    grpc.StatusCode.UNAVAILABLE,
+    grpc.StatusCode.CANCELLED,
+    grpc.StatusCode.DEADLINE_EXCEEDED,
+)
 
 _MODES = {"train": pb.ENV_MODE_TRAIN, "test": pb.ENV_MODE_TEST, "teacher": pb.ENV_MODE_TEACHER}
 
