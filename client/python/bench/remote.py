@@ -4,7 +4,7 @@ release build), with the student training (one SAC update per env step) and
 without, the round trip per step, and the learner alone (`ts2c bench learn`'s
 `sac_update_hopper`) measured in the same run.
 
-    python client/python/bench/remote.py [--steps 3000] [--json]
+    python client/python/bench/remote.py [--steps 3000] [--threads 2] [--binary PATH] [--json]
 
 Prints one JSON object per line with --json ({"bench", "value", "unit"}), as
 `ts2c bench` does. At one update per env step the client cannot go faster than
@@ -85,10 +85,16 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=3000)
     p.add_argument("--threads", type=int, default=2, help="the learner's threads (RAYON_NUM_THREADS)")
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--binary",
+        type=Path,
+        default=conftest.ROOT / "target/release/ts2c",
+        help="the ts2c binary to measure (default: the release build)",
+    )
     args = p.parse_args()
-    release = conftest.ROOT / "target/release/ts2c"
+    release = args.binary
     if not release.exists():
-        sys.exit("build the release binary first: cargo build --release -p ts2c")
+        sys.exit(f"no {release}: build the release binary first: cargo build --release -p ts2c")
     import os
 
     os.environ["RAYON_NUM_THREADS"] = str(args.threads)
