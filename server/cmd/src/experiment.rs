@@ -92,10 +92,21 @@ struct Running<'a> {
     child: Child,
     /// The client stepping a remote task's envs, while it runs.
     client: Option<Child>,
-    /// The client failed: the run was asked to stop.
+    /// When a failed client is to be started again.
+    client_restart_at: Option<Instant>,
+    /// How often the client was started again.
+    client_restarts: u32,
+    /// The client failed past its restarts: the run was asked to stop.
     client_failed: bool,
     started: Instant,
 }
+
+/// How often a remote cell's failed client is started again before the run is
+/// stopped: its session resumes on the server where it stood (a client killed
+/// mid-episode loses and repeats nothing), so a client that died of something
+/// passing (a machine stalled past the server's deadlines, a crash) does not
+/// end a run hours long; one that fails for good fails each time.
+const CLIENT_RESTARTS: u32 = 3;
 
 /// Seconds per env step of the finished runs of each kind of run (task and
 /// method), for the time left; all finished runs when a kind has none yet.
@@ -264,7 +275,7 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
         std::thread::sleep(Duration::from_millis(300));
         let mut i = 0;
         while i < running.len() {
-            watch_client(&mut running[i])?;
+            watch_client(&exp, &mut running[i], signalled)?;
             let Some(status) = running[i].child.try_wait()? else {
                 i += 1;
                 continue;
@@ -346,9 +357,18 @@ fn take_shared(exp: &Experiment, cell: &Cell) -> anyhow::Result<bool> {
     Ok(true)
 }
 
-/// A remote cell's client that exited: a failure stops the run (it would
-/// wait for steps no one sends); a client done before its run is left be.
-fn watch_client(r: &mut Running<'_>) -> anyhow::Result<()> {
+/// A remote cell's client that exited: a failed one is started again after
+/// 2, 4, 8 s ([`CLIENT_RESTARTS`] times), then its run is stopped (it would
+/// wait for steps no one sends); a client done before its run, or one that
+/// ends while the sweep is `stopping` (its run is), is left be.
+fn watch_client(exp: &Experiment, r: &mut Running<'_>, stopping: bool) -> anyhow::Result<()> {
+    if stopping {
+        r.client_restart_at = None;
+    }
+    if r.client_restart_at.is_some_and(|at| Instant::now() >= at) {
+        r.client_restart_at = None;
+        r.client = spawn_client(exp, r.cell)?;
+    }
     let Some(client) = &mut r.client else {
         return Ok(());
     };
@@ -356,16 +376,55 @@ fn watch_client(r: &mut Running<'_>) -> anyhow::Result<()> {
         return Ok(());
     };
     r.client = None;
-    if !status.success() {
-        eprintln!(
-            "[ts2c experiment] the client of {} failed ({status}); its log: {}",
-            r.cell.name,
-            r.cell.dir().join("client.log").display()
-        );
-        r.client_failed = true;
-        terminate(&r.child);
+    if status.success() || stopping {
+        return Ok(());
     }
+    let log = r.cell.dir().join("client.log");
+    if r.client_restarts < CLIENT_RESTARTS {
+        r.client_restarts += 1;
+        let wait = Duration::from_secs(1 << r.client_restarts);
+        eprintln!(
+            "[ts2c experiment] the client of {} failed ({status}); starting it again in {} s \
+             ({} of {CLIENT_RESTARTS}); its log: {}",
+            r.cell.name,
+            wait.as_secs(),
+            r.client_restarts,
+            log.display()
+        );
+        r.client_restart_at = Some(Instant::now() + wait);
+        return Ok(());
+    }
+    eprintln!(
+        "[ts2c experiment] the client of {} failed ({status}) after {CLIENT_RESTARTS} restarts; \
+         stopping the run; its log: {}",
+        r.cell.name,
+        log.display()
+    );
+    r.client_failed = true;
+    terminate(&r.child);
     Ok(())
+}
+
+/// Starts a remote cell's client (none for other tasks), its output appended
+/// to `client.log` in the run directory.
+fn spawn_client(exp: &Experiment, cell: &Cell) -> anyhow::Result<Option<Child>> {
+    let Some(argv) = exp.client_command(cell) else {
+        return Ok(None);
+    };
+    let Some((program, args)) = argv.split_first() else {
+        bail!("the experiment's client command is empty");
+    };
+    let log = append_to(&cell.dir().join("client.log"))?;
+    let mut cmd = Command::new(program);
+    cmd.args(args)
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log);
+    die_with_parent(&mut cmd);
+    let child = cmd
+        .spawn()
+        .with_context(|| format!("starting the client {}", argv.join(" ")))?;
+    Ok(Some(child))
 }
 
 /// Stops a remote cell's client once its run has ended.
@@ -421,25 +480,7 @@ fn start<'a>(
     let child = cmd
         .spawn()
         .with_context(|| format!("starting {}", exe.display()))?;
-    let client = match exp.client_command(cell) {
-        None => None,
-        Some(argv) => {
-            let Some((program, args)) = argv.split_first() else {
-                bail!("the experiment's client command is empty");
-            };
-            let log = append_to(&dir.join("client.log"))?;
-            let mut cmd = Command::new(program);
-            cmd.args(args)
-                .stdin(Stdio::null())
-                .stdout(log.try_clone()?)
-                .stderr(log);
-            die_with_parent(&mut cmd);
-            Some(
-                cmd.spawn()
-                    .with_context(|| format!("starting the client {}", argv.join(" ")))?,
-            )
-        }
-    };
+    let client = spawn_client(exp, cell)?;
     eprintln!(
         "[ts2c experiment] {} {} (log: {})",
         if *state == CellState::Unfinished && cell.resumable() {
@@ -454,6 +495,8 @@ fn start<'a>(
         cell,
         child,
         client,
+        client_restart_at: None,
+        client_restarts: 0,
         client_failed: false,
         started: Instant::now(),
     })

@@ -4,7 +4,8 @@
 //! its first checkpoint, never reruns a finished one, and its summary is what
 //! `ts2c experiment report` makes of the runs; a changed config is refused;
 //! another experiment sharing its runs takes those of the same config. A
-//! remote cell runs with its client (the Python package) beside it.
+//! remote cell runs with its client (the Python package) beside it, and a
+//! client that crashes mid-episode is started again and goes on.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -274,12 +275,32 @@ fn a_remote_cell_runs_with_its_client_beside_it() {
     };
     let tmp = tempfile::tempdir().unwrap();
     let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/configs");
+    // The first client steps 100 steps into the run's first episode and crashes;
+    // the sweep starts it again, and the session goes on where the server holds it.
+    let flaky = tmp.path().join("flaky_client.py");
+    let marker = tmp.path().join("crashed-once");
+    std::fs::write(
+        &flaky,
+        r#"import os, sys
+marker, rest = sys.argv[1], sys.argv[2:]
+if not os.path.exists(marker):
+    open(marker, "w").close()
+    import gymnasium as gym
+    import ts2c
+    url, run = rest[rest.index("--url") + 1], rest[rest.index("--run") + 1]
+    with ts2c.Session(url, run, "gym") as s:
+        ts2c.run(gym.make("Pendulum-v1"), s, 100, seed=0)
+    os._exit(3)
+os.execv(sys.executable, [sys.executable, "-m", "ts2c", *rest])
+"#,
+    )
+    .unwrap();
     let text = format!(
         r#"
 tasks = ["remote"]
 seeds = [0]
 set = {{ total_steps = 1200, warmup_steps = 300, learning_starts = 200, eval_every = 600, eval_episodes = 1, final_eval_episodes = 1, checkpoint_every = 0, grpc = "127.0.0.1:{port}", sac = {{ hidden = [32], batch_size = 32 }}, ensemble = {{ members = 2, hidden = [32], batch_size = 32 }} }}
-client = "{python} -m ts2c train Pendulum-v1 --url {{url}} --run {{run}} --seed {{seed}}"
+client = "{python} {flaky} {marker} train Pendulum-v1 --url {{url}} --run {{run}} --seed {{seed}}"
 
 [[methods]]
 name = "ts2c"
@@ -287,6 +308,8 @@ config = "{c}/gympendulum-ts2c.toml"
 "#,
         port = free_port(),
         python = Path::new(&python).display(),
+        flaky = flaky.display(),
+        marker = marker.display(),
         c = configs.display()
     );
     let file = tmp.path().join("remote.toml");
@@ -302,6 +325,11 @@ config = "{c}/gympendulum-ts2c.toml"
     let client_log = std::fs::read_to_string(run.join("client.log")).unwrap_or_default();
     assert!(out.status.success(), "{err}\nclient:\n{client_log}");
     assert!(err.contains("one run at a time"), "{err}");
+    assert!(marker.exists(), "the first client ran");
+    assert!(
+        err.contains("failed (exit status: 3); starting it again in 2 s (1 of 3)"),
+        "{err}"
+    );
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run.join("report.json")).unwrap()).unwrap();
     assert!(report["env_steps"].as_u64().unwrap() >= 1200, "{report}");
