@@ -414,17 +414,22 @@ fn spawn_client(exp: &Experiment, cell: &Cell) -> anyhow::Result<Option<Child>> 
     let Some((program, args)) = argv.split_first() else {
         bail!("the experiment's client command is empty");
     };
-    let log = append_to(&cell.dir().join("client.log"))?;
     let mut cmd = Command::new(program);
-    cmd.args(args)
-        .stdin(Stdio::null())
+    cmd.args(args);
+    let child = spawn_logged(cmd, &cell.dir().join("client.log"))
+        .with_context(|| format!("starting the client {}", argv.join(" ")))?;
+    Ok(Some(child))
+}
+
+/// Spawns `cmd` with no input, its output appended to `log`, and SIGTERM
+/// should the sweep die.
+fn spawn_logged(mut cmd: Command, log: &Path) -> anyhow::Result<Child> {
+    let log = append_to(log)?;
+    cmd.stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log);
     die_with_parent(&mut cmd);
-    let child = cmd
-        .spawn()
-        .with_context(|| format!("starting the client {}", argv.join(" ")))?;
-    Ok(Some(child))
+    Ok(cmd.spawn()?)
 }
 
 /// Stops a remote cell's client once its run has ended.
@@ -466,20 +471,14 @@ fn start<'a>(
     }
     let config = cell.write_config()?;
     let log_path = dir.join("train.log");
-    let log = append_to(&log_path)?;
     let mut cmd = Command::new(exe);
     cmd.arg("train")
         .arg("--config")
         .arg(&config)
         .arg("--resume")
-        .env("RAYON_NUM_THREADS", threads.to_string())
-        .stdin(Stdio::null())
-        .stdout(log.try_clone()?)
-        .stderr(log);
-    die_with_parent(&mut cmd);
-    let child = cmd
-        .spawn()
-        .with_context(|| format!("starting {}", exe.display()))?;
+        .env("RAYON_NUM_THREADS", threads.to_string());
+    let child =
+        spawn_logged(cmd, &log_path).with_context(|| format!("starting {}", exe.display()))?;
     let client = spawn_client(exp, cell)?;
     eprintln!(
         "[ts2c experiment] {} {} (log: {})",
