@@ -111,6 +111,10 @@ async fn embedded_pendulum_run_flows_end_to_end() {
                 .unwrap()
                 .starts_with("| teacher |")
     );
+    assert!(
+        report_md.contains("TS2C thresholds after warmup: eps1 "),
+        "{report_md}"
+    );
     for plot in ["test_reward.png", "train_cost.png", "takeover_rate.png"] {
         assert_eq!(
             &std::fs::read(dir.join(plot)).unwrap()[1..4],
@@ -193,4 +197,8 @@ async fn embedded_egpo_run_guards_from_the_first_step_and_counts_takeover_starts
     let report_md =
         std::fs::read_to_string(runs.path().join("pendulum-egpo-ci").join("report.md")).unwrap();
     assert!(report_md.contains("EGPO: "), "{report_md}");
+    assert!(
+        !report_md.contains("TS2C thresholds"),
+        "EGPO's report names no value thresholds: {report_md}"
+    );
 }

@@ -387,8 +387,7 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
          training cost {cost_w:.1} in warmup and {cost_a:.1} after, {pen} transitions marked \
          takeover(s') for an intervention of the rule at s' and penalised by lambda = {lambda} \
          ({iv} interventions after warmup; warmup steps are not interventions and carry no penalty).\n\n\
-         Decisions ({decided} env steps): {branches}; TS2C thresholds after warmup: eps1 {eps1:.4}, \
-         eps2 {eps2:.4} ({thresholds}).{egpo}{human}\n\n\
+         Decisions ({decided} env steps): {branches}{thresholds}.{egpo}{human}\n\n\
          Per-evaluation metrics: `metrics.csv` (plots: `test_reward.png`, `train_cost.png`, \
          `takeover_rate.png`; its `episode_takeover_rate` is the mean per-episode share over \
          the last 20 episodes, warmup included); resolved config: `config.toml`; \
@@ -409,15 +408,22 @@ pub fn write_report(dir: &Path, cfg: &TrainConfig, r: &RunReport) -> Result<()> 
         pen = r.penalised_transitions,
         lambda = cfg.sac.intervention_penalty,
         iv = r.decisions.interventions(),
-        eps1 = r.eps1,
-        eps2 = r.eps2,
-        thresholds = if cfg.calibration.takeover_rate > 0.0 {
-            format!(
-                "calibrated to intervene on {:.0}% of the last warmup states",
-                100.0 * cfg.calibration.takeover_rate
-            )
-        } else {
-            "as configured".to_string()
+        // The value thresholds mean something only to TS2C's rule.
+        thresholds = match cfg.rule {
+            ts2c_core::RuleConfig::Ts2c { .. } => format!(
+                "; TS2C thresholds after warmup: eps1 {:.4}, eps2 {:.4} ({})",
+                r.eps1,
+                r.eps2,
+                if cfg.calibration.takeover_rate > 0.0 {
+                    format!(
+                        "calibrated to intervene on {:.0}% of the last warmup states",
+                        100.0 * cfg.calibration.takeover_rate
+                    )
+                } else {
+                    "as configured".to_string()
+                }
+            ),
+            _ => String::new(),
         },
         egpo = match &cfg.sac.egpo {
             Some(e) => format!(
