@@ -9,6 +9,7 @@ import signal
 import subprocess
 import textwrap
 import time
+from concurrent import futures
 
 import grpc
 import gymnasium as gym
@@ -169,8 +170,8 @@ def test_local_inference_equals_the_servers_to_1e_5(server):
     local.close()
 
 
-class _LateOnceEnv(pb_grpc.EnvServicer):
-    """An Env peer that refuses the first tick it sees as a ts2c server does when
+class _LateEnv(pb_grpc.EnvServicer):
+    """An Env peer that refuses its first ``late`` ticks as a ts2c server does when
     its arbiter answers too late (DEADLINE_EXCEEDED, the tick not applied), then
     answers: it records every stream's requests."""
 
@@ -196,8 +197,6 @@ class _LateOnceEnv(pb_grpc.EnvServicer):
 
 
 def _serve(servicer):
-    from concurrent import futures
-
     srv = grpc.server(futures.ThreadPoolExecutor(max_workers=2))
     pb_grpc.add_EnvServicer_to_server(servicer, srv)
     port = srv.add_insecure_port("127.0.0.1:0")
@@ -206,7 +205,7 @@ def _serve(servicer):
 
 
 def test_a_tick_refused_for_a_late_decision_is_sent_again_on_a_reopened_stream():
-    env = _LateOnceEnv(late=1)
+    env = _LateEnv(late=1)
     srv, url = _serve(env)
     try:
         with ts2c.Session(url, "run", "late", reconnects=2) as s:
@@ -222,7 +221,7 @@ def test_a_tick_refused_for_a_late_decision_is_sent_again_on_a_reopened_stream()
 
 
 def test_decisions_late_beyond_the_retries_raise_deadline_exceeded():
-    env = _LateOnceEnv(late=10)
+    env = _LateEnv(late=10)
     srv, url = _serve(env)
     try:
         with ts2c.Session(url, "run", "late", reconnects=2) as s:

@@ -6,9 +6,9 @@ One :class:`Session` is one named session of a run. It survives lost
 connections and late decisions: on a broken stream, or a tick the server
 refused because its arbiter answered too late, it reopens the session under
 the same name and sends its last tick again, which the server answers
-unchanged and never stores twice. A refused request raises a :class:`~ts2c.errors.Ts2cError`
-with the server's status and message; the next call reopens the session and
-goes on.
+unchanged and never stores twice. A refused request raises a
+:class:`~ts2c.errors.Ts2cError` with the server's status and message; the
+next call reopens the session and goes on.
 """
 
 from __future__ import annotations
