@@ -196,19 +196,28 @@ def test_a_watched_episode_is_recorded_and_replays_in_the_same_view(browser, tmp
 
 
 def test_an_episode_watched_when_the_run_ends_is_kept(browser, tmp_path):
-    # 1300 steps of 200-step episodes: the run ends 100 steps into its seventh.
-    server, url = web_server(tmp_path, "web-end", {"total_steps": 1300})
+    # 3100 steps of 200-step episodes: the run ends 100 steps into its sixteenth
+    # (episode 15). The run does not wait for the page, which may join a few
+    # episodes in (CI once saw it join in episode 5): what is checked is relative to
+    # the first episode recorded.
+    server, url = web_server(tmp_path, "web-end", {"total_steps": 3100})
     try:
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         page.goto(url)
         page.wait_for_function("Number(document.querySelector('#live').dataset.frames || 0) > 5", timeout=30_000)
         assert server.proc.wait(timeout=120) == 0, server.output()
         folder = tmp_path / "web-end" / "recordings"
-        headers = [json.loads(f.read_text().splitlines()[0]) for f in folder.glob("*.jsonl")]
-        last = max(headers, key=lambda h: h["episode"])
-        assert last["episode"] == 6 and not last["complete"], headers
+        headers = sorted(
+            (json.loads(f.read_text().splitlines()[0]) for f in folder.glob("*.jsonl")), key=lambda h: h["episode"]
+        )
+        first, last = headers[0], headers[-1]
+        assert last["episode"] == 15 and not last["complete"], headers
+        assert first["episode"] <= 13, f"the page joined in episode {first['episode']}: too late to see a whole one"
         assert last["scenes"] > 10 and last["first_step"] == 0, last
-        assert any(h["complete"] for h in headers), "the whole episodes before it are kept too"
+        # Every episode between the one joined and the last is there, whole.
+        between = headers[1:-1]
+        assert [h["episode"] for h in between] == list(range(first["episode"] + 1, 15)), headers
+        assert all(h["complete"] and h["first_step"] == 0 for h in between), between
     finally:
         server.stop()
 
