@@ -310,6 +310,8 @@ async fn teacher_sessions_apply_the_teachers_action_and_every_answer_carries_the
         teacher_episodes: 2,
         final_eval: true,
         run_finished: false,
+        episodes_in: 2,
+        teacher_episodes_in: 1,
     };
     s.set_eval(due);
     let o = open("eval-teacher", 1, EnvMode::Teacher);

@@ -26,6 +26,11 @@ SMALL = {
 }
 
 
+def python(*args: str) -> subprocess.CompletedProcess:
+    """This Python run with ``args`` to its end (five minutes at most), its output kept."""
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=300)
+
+
 def rows(run_dir) -> list[dict]:
     with open(run_dir / "metrics.csv") as f:
         return list(csv.DictReader(f))
@@ -35,12 +40,7 @@ def test_a_gymnasium_pendulum_trains_a_remote_run_and_runs_its_evaluations(tmp_p
     server = Server(tmp_path, "py-remote", SMALL, config=CONFIG)
     try:
         # The package's command line: `python -m ts2c train ENV --url --run`.
-        client = subprocess.run(
-            [sys.executable, "-m", "ts2c", "train", "Pendulum-v1", "--url", server.url, "--run", server.run_id],
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
+        client = python("-m", "ts2c", "train", "Pendulum-v1", "--url", server.url, "--run", server.run_id)
         assert client.returncode == 0, client.stderr
         done = json.loads(client.stdout.strip().splitlines()[-1])
         assert done["finished"], done
@@ -90,12 +90,7 @@ def test_a_client_killed_mid_episode_and_started_again_loses_and_duplicates_noth
             time.sleep(0.05)
         first.send_signal(signal.SIGKILL)
         first.wait()
-        again = subprocess.run(
-            [sys.executable, "-c", CLIENT, server.url, server.run_id, "none"],
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
+        again = python("-c", CLIENT, server.url, server.run_id, "none")
         assert again.returncode == 0, again.stderr
         seen = json.loads(again.stdout.strip().splitlines()[-1])
         assert server.wait(120) == 0, server.output()
@@ -107,3 +102,52 @@ def test_a_client_killed_mid_episode_and_started_again_loses_and_duplicates_noth
     # stored each of their steps once.
     assert seen["opened_at"] > 700, seen
     assert report["env_steps"] == seen["last_tick"] - 2, (report["env_steps"], seen)
+
+
+EVAL_CRASH_CLIENT = """
+import json, os, sys
+import gymnasium as gym
+import ts2c
+url, run_id, crash = sys.argv[1], sys.argv[2], sys.argv[3] == "crash"
+
+class SeedReward(gym.Wrapper):
+    # Every step's reward is the episode's seed less 1_000_000, whatever the
+    # action: a test episode's return names its seed.
+    def reset(self, *, seed=None, options=None):
+        self.offset = 0.0 if seed is None else float(seed - 1_000_000)
+        self.steps = 0
+        if crash and seed == 1_000_001:
+            self.dies = True
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        self.steps += 1
+        if getattr(self, "dies", False) and self.steps == 5:
+            os._exit(3)  # in the middle of the evaluation's second episode
+        obs, _, terminated, truncated, info = self.env.step(action)
+        return obs, self.offset, terminated, truncated, info
+
+eval_env = SeedReward(gym.make("Pendulum-v1", max_episode_steps=20))
+done = ts2c.train(gym.make("Pendulum-v1"), url, run_id, name="evalcrash", eval_env=eval_env)
+print(json.dumps({"evaluations": done.evaluations, "finished": done.finished}), flush=True)
+"""
+
+
+def test_a_client_restarted_in_the_middle_of_an_evaluation_runs_only_its_rest(tmp_path):
+    # Two test episodes an evaluation, three at the end (and three of the teacher).
+    server = Server(tmp_path, "py-remote-evalcrash", {**SMALL, "total_steps": 1500}, config=CONFIG)
+    try:
+        first = python("-c", EVAL_CRASH_CLIENT, server.url, server.run_id, "crash")
+        assert first.returncode == 3, (first.returncode, first.stderr)
+        again = python("-c", EVAL_CRASH_CLIENT, server.url, server.run_id, "no")
+        assert again.returncode == 0, again.stderr
+        assert json.loads(again.stdout.strip().splitlines()[-1])["finished"]
+        assert server.wait(120) == 0, server.output()
+    finally:
+        server.stop()
+    # Episode k returns 20 k (20 steps of reward k): the evaluation the first client
+    # died in counts seeds 0 (that client's) and 1 (the second's), not seed 0 twice.
+    got = rows(server.run_dir)
+    assert [round(float(r["test_reward"]), 6) for r in got] == [10.0, 20.0], got
+    report = json.loads((server.run_dir / "report.json").read_text())
+    assert report["teacher"]["reward"] == 20.0, report["teacher"]

@@ -429,8 +429,12 @@ impl EnvSession {
                 EnvReport::Reset { .. } => {
                     // An action given and never applied has no outcome to store.
                     self.acting[i] = None;
-                    out.episodes
-                        .extend(self.streams.cut(i, &mut out.transitions));
+                    let cut = self.streams.cut(i, &mut out.transitions);
+                    // A test episode cut short is no score (a client restarted in an
+                    // evaluation resets its env mid-episode): only whole ones count.
+                    if self.mode.trains() {
+                        out.episodes.extend(cut);
+                    }
                 }
                 EnvReport::Step {
                     next_obs,
@@ -751,5 +755,10 @@ mod tests {
         let (_, out) = run(&mut s, tick(3, vec![step(0, [1.0, 0.0], true)])).unwrap();
         assert!(out.transitions.is_empty());
         assert_eq!((out.episodes[0].length, out.episodes[0].reward), (2, 2.0));
+        // An episode cut by a reset (a client restarted mid-evaluation) is no score.
+        run(&mut s, tick(4, vec![reset(0, &[1.0, 0.0])])).unwrap();
+        run(&mut s, tick(5, vec![step(0, [1.0, 0.0], false)])).unwrap();
+        let (_, out) = run(&mut s, tick(6, vec![reset(0, &[1.0, 0.0])])).unwrap();
+        assert!(out.episodes.is_empty(), "{:?}", out.episodes);
     }
 }

@@ -144,6 +144,17 @@ impl PendingEval {
         self.student.len() >= self.due.episodes as usize
             && self.teacher.len() >= self.due.teacher_episodes as usize
     }
+
+    /// What the clients are asked: the evaluation with the episodes counted so
+    /// far, so that a client restarted in its middle runs only the rest.
+    fn asked(&self) -> EvalDue {
+        let counted = |episodes: &[EpisodeStats]| u32::try_from(episodes.len()).unwrap_or(u32::MAX);
+        EvalDue {
+            episodes_in: counted(&self.student),
+            teacher_episodes_in: counted(&self.teacher),
+            ..self.due
+        }
+    }
 }
 
 /// How often a pending evaluation is asked for again (for env hosts that
@@ -230,12 +241,17 @@ impl<'a> Recorder<'a> {
                 () = tokio::time::sleep(Duration::from_millis(200)), if self.finished_at.is_some() => {}
                 sample = self.metrics.recv_async() => {
                     let Ok(sample) = sample else { break };
-                    match decode::<pb::Metrics>(&sample, "Metrics") {
+                    let counted = match decode::<pb::Metrics>(&sample, "Metrics") {
                         Ok(m) => self.note(&m),
-                        Err(e) => tracing::warn!(error = %e, "ignoring a metrics sample"),
-                    }
+                        Err(e) => {
+                            tracing::warn!(error = %e, "ignoring a metrics sample");
+                            false
+                        }
+                    };
                     if self.pending.as_ref().is_some_and(PendingEval::complete) {
                         self.complete_remote_eval(start, progress).await?;
+                    } else if counted {
+                        self.ask_pending_eval().await?;
                     }
                 }
                 sample = self.status.recv_async() => {
@@ -253,8 +269,9 @@ impl<'a> Recorder<'a> {
         Ok(())
     }
 
-    /// Takes note of one metrics message (episodes and worker counters).
-    fn note(&mut self, m: &pb::Metrics) {
+    /// Takes note of one metrics message (episodes and worker counters); true
+    /// when it was a test episode counted for the pending evaluation.
+    fn note(&mut self, m: &pb::Metrics) -> bool {
         match m.kind.as_str() {
             wire::metrics::KIND_EPISODE => self.episodes.push(wire::metrics::episode_stats(m)),
             wire::metrics::KIND_TEST_EPISODE => {
@@ -268,6 +285,7 @@ impl<'a> Recorder<'a> {
                         };
                         if got.len() < wanted as usize {
                             got.push(e);
+                            return true;
                         }
                     }
                     _ => tracing::debug!(step = m.step, "a test episode for no pending evaluation"),
@@ -281,6 +299,17 @@ impl<'a> Recorder<'a> {
             }
             _ => {}
         }
+        false
+    }
+
+    /// Asks the clients for the pending evaluation, with the episodes counted so far.
+    async fn ask_pending_eval(&mut self) -> Result<()> {
+        if let Some(p) = &mut self.pending {
+            p.asked_at = Instant::now();
+            let msg = wire::env::eval_due(&p.asked());
+            publish(self.session, &self.keys.eval(), &msg).await?;
+        }
+        Ok(())
     }
 
     /// Shows progress; evaluates every `eval_every` steps and once with the final policy.
@@ -341,7 +370,7 @@ impl<'a> Recorder<'a> {
                 episodes: episodes.clamp(1, u64::from(u32::MAX)) as u32,
                 teacher_episodes: if final_eval { episodes as u32 } else { 0 },
                 final_eval,
-                run_finished: false,
+                ..EvalDue::default()
             };
             progress(Progress::Line(&format!(
                 "step {}: waiting for {} test episodes{} from the remote envs",
@@ -361,12 +390,12 @@ impl<'a> Recorder<'a> {
                 asked_at: Instant::now() - EVAL_REPEAT,
             });
         }
-        if let Some(p) = &mut self.pending
-            && p.asked_at.elapsed() >= EVAL_REPEAT
+        if self
+            .pending
+            .as_ref()
+            .is_some_and(|p| p.asked_at.elapsed() >= EVAL_REPEAT)
         {
-            p.asked_at = Instant::now();
-            let msg = wire::env::eval_due(&p.due);
-            publish(self.session, &self.keys.eval(), &msg).await?;
+            self.ask_pending_eval().await?;
         }
         self.last = stats;
         Ok(())

@@ -87,6 +87,10 @@ pub struct EvalDue {
     pub final_eval: bool,
     /// The run is finished and its report written.
     pub run_finished: bool,
+    /// Test episodes of the student counted so far: a restarted client runs the rest.
+    pub episodes_in: u32,
+    /// Test episodes of the teacher counted so far.
+    pub teacher_episodes_in: u32,
 }
 
 /// A tick's output on its way to the learner and the recorder: the sessions

@@ -98,6 +98,8 @@ pub fn eval_due(d: &EvalDue) -> pb::EvalDue {
         teacher_episodes: d.teacher_episodes,
         final_eval: d.final_eval,
         run_finished: d.run_finished,
+        episodes_in: d.episodes_in,
+        teacher_episodes_in: d.teacher_episodes_in,
     }
 }
 
@@ -109,6 +111,8 @@ pub fn read_eval_due(d: &pb::EvalDue) -> EvalDue {
         teacher_episodes: d.teacher_episodes,
         final_eval: d.final_eval,
         run_finished: d.run_finished,
+        episodes_in: d.episodes_in,
+        teacher_episodes_in: d.teacher_episodes_in,
     }
 }
 

@@ -220,13 +220,23 @@ def evaluate(
     credentials: Credentials | None = None,
 ) -> None:
     """Runs the evaluation ``due`` asks for on ``eval_env``: the student's test
-    episodes in session ``<name>-test``, then the teacher's in ``<name>-teacher``."""
-    if due.episodes:
+    episodes in session ``<name>-test``, then the teacher's in ``<name>-teacher``;
+    episode ``k`` seeded ``seed + k``. Those the run has counted already (this
+    client was restarted in the middle of it) are not run again: the rest start
+    at the seed after them."""
+
+    def rest(wanted: int, counted: int) -> tuple[int, int | None]:
+        done = min(counted, wanted)
+        return wanted - done, None if seed is None else seed + done
+
+    n, first = rest(due.episodes, due.episodes_in)
+    if n:
         with Session(url, run_id, f"{name}-test", mode="test", credentials=credentials) as s:
-            episodes(eval_env, s, due.episodes, seed=seed, cost_key=cost_key)
-    if due.teacher_episodes:
+            episodes(eval_env, s, n, seed=first, cost_key=cost_key)
+    n, first = rest(due.teacher_episodes, due.teacher_episodes_in)
+    if n:
         with Session(url, run_id, f"{name}-teacher", mode="teacher", credentials=credentials) as s:
-            episodes(eval_env, s, due.teacher_episodes, seed=seed, cost_key=cost_key, teacher=teacher)
+            episodes(eval_env, s, n, seed=first, cost_key=cost_key, teacher=teacher)
 
 
 def _eval_env_of(env):

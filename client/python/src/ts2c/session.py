@@ -53,10 +53,22 @@ class EvalDue:
     final_eval: bool = False
     #: The run is finished and its report written.
     run_finished: bool = False
+    #: The student's and the teacher's test episodes counted so far: a client
+    #: restarted in the middle of the evaluation runs only the rest.
+    episodes_in: int = 0
+    teacher_episodes_in: int = 0
 
     @staticmethod
     def from_pb(d: pb.EvalDue) -> "EvalDue":
-        return EvalDue(d.step, d.episodes, d.teacher_episodes, d.final_eval, d.run_finished)
+        return EvalDue(
+            d.step,
+            d.episodes,
+            d.teacher_episodes,
+            d.final_eval,
+            d.run_finished,
+            d.episodes_in,
+            d.teacher_episodes_in,
+        )
 
 
 @dataclass

@@ -354,18 +354,22 @@ class EnvOpen(_message.Message):
     def __init__(self, run_id: _Optional[str] = ..., session: _Optional[str] = ..., num_envs: _Optional[int] = ..., mode: _Optional[_Union[EnvMode, str]] = ...) -> None: ...
 
 class EvalDue(_message.Message):
-    __slots__ = ("step", "episodes", "teacher_episodes", "final_eval", "run_finished")
+    __slots__ = ("step", "episodes", "teacher_episodes", "final_eval", "run_finished", "episodes_in", "teacher_episodes_in")
     STEP_FIELD_NUMBER: _ClassVar[int]
     EPISODES_FIELD_NUMBER: _ClassVar[int]
     TEACHER_EPISODES_FIELD_NUMBER: _ClassVar[int]
     FINAL_EVAL_FIELD_NUMBER: _ClassVar[int]
     RUN_FINISHED_FIELD_NUMBER: _ClassVar[int]
+    EPISODES_IN_FIELD_NUMBER: _ClassVar[int]
+    TEACHER_EPISODES_IN_FIELD_NUMBER: _ClassVar[int]
     step: int
     episodes: int
     teacher_episodes: int
     final_eval: bool
     run_finished: bool
-    def __init__(self, step: _Optional[int] = ..., episodes: _Optional[int] = ..., teacher_episodes: _Optional[int] = ..., final_eval: _Optional[bool] = ..., run_finished: _Optional[bool] = ...) -> None: ...
+    episodes_in: int
+    teacher_episodes_in: int
+    def __init__(self, step: _Optional[int] = ..., episodes: _Optional[int] = ..., teacher_episodes: _Optional[int] = ..., final_eval: _Optional[bool] = ..., run_finished: _Optional[bool] = ..., episodes_in: _Optional[int] = ..., teacher_episodes_in: _Optional[int] = ...) -> None: ...
 
 class EnvReport(_message.Message):
     __slots__ = ("env_id", "reset", "obs", "reward", "cost", "terminated", "truncated", "reset_obs", "teacher_action")
