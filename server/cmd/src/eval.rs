@@ -3,6 +3,7 @@
 use std::ops::Range;
 use std::path::PathBuf;
 
+use crate::out::say;
 use anyhow::{Context, bail};
 use clap::Args;
 use ts2c_core::SquashedGaussian;
@@ -63,9 +64,9 @@ pub(crate) fn run(args: &EvalArgs) -> anyhow::Result<()> {
     };
     let summary = evaluate::evaluate(args.env, &actor, seeds, args.horizon)?;
     if args.json {
-        println!("{}", serde_json::to_string(&summary)?);
+        say!("{}", serde_json::to_string(&summary)?);
     } else {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
+        say!("{}", serde_json::to_string_pretty(&summary)?);
     }
     Ok(())
 }

@@ -16,6 +16,7 @@ use ts2c_server::experiment::{Cell, CellState, Experiment};
 use ts2c_server::run::report;
 
 use crate::cli;
+use crate::out::say;
 
 /// Arguments of `ts2c experiment`.
 #[derive(Args)]
@@ -81,7 +82,7 @@ fn experiment_file(path: &Path) -> anyhow::Result<PathBuf> {
 fn report_only(path: &Path) -> anyhow::Result<()> {
     let exp = Experiment::load(&experiment_file(path)?)?;
     for f in exp.write_summary().context("writing the summary")? {
-        println!("{}", f.display());
+        say!("{}", f.display());
     }
     Ok(())
 }
@@ -205,7 +206,7 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
                 },
                 Err(e) => format!("refused: {e}"),
             };
-            println!("{}  {state}", cell.name);
+            say!("{}  {state}", cell.name);
         }
         return Ok(());
     }

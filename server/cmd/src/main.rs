@@ -8,6 +8,7 @@ mod bench;
 mod cli;
 mod eval;
 mod experiment;
+mod out;
 mod render;
 mod roles;
 mod teacher;
@@ -65,7 +66,7 @@ fn run() -> anyhow::Result<ExitCode> {
         .with_writer(std::io::stderr)
         .init();
     match cli.command {
-        Command::Config(args) => print!("{}", toml::to_string_pretty(&args.load()?)?),
+        Command::Config(args) => out::say!("{}", toml::to_string_pretty(&args.load()?)?.trim_end()),
         Command::Bench(args) => bench::run(&args)?,
         Command::Eval(args) => eval::run(&args)?,
         Command::Render(args) => render::run(&args)?,

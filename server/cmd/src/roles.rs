@@ -14,6 +14,7 @@ use ts2c_server::run::{Progress, recorder, remote_envs};
 use ts2c_server::stop::stop_signal;
 
 use crate::cli::{self, ConfigArgs};
+use crate::out::say;
 
 /// What every role process takes: the run config and its zenoh endpoints.
 #[derive(Args)]
@@ -451,7 +452,7 @@ pub(crate) fn learner(args: &LearnerArgs) -> anyhow::Result<()> {
         match recorded {
             Some(report) => {
                 let report = report.context("recorder")?;
-                println!("{}", serde_json::to_string(&report)?);
+                say!("{}", serde_json::to_string(&report)?);
                 eprintln!("[ts2c learner] report: {}", report.dir.join("report.md").display());
             }
             None => eprintln!(
@@ -515,7 +516,7 @@ pub(crate) fn worker(args: &WorkerArgs) -> anyhow::Result<()> {
         stop_metrics.stop();
         let _ = session.close().await;
         match done {
-            Some(c) => println!("{}", serde_json::to_string(&c)?),
+            Some(c) => say!("{}", serde_json::to_string(&c)?),
             None => eprintln!("[ts2c worker] stopped"),
         }
         anyhow::Ok(())

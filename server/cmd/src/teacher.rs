@@ -5,6 +5,7 @@
 
 use std::path::PathBuf;
 
+use crate::out::say;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use ts2c_client::ExternalTeacher;
@@ -228,6 +229,6 @@ fn print_json(report: &impl serde::Serialize, one_line: bool) -> anyhow::Result<
     } else {
         serde_json::to_string_pretty(report)?
     };
-    println!("{text}");
+    say!("{text}");
     Ok(())
 }

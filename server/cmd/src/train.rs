@@ -6,6 +6,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use ts2c_server::run::{self, Progress};
 
 use crate::cli::{self, ConfigArgs};
+use crate::out::say;
 
 /// Arguments of `ts2c train`.
 #[derive(Args)]
@@ -53,7 +54,7 @@ pub(crate) fn run(args: &TrainArgs) -> anyhow::Result<()> {
         }))
         .context("training")?;
     bar.finish_and_clear();
-    println!("{}", serde_json::to_string(&report)?);
+    say!("{}", serde_json::to_string(&report)?);
     eprintln!("[ts2c] report: {}", report.dir.join("report.md").display());
     Ok(())
 }

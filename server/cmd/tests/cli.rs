@@ -289,6 +289,29 @@ fn bench_prints_the_contract_fields() {
 }
 
 #[test]
+fn a_reader_that_closed_stdout_ends_no_command_in_a_panic() {
+    // `ts2c bench sim --json | head -0`: the pipe's reader is gone before the first line.
+    for args in [
+        &["bench", "sim", "--json", "--seconds", "0.01"][..],
+        &["config"][..],
+    ] {
+        let (reader, writer) = std::io::pipe().expect("a pipe");
+        drop(reader);
+        let out = Command::new(env!("CARGO_BIN_EXE_ts2c"))
+            .args(args)
+            .stdout(writer)
+            .output()
+            .expect("run ts2c");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            out.status.success() && !stderr.contains("panicked"),
+            "ts2c {args:?}: {:?}\n{stderr}",
+            out.status
+        );
+    }
+}
+
+#[test]
 fn bench_load_prints_its_contract_fields() {
     let load = json_lines(&ts2c(&[
         "bench",

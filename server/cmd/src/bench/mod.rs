@@ -5,6 +5,7 @@
 
 use std::time::{Duration, Instant};
 
+use crate::out::say;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use serde::Serialize;
@@ -77,11 +78,14 @@ pub(crate) fn run(args: &BenchArgs) -> anyhow::Result<()> {
 fn print_figures(figures: &[Figure], json: bool) -> anyhow::Result<()> {
     for f in figures {
         if json {
-            println!("{}", serde_json::to_string(f)?);
+            say!("{}", serde_json::to_string(f)?);
         } else {
-            println!(
+            say!(
                 "{:<28} {:>10.1} {:<10} threads={}",
-                f.bench, f.value, f.unit, f.threads
+                f.bench,
+                f.value,
+                f.unit,
+                f.threads
             );
         }
     }
