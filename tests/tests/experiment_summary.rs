@@ -210,6 +210,21 @@ fn the_summary_of_known_runs_matches_a_hand_computation() {
     );
 }
 
+#[test]
+fn the_summary_of_an_experiment_with_no_finished_run_says_so() {
+    let tmp = tempfile::tempdir().unwrap();
+    let exp = Experiment::load(&write_file(tmp.path(), 900)).unwrap();
+    exp.write_summary().unwrap();
+    let md = std::fs::read_to_string(exp.dir.join("summary.md")).unwrap();
+    let cells = exp.cells.len();
+    assert!(
+        md.contains(&format!(
+            "Finished: 0 of {cells} runs, 0.0 h of wall time in all (0 s per run)"
+        )),
+        "{md}"
+    );
+}
+
 /// Another experiment beside `known.toml` that shares its runs: SAC as there,
 /// and TS2C with the rule teacher but another ensemble size (not the same config).
 fn write_sharing_file(dir: &Path, share: &str) -> PathBuf {

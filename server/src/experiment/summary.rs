@@ -488,7 +488,11 @@ impl Experiment {
         }
         let cells: usize = groups.iter().map(|g| g.cells).sum();
         let finished: Vec<&SeedRun> = groups.iter().flat_map(|g| &g.runs).collect();
-        let wall: f64 = finished.iter().map(|r| r.report.wall_s).sum();
+        // A fold from 0.0, not `sum()`: an empty float sum is -0.0, printed "-0.0 h".
+        let wall = finished
+            .iter()
+            .map(|r| r.report.wall_s)
+            .fold(0.0, |a, b| a + b);
         if !self.file.budget.is_empty() {
             let _ = writeln!(md, "Budget: {}\n", self.file.budget.trim());
         }
