@@ -61,9 +61,34 @@ pub struct ExternalTeacherConfig {
     pub fallback: Option<Vec<f32>>,
 }
 
+/// Where a decision goes: a callback run on the arbiter thread, or a caller
+/// waiting on a oneshot, which may have given up (timed out) before its turn.
+enum Reply {
+    Call(ReplyFn),
+    Waiting(oneshot::Sender<Result<DecideOutcome>>),
+}
+
+impl Reply {
+    /// Its caller stopped waiting: the decision would go nowhere, and making it
+    /// would count a state twice when the caller asks again (a tick refused as
+    /// late is sent again), so it is not made.
+    fn abandoned(&self) -> bool {
+        matches!(self, Self::Waiting(tx) if tx.is_closed())
+    }
+
+    fn send(self, outcome: Result<DecideOutcome>) {
+        match self {
+            Self::Call(f) => f(outcome),
+            Self::Waiting(tx) => {
+                let _ = tx.send(outcome);
+            }
+        }
+    }
+}
+
 /// Requests the arbiter thread serves.
 enum Job {
-    Decide(Box<DecideQuery>, ReplyFn, Lane),
+    Decide(Box<DecideQuery>, Reply, Lane),
     Observe(Vec<OwnedTransition>),
     Checkpoint(PathBuf, oneshot::Sender<Result<()>>),
     Counters(oneshot::Sender<ArbiterCounters>),
@@ -265,7 +290,8 @@ impl ArbiterHandle {
             }
             return;
         }
-        let refused = match self.tx.try_send(Job::Decide(Box::new(q), reply, Lane::Run)) {
+        let job = Job::Decide(Box::new(q), Reply::Call(reply), Lane::Run);
+        let refused = match self.tx.try_send(job) {
             Ok(()) => return,
             Err(mpsc::error::TrySendError::Full(job)) => (
                 job,
@@ -278,7 +304,7 @@ impl ArbiterHandle {
             }
         };
         if let (Job::Decide(_, reply, _), e) = refused {
-            reply(Err(e));
+            reply.send(Err(e));
         }
     }
 
@@ -330,10 +356,8 @@ impl ArbiterHandle {
             self.take_answer(&mut q, answer, cfg);
         }
         let (tx, rx) = oneshot::channel();
-        let reply: ReplyFn = Box::new(move |r| {
-            let _ = tx.send(r);
-        });
-        self.call(Job::Decide(Box::new(q), reply, lane), rx).await?
+        self.call(Job::Decide(Box::new(q), Reply::Waiting(tx), lane), rx)
+            .await?
     }
 }
 
@@ -422,6 +446,9 @@ fn serve(mut arbiter: Arbiter, mut rx: mpsc::Receiver<Job>, run: &str, learning:
     let mut outside = VecDeque::with_capacity(OUTSIDE_SHARE);
     while let Some(job) = next_job(&mut rx, &mut outside) {
         match job {
+            Job::Decide(q, reply, _) if reply.abandoned() => {
+                tracing::debug!(run = %run, items = q.batch, "a decision whose caller gave up is not made");
+            }
             Job::Decide(q, reply, lane) => {
                 let span = tracing::debug_span!("decide", run = %run, items = q.batch, outside = lane == Lane::Outside);
                 let _enter = span.enter();
@@ -432,7 +459,7 @@ fn serve(mut arbiter: Arbiter, mut rx: mpsc::Receiver<Job>, run: &str, learning:
                     ensemble_updates: arbiter.counters().ensemble_updates,
                     thresholds: arbiter.thresholds(),
                 });
-                reply(outcome);
+                reply.send(outcome);
             }
             Job::Checkpoint(dir, reply) => {
                 let _ = reply.send(arbiter.save(&dir));
@@ -449,5 +476,59 @@ fn serve(mut arbiter: Arbiter, mut rx: mpsc::Receiver<Job>, run: &str, learning:
             }
         }
         learning.store(arbiter.ensemble_learning(), Ordering::Relaxed);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::roles::arbiter::ArbiterConfig;
+
+    fn query() -> DecideQuery {
+        DecideQuery {
+            batch: 1,
+            obs: vec![0.1, -0.2, 0.3],
+            student_action: vec![0.5],
+            episode_step: vec![0],
+            teacher_action: Some(vec![-0.5]),
+            env_steps: true,
+            ..DecideQuery::default()
+        }
+    }
+
+    #[test]
+    fn a_decision_whose_caller_gave_up_is_not_made() {
+        let arbiter = Arbiter::new(
+            ArbiterConfig {
+                run_id: "gone".into(),
+                obs_dim: 3,
+                act_dim: 1,
+                warmup_steps: 100,
+                ..ArbiterConfig::default()
+            },
+            None,
+        )
+        .unwrap();
+        let (jobs, queue) = mpsc::channel(8);
+        // The first caller timed out (its receiver is gone); the second waits.
+        let (gone, _) = oneshot::channel();
+        let (waiting, answer) = oneshot::channel();
+        let (counters_tx, counters) = oneshot::channel();
+        for job in [
+            Job::Decide(Box::new(query()), Reply::Waiting(gone), Lane::Run),
+            Job::Decide(Box::new(query()), Reply::Waiting(waiting), Lane::Run),
+            Job::Counters(counters_tx),
+        ] {
+            assert!(jobs.try_send(job).is_ok());
+        }
+        drop(jobs);
+        serve(arbiter, queue, "gone", &AtomicBool::new(true));
+        assert!(answer.blocking_recv().unwrap().is_ok());
+        let c = counters.blocking_recv().unwrap();
+        assert_eq!(
+            (c.decided, c.env_steps),
+            (1, 1),
+            "the abandoned state is not counted"
+        );
     }
 }
