@@ -26,7 +26,7 @@ SMALL = {
 }
 
 
-def python(*args: str) -> subprocess.CompletedProcess:
+def run_python(*args: str) -> subprocess.CompletedProcess:
     """This Python run with ``args`` to its end (five minutes at most), its output kept."""
     return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=300)
 
@@ -40,7 +40,7 @@ def test_a_gymnasium_pendulum_trains_a_remote_run_and_runs_its_evaluations(tmp_p
     server = Server(tmp_path, "py-remote", SMALL, config=CONFIG)
     try:
         # The package's command line: `python -m ts2c train ENV --url --run`.
-        client = python("-m", "ts2c", "train", "Pendulum-v1", "--url", server.url, "--run", server.run_id)
+        client = run_python("-m", "ts2c", "train", "Pendulum-v1", "--url", server.url, "--run", server.run_id)
         assert client.returncode == 0, client.stderr
         done = json.loads(client.stdout.strip().splitlines()[-1])
         assert done["finished"], done
@@ -90,7 +90,7 @@ def test_a_client_killed_mid_episode_and_started_again_loses_and_duplicates_noth
             time.sleep(0.05)
         first.send_signal(signal.SIGKILL)
         first.wait()
-        again = python("-c", CLIENT, server.url, server.run_id, "none")
+        again = run_python("-c", CLIENT, server.url, server.run_id, "none")
         assert again.returncode == 0, again.stderr
         seen = json.loads(again.stdout.strip().splitlines()[-1])
         assert server.wait(120) == 0, server.output()
@@ -137,9 +137,9 @@ def test_a_client_restarted_in_the_middle_of_an_evaluation_runs_only_its_rest(tm
     # Two test episodes an evaluation, three at the end (and three of the teacher).
     server = Server(tmp_path, "py-remote-evalcrash", {**SMALL, "total_steps": 1500}, config=CONFIG)
     try:
-        first = python("-c", EVAL_CRASH_CLIENT, server.url, server.run_id, "crash")
+        first = run_python("-c", EVAL_CRASH_CLIENT, server.url, server.run_id, "crash")
         assert first.returncode == 3, (first.returncode, first.stderr)
-        again = python("-c", EVAL_CRASH_CLIENT, server.url, server.run_id, "no")
+        again = run_python("-c", EVAL_CRASH_CLIENT, server.url, server.run_id, "no")
         assert again.returncode == 0, again.stderr
         assert json.loads(again.stdout.strip().splitlines()[-1])["finished"]
         assert server.wait(120) == 0, server.output()

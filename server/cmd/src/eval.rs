@@ -3,12 +3,13 @@
 use std::ops::Range;
 use std::path::PathBuf;
 
-use crate::out::say;
 use anyhow::{Context, bail};
 use clap::Args;
 use ts2c_core::SquashedGaussian;
 use ts2c_server::run::Task;
 use ts2c_server::run::evaluate::{self, Actor};
+
+use crate::out::say;
 
 /// Arguments of `ts2c eval`.
 #[derive(Args)]

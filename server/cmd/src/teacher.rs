@@ -5,11 +5,12 @@
 
 use std::path::PathBuf;
 
-use crate::out::say;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use ts2c_client::ExternalTeacher;
 use ts2c_core::{PolicyCache, SquashedGaussian};
+
+use crate::out::say;
 
 /// Arguments of `ts2c teacher`.
 #[derive(Args)]

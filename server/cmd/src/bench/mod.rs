@@ -5,10 +5,11 @@
 
 use std::time::{Duration, Instant};
 
-use crate::out::say;
 use anyhow::Context;
 use clap::{Args, ValueEnum};
 use serde::Serialize;
+
+use crate::out::say;
 
 mod decide;
 mod learn;
