@@ -109,6 +109,7 @@ import json, os, sys
 import gymnasium as gym
 import ts2c
 url, run_id, crash = sys.argv[1], sys.argv[2], sys.argv[3] == "crash"
+name = sys.argv[4] if len(sys.argv) > 4 else "evalcrash"
 
 class SeedReward(gym.Wrapper):
     # Every step's reward is the episode's seed less 1_000_000, whatever the
@@ -128,7 +129,7 @@ class SeedReward(gym.Wrapper):
         return obs, self.offset, terminated, truncated, info
 
 eval_env = SeedReward(gym.make("Pendulum-v1", max_episode_steps=20))
-done = ts2c.train(gym.make("Pendulum-v1"), url, run_id, name="evalcrash", eval_env=eval_env)
+done = ts2c.train(gym.make("Pendulum-v1"), url, run_id, name=name, eval_env=eval_env)
 print(json.dumps({"evaluations": done.evaluations, "finished": done.finished}), flush=True)
 """
 
@@ -147,6 +148,38 @@ def test_a_client_restarted_in_the_middle_of_an_evaluation_runs_only_its_rest(tm
         server.stop()
     # Episode k returns 20 k (20 steps of reward k): the evaluation the first client
     # died in counts seeds 0 (that client's) and 1 (the second's), not seed 0 twice.
+    got = rows(server.run_dir)
+    assert [round(float(r["test_reward"]), 6) for r in got] == [10.0, 20.0], got
+    report = json.loads((server.run_dir / "report.json").read_text())
+    assert report["teacher"]["reward"] == 20.0, report["teacher"]
+
+
+def test_clients_evaluating_side_by_side_run_each_seed_once(tmp_path):
+    # Two clients train one run and run each of its evaluations together: the
+    # server gives them different episodes, so the rows are those of seeds 0..n-1
+    # as from one client (both running from the first seed made them 0.0).
+    server = Server(tmp_path, "py-remote-evalpair", {**SMALL, "total_steps": 1500}, config=CONFIG)
+    clients: list[subprocess.Popen] = []
+    try:
+        clients += [
+            subprocess.Popen(
+                [sys.executable, "-c", EVAL_CRASH_CLIENT, server.url, server.run_id, "no", f"pair{i}"],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for i in range(2)
+        ]
+        for c in clients:
+            out, err = c.communicate(timeout=300)
+            assert c.returncode == 0, err
+            assert json.loads(out.strip().splitlines()[-1])["finished"]
+        assert server.wait(120) == 0, server.output()
+    finally:
+        for c in clients:
+            if c.poll() is None:
+                c.kill()
+        server.stop()
     got = rows(server.run_dir)
     assert [round(float(r["test_reward"]), 6) for r in got] == [10.0, 20.0], got
     report = json.loads((server.run_dir / "report.json").read_text())

@@ -85,11 +85,14 @@ async fn handle(
                 ));
             }
             let (worker_id, last_tick) = sessions.open(&o).await?;
+            let due = sessions.eval();
+            let eval_episode = sessions.eval_episodes(&o, &due);
             *open = Some(o);
             Ok(pb::EnvReply {
                 tick: last_tick,
                 worker_id,
-                eval: Some(crate::wire::env::eval_due(&sessions.eval())),
+                eval: Some(crate::wire::env::eval_due(&due)),
+                eval_episode,
                 ..pb::EnvReply::default()
             })
         }

@@ -12,12 +12,17 @@ use super::report::RunReport;
 use crate::error::{Result, ServiceError};
 use crate::grpc::Services;
 use crate::roles::worker::WorkerCounters;
+use crate::service::EvalDue;
 use crate::zenoh::open_session;
 
 /// How long a worker may take to stop once the run is over.
 const WORKER_STOP_WAIT: Duration = Duration::from_secs(30);
 /// How long the end of a run waits for its web page to write its recordings.
 const WEB_FINISH: Duration = Duration::from_secs(10);
+/// Remote clients are taken to have stopped once none has stepped for this long...
+const CLIENTS_QUIET: Duration = Duration::from_secs(1);
+/// ...and are waited for this long at most once the run is finished.
+const CLIENTS_LINGER: Duration = Duration::from_secs(10);
 
 /// Runs all roles in this process until the learner has `total_steps` and has
 /// trained on them, writing the run directory, or until `shutdown` resolves
@@ -45,11 +50,13 @@ pub async fn train(
     let (stop_all, stop) = crate::stop::stop_signal();
     let arbiter = assembly::start_arbiter(&session, cfg, resume, &stop, &mut progress)?;
     let learner = assembly::start_learner(&session, cfg, resume, &stop, &mut progress)?;
+    let mut env_sessions = None;
     let grpc = match assembly::grpc_address(cfg)? {
         None => None,
         Some(addr) => {
             let env =
                 super::remote_envs::start(&session, cfg, arbiter.handle.clone(), &stop).await?;
+            env_sessions = Some(env.clone());
             let services = Services {
                 learner: Some(learner.handle.clone()),
                 env: Some(env),
@@ -105,6 +112,15 @@ pub async fn train(
             cfg.learner_checkpoint_dir().display()
         ))),
     };
+    // A remote task's clients learn from their next answer that the run is
+    // finished; the ones still stepping it get that answer before the server goes.
+    if let (Some(env), Ok(_)) = (&env_sessions, &recorded) {
+        env.set_eval(EvalDue {
+            run_finished: true,
+            ..EvalDue::default()
+        });
+        env.until_quiet(CLIENTS_QUIET, CLIENTS_LINGER).await;
+    }
     stop_all.stop();
     let learner_task = (!learner_failed).then_some(learner_task);
     let first_error =

@@ -18,11 +18,12 @@ use rand_chacha::ChaCha8Rng;
 use tokio::sync::watch;
 use ts2c_core::{Branch, Decision, PolicyCache, SquashedGaussian};
 
+use super::eval_episodes::EvalEpisodes;
 use super::{ArbiterHandle, DecideOutcome};
 use crate::error::{Result, ServiceError};
 use crate::roles::arbiter::{ArbiterDecision, DecideQuery};
 use crate::roles::env_session::{
-    EnvMode, EnvSession, Planned, Tick, TickAnswer, TickOutput, TickPlan,
+    EnvMode, EnvReport, EnvSession, Planned, Tick, TickAnswer, TickOutput, TickPlan,
 };
 use crate::roles::worker::WorkerCounters;
 
@@ -138,6 +139,9 @@ pub struct TickReply {
     pub worker_id: String,
     /// The evaluation the run waits for.
     pub eval: EvalDue,
+    /// A test or teacher session's envs: the episode of the evaluation each
+    /// runs next, -1 where none is left (empty for a training session).
+    pub eval_episode: Vec<i64>,
 }
 
 /// A session with the way it was opened (read without waiting for its lock).
@@ -178,6 +182,9 @@ struct Inner {
     incarnation: u64,
     publisher: Option<tokio::sync::mpsc::Sender<Publication>>,
     eval: watch::Sender<EvalDue>,
+    eval_episodes: Mutex<EvalEpisodes>,
+    /// When a client last opened a session or sent a tick.
+    last_heard: Mutex<Instant>,
 }
 
 impl EnvSessions {
@@ -215,6 +222,8 @@ impl EnvSessions {
                 incarnation,
                 publisher,
                 eval: watch::Sender::new(EvalDue::default()),
+                eval_episodes: Mutex::new(EvalEpisodes::default()),
+                last_heard: Mutex::new(Instant::now()),
             }),
         })
     }
@@ -231,6 +240,7 @@ impl EnvSessions {
     /// # Errors
     /// As the ticks' session lookup ([`EnvSessions::tick`]).
     pub async fn open(&self, open: &SessionOpen) -> Result<(String, u64)> {
+        self.heard();
         let entry = self.entry(open)?;
         let entry = entry.lock().await;
         Ok((
@@ -247,6 +257,59 @@ impl EnvSessions {
     /// The evaluation the run waits for.
     pub fn eval(&self) -> EvalDue {
         *self.inner.eval.borrow()
+    }
+
+    /// The episodes of the due evaluation the envs of the session `open`
+    /// names run next for `due` (see [`TickReply::eval_episode`]), as an open answers them.
+    pub fn eval_episodes(&self, open: &SessionOpen, due: &EvalDue) -> Vec<i64> {
+        self.assign_episodes(open, due, &[], &[])
+    }
+
+    /// [`EvalEpisodes::assign`] for `open`'s session after a tick.
+    fn assign_episodes(
+        &self,
+        open: &SessionOpen,
+        due: &EvalDue,
+        stepped: &[u32],
+        ended: &[u32],
+    ) -> Vec<i64> {
+        // Assignments are whole under the lock: a panic inside leaves them as they were.
+        let mut episodes = self
+            .inner
+            .eval_episodes
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        episodes.assign(due, open, stepped, ended, Instant::now())
+    }
+
+    /// Waits until no client has opened a session or sent a tick for
+    /// `quiet`, `limit` at most: after a run has finished, so that the clients
+    /// still stepping it are answered that it has (and stop) rather than
+    /// finding the server gone in the middle of a step.
+    pub async fn until_quiet(&self, quiet: Duration, limit: Duration) {
+        let deadline = Instant::now() + limit;
+        loop {
+            let heard = *self
+                .inner
+                .last_heard
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            let now = Instant::now();
+            let quiet_at = heard + quiet;
+            if quiet_at <= now || deadline <= now {
+                return;
+            }
+            tokio::time::sleep(quiet_at.min(deadline) - now).await;
+        }
+    }
+
+    /// Notes that a client was heard from now.
+    fn heard(&self) {
+        *self
+            .inner
+            .last_heard
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner) = Instant::now();
     }
 
     /// The shapes and bounds of the sessions.
@@ -376,6 +439,7 @@ impl EnvSessions {
     /// As [`EnvSession::plan`] and the session lookup; the arbiter's errors
     /// (the tick is not applied and may be sent again).
     pub async fn tick(&self, open: &SessionOpen, tick: Tick) -> Result<TickReply> {
+        self.heard();
         let entry = self.entry(open)?;
         let mut entry = entry.lock().await;
         entry.last_used = Instant::now();
@@ -386,6 +450,7 @@ impl EnvSessions {
             ));
         };
         let eval = self.eval();
+        let (stepped, ended) = stepped_and_ended(&tick);
         let plan = match entry.session.plan(tick)? {
             Planned::Repeat(answer) => {
                 let (policy_version, warmup) = entry.last_answered;
@@ -396,6 +461,7 @@ impl EnvSessions {
                     warmup,
                     worker_id,
                     eval,
+                    eval_episode: self.assign_episodes(open, &eval, &[], &[]),
                 });
             }
             Planned::New(plan) => plan,
@@ -466,6 +532,7 @@ impl EnvSessions {
             warmup,
             worker_id,
             eval,
+            eval_episode: self.assign_episodes(open, &eval, &stepped, &ended),
         })
     }
 
@@ -544,6 +611,26 @@ impl EnvSessions {
             .await?;
         Ok((proposals, outcome))
     }
+}
+
+/// The envs of `tick` that took a step, and those whose episode the step ended.
+fn stepped_and_ended(tick: &Tick) -> (Vec<u32>, Vec<u32>) {
+    let mut stepped = Vec::new();
+    let mut ended = Vec::new();
+    for item in &tick.items {
+        if let EnvReport::Step {
+            terminated,
+            truncated,
+            ..
+        } = &item.report
+        {
+            stepped.push(item.env_id);
+            if *terminated || *truncated {
+                ended.push(item.env_id);
+            }
+        }
+    }
+    (stepped, ended)
 }
 
 /// Decisions of a session that stores nothing: `actions` apply as they are,

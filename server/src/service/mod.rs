@@ -10,6 +10,7 @@
 
 mod arbiter;
 mod env_sessions;
+mod eval_episodes;
 pub(crate) mod journal;
 mod learner;
 pub(crate) mod teacher_link;

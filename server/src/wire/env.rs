@@ -87,6 +87,7 @@ pub fn reply(r: &TickReply) -> pb::EnvReply {
         warmup: r.warmup,
         worker_id: r.worker_id.clone(),
         eval: Some(eval_due(&r.eval)),
+        eval_episode: r.eval_episode.clone(),
     }
 }
 

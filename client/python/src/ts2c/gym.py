@@ -220,23 +220,26 @@ def evaluate(
     credentials: Credentials | None = None,
 ) -> None:
     """Runs the evaluation ``due`` asks for on ``eval_env``: the student's test
-    episodes in session ``<name>-test``, then the teacher's in ``<name>-teacher``;
-    episode ``k`` seeded ``seed + k``. Those the run has counted already (this
-    client was restarted in the middle of it) are not run again: the rest start
-    at the seed after them."""
-
-    def rest(wanted: int, counted: int) -> tuple[int, int | None]:
-        done = min(counted, wanted)
-        return wanted - done, None if seed is None else seed + done
-
-    n, first = rest(due.episodes, due.episodes_in)
-    if n:
-        with Session(url, run_id, f"{name}-test", mode="test", credentials=credentials) as s:
-            episodes(eval_env, s, n, seed=first, cost_key=cost_key)
-    n, first = rest(due.teacher_episodes, due.teacher_episodes_in)
-    if n:
-        with Session(url, run_id, f"{name}-teacher", mode="teacher", credentials=credentials) as s:
-            episodes(eval_env, s, n, seed=first, cost_key=cost_key, teacher=teacher)
+    episodes in session ``<name>-test``, then the teacher's in ``<name>-teacher``,
+    the episodes the server gives this client (``Session.eval_episode``), until
+    it has none left for it; episode ``k`` seeded ``seed + k``. Clients that
+    evaluate side by side are given different episodes, so no seed counts
+    twice; a client restarted in the middle of one runs it again (the
+    restart's reset cut it, and a cut episode is not scored), then the rest."""
+    for mode, wanted in (("test", due.episodes), ("teacher", due.teacher_episodes)):
+        if not wanted:
+            continue
+        with Session(url, run_id, f"{name}-{mode}", mode=mode, credentials=credentials) as s:
+            while s.eval.step == due.step and s.eval_episode and s.eval_episode[0] >= 0:
+                k = s.eval_episode[0]
+                episodes(
+                    eval_env,
+                    s,
+                    1,
+                    seed=None if seed is None else seed + k,
+                    cost_key=cost_key,
+                    teacher=teacher if mode == "teacher" else None,
+                )
 
 
 def _eval_env_of(env):

@@ -53,8 +53,8 @@ class EvalDue:
     final_eval: bool = False
     #: The run is finished and its report written.
     run_finished: bool = False
-    #: The student's and the teacher's test episodes counted so far: a client
-    #: restarted in the middle of the evaluation runs only the rest.
+    #: The student's and the teacher's test episodes counted so far (which
+    #: episode a test session's env runs next is its ``eval_episode``).
     episodes_in: int = 0
     teacher_episodes_in: int = 0
 
@@ -190,6 +190,11 @@ class Session:
         self.warmup = False
         #: The evaluation the run waits for, as of the last answer.
         self.eval = EvalDue()
+        #: A test or teacher session's envs (by env_id): the episode of that
+        #: evaluation each runs next (seed it with the first eval seed plus
+        #: it), -1 where none is left; the server gives clients evaluating
+        #: side by side different ones. Empty in a training session.
+        self.eval_episode: tuple[int, ...] = ()
         self._call(lambda: None)
 
     # -- one env -------------------------------------------------------------
@@ -230,6 +235,7 @@ class Session:
         self.policy_version = reply.policy_version
         self.warmup = reply.warmup
         self.eval = EvalDue.from_pb(reply.eval)
+        self.eval_episode = tuple(reply.eval_episode)
         return [_action(a) for a in reply.envs]
 
     def close(self) -> None:
@@ -287,6 +293,7 @@ class Session:
         self.worker_id = opened.worker_id
         self.last_tick = opened.tick
         self.eval = EvalDue.from_pb(opened.eval)
+        self.eval_episode = tuple(opened.eval_episode)
         return opened
 
     def _send(self, request: pb.EnvRequest) -> pb.EnvReply:

@@ -422,17 +422,19 @@ class EnvAction(_message.Message):
     def __init__(self, env_id: _Optional[int] = ..., action: _Optional[_Iterable[float]] = ..., decision: _Optional[_Union[Decision, _Mapping]] = ..., student_action: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class EnvReply(_message.Message):
-    __slots__ = ("tick", "envs", "policy_version", "warmup", "worker_id", "eval")
+    __slots__ = ("tick", "envs", "policy_version", "warmup", "worker_id", "eval", "eval_episode")
     TICK_FIELD_NUMBER: _ClassVar[int]
     ENVS_FIELD_NUMBER: _ClassVar[int]
     POLICY_VERSION_FIELD_NUMBER: _ClassVar[int]
     WARMUP_FIELD_NUMBER: _ClassVar[int]
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     EVAL_FIELD_NUMBER: _ClassVar[int]
+    EVAL_EPISODE_FIELD_NUMBER: _ClassVar[int]
     tick: int
     envs: _containers.RepeatedCompositeFieldContainer[EnvAction]
     policy_version: int
     warmup: bool
     worker_id: str
     eval: EvalDue
-    def __init__(self, tick: _Optional[int] = ..., envs: _Optional[_Iterable[_Union[EnvAction, _Mapping]]] = ..., policy_version: _Optional[int] = ..., warmup: _Optional[bool] = ..., worker_id: _Optional[str] = ..., eval: _Optional[_Union[EvalDue, _Mapping]] = ...) -> None: ...
+    eval_episode: _containers.RepeatedScalarFieldContainer[int]
+    def __init__(self, tick: _Optional[int] = ..., envs: _Optional[_Iterable[_Union[EnvAction, _Mapping]]] = ..., policy_version: _Optional[int] = ..., warmup: _Optional[bool] = ..., worker_id: _Optional[str] = ..., eval: _Optional[_Union[EvalDue, _Mapping]] = ..., eval_episode: _Optional[_Iterable[int]] = ...) -> None: ...
