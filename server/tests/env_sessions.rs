@@ -1,7 +1,8 @@
 //! Remote env sessions against a real arbiter thread: a client that brings its
 //! own teacher drives two envs through ticks; the warmup's takeovers, seqs and
 //! `takeover(s')` come out as a sim worker's would; a reconnect that repeats
-//! the last tick gets the same answer; sessions are bounded; test sessions act
+//! the last tick gets the same answer, and a second stream under a session's
+//! name takes it over; sessions are bounded; test sessions act
 //! deterministically and store nothing.
 
 use std::sync::Arc;
@@ -395,4 +396,40 @@ async fn a_repeated_tick_is_answered_as_it_was_even_after_a_new_policy() {
         (first.answer, 3, true),
         "the answer, its policy version and its warmup flag as first given"
     );
+}
+
+#[tokio::test]
+async fn a_second_stream_under_a_sessions_name_takes_it_over_and_the_first_is_told_so() {
+    let s = sessions(4);
+    let o = open("gym", 1, EnvMode::Train);
+    let tick = |n, report| Tick {
+        tick: n,
+        items: vec![item(0, report, Some(0.5))],
+    };
+    let first = s.open(&o).await.unwrap();
+    s.tick_from(&o, first.stream, tick(1, reset(0.0)))
+        .await
+        .unwrap();
+    // A reconnect (or a second client under the same name) opens it again.
+    let second = s.open(&o).await.unwrap();
+    assert_eq!(
+        (second.worker_id.as_str(), second.last_tick),
+        (first.worker_id.as_str(), 1),
+        "the same session, where the first stream left it"
+    );
+    assert_ne!(second.stream, first.stream);
+    let refused = s
+        .tick_from(&o, first.stream, tick(2, step(0.1, false)))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&refused, ServiceError::FailedPrecondition(m) if m.contains("opened again by another stream")),
+        "{refused:?}"
+    );
+    // Nothing of the refused tick was applied: the new stream goes on from tick 1.
+    let next = s
+        .tick_from(&o, second.stream, tick(2, step(0.2, false)))
+        .await
+        .unwrap();
+    assert_eq!(next.answer.tick, 2);
 }

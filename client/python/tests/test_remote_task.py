@@ -108,7 +108,8 @@ EVAL_CRASH_CLIENT = """
 import json, os, sys
 import gymnasium as gym
 import ts2c
-url, run_id, crash = sys.argv[1], sys.argv[2], sys.argv[3] == "crash"
+# crash: die in the episode of seed 1_000_001; crash-first: in the first test episode.
+url, run_id, crash = sys.argv[1], sys.argv[2], sys.argv[3]
 name = sys.argv[4] if len(sys.argv) > 4 else "evalcrash"
 
 class SeedReward(gym.Wrapper):
@@ -117,7 +118,7 @@ class SeedReward(gym.Wrapper):
     def reset(self, *, seed=None, options=None):
         self.offset = 0.0 if seed is None else float(seed - 1_000_000)
         self.steps = 0
-        if crash and seed == 1_000_001:
+        if (crash == "crash" and seed == 1_000_001) or (crash == "crash-first" and seed is not None):
             self.dies = True
         return self.env.reset(seed=seed, options=options)
 
@@ -184,3 +185,39 @@ def test_clients_evaluating_side_by_side_run_each_seed_once(tmp_path):
     assert [round(float(r["test_reward"]), 6) for r in got] == [10.0, 20.0], got
     report = json.loads((server.run_dir / "report.json").read_text())
     assert report["teacher"]["reward"] == 20.0, report["teacher"]
+
+
+def test_a_client_that_dies_for_good_in_an_evaluation_leaves_its_episode_to_the_others(tmp_path):
+    # Two clients evaluate side by side and one dies in its first test episode,
+    # holding it: once it has been silent for 30 s (the server's HOLD_STALE) the
+    # other client is given a further episode, and the run ends.
+    server = Server(tmp_path, "py-remote-evaldead", {**SMALL, "total_steps": 1500}, config=CONFIG)
+    names_modes = [("dead", "crash-first"), ("alive", "no")]
+    clients: list[subprocess.Popen] = []
+    try:
+        clients += [
+            subprocess.Popen(
+                [sys.executable, "-c", EVAL_CRASH_CLIENT, server.url, server.run_id, mode, name],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for name, mode in names_modes
+        ]
+        outs = [c.communicate(timeout=300) for c in clients]
+        assert clients[0].returncode == 3, outs[0][1]
+        assert clients[1].returncode == 0, outs[1][1]
+        assert json.loads(outs[1][0].strip().splitlines()[-1])["finished"]
+        assert server.wait(120) == 0, server.output()
+    finally:
+        for c in clients:
+            if c.poll() is None:
+                c.kill()
+        server.stop()
+    got = [round(float(r["test_reward"]), 6) for r in rows(server.run_dir)]
+    # Each row is the mean of n episodes (2, then 3 at the end) of seeds 0..n,
+    # the one the dead client held left out where it died (episode k returns 20 k).
+    def means(n):
+        return {round(20 * (sum(range(n + 1)) - k) / n, 6) for k in range(n + 1)}
+
+    assert len(got) == 2 and got[0] in means(2) and got[1] in means(3), got

@@ -121,6 +121,26 @@ def test_bad_input_gets_the_servers_status_and_the_session_goes_on(server):
         ts2c.Session(server.url, server.run_id, "gym bad name")
 
 
+def test_a_second_client_under_a_sessions_name_is_told_apart_from_the_first(server):
+    # Two clients left at one name (say both at `--name gym`): the last to open
+    # the session drives it, and the other is refused with a reason, instead of
+    # getting actions computed for the other's states.
+    first = ts2c.Session(server.url, server.run_id, "gym-twice")
+    second = None
+    try:
+        first.reset([1.0, 0.0, 0.0])
+        second = ts2c.Session(server.url, server.run_id, "gym-twice")
+        assert second.last_tick == 1 and second.worker_id == first.worker_id
+        with pytest.raises(ts2c.FailedPrecondition) as e:
+            first.step([1.0, 0.0, 0.1], -0.5, False, False)
+        assert "opened again by another stream" in e.value.message, e.value
+        assert second.step([1.0, 0.0, 0.2], -0.5, False, False) is not None
+    finally:
+        first.close()
+        if second is not None:
+            second.close()
+
+
 def test_test_sessions_act_deterministically_and_store_nothing(server):
     with ts2c.Session(server.url, server.run_id, "gym-eval", mode="test") as s:
         a = s.reset([1.0, 0.0, 0.0])

@@ -44,7 +44,8 @@ impl ts2c_proto::v1::env_server::Env for EnvGrpc {
         let run_id = sessions.run_id().to_string();
         let max_envs = sessions.config().max_envs;
         tokio::spawn(async move {
-            let mut open: Option<SessionOpen> = None;
+            // The stream's session and its stream number there.
+            let mut open: Option<(SessionOpen, u64)> = None;
             while let Some(req) = requests.next().await {
                 let answer = match req {
                     Err(status) => {
@@ -55,7 +56,7 @@ impl ts2c_proto::v1::env_server::Env for EnvGrpc {
                 };
                 let failed = answer.is_err();
                 if let Err(e) = &answer {
-                    tracing::warn!(error = %e, session = ?open.as_ref().map(|o| &o.name), "env request refused");
+                    tracing::warn!(error = %e, session = ?open.as_ref().map(|(o, _)| &o.name), "env request refused");
                 }
                 // A refusal ends the stream with its status; the session stays for a reopen.
                 if tx.send(answer.map_err(Status::from)).await.is_err() || failed {
@@ -74,7 +75,7 @@ async fn handle(
     sessions: &EnvSessions,
     run_id: &str,
     max_envs: usize,
-    open: &mut Option<SessionOpen>,
+    open: &mut Option<(SessionOpen, u64)>,
     req: pb::EnvRequest,
 ) -> crate::Result<pb::EnvReply> {
     match message(req, run_id, max_envs)? {
@@ -84,25 +85,25 @@ async fn handle(
                     "a stream opens one session; open another stream for another".into(),
                 ));
             }
-            let (worker_id, last_tick) = sessions.open(&o).await?;
+            let opened = sessions.open(&o).await?;
             let due = sessions.eval();
             let eval_episode = sessions.eval_episodes(&o, &due);
-            *open = Some(o);
+            *open = Some((o, opened.stream));
             Ok(pb::EnvReply {
-                tick: last_tick,
-                worker_id,
+                tick: opened.last_tick,
+                worker_id: opened.worker_id,
                 eval: Some(crate::wire::env::eval_due(&due)),
                 eval_episode,
                 ..pb::EnvReply::default()
             })
         }
         EnvMessage::Tick(tick) => {
-            let Some(o) = open.as_ref() else {
+            let Some((o, stream)) = open.as_ref() else {
                 return Err(ServiceError::FailedPrecondition(
                     "a tick before the stream's open".into(),
                 ));
             };
-            let r = sessions.tick(o, tick).await?;
+            let r = sessions.tick_from(o, *stream, tick).await?;
             Ok(reply(&r))
         }
     }

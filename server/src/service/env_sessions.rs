@@ -88,7 +88,7 @@ pub struct EvalDue {
     pub final_eval: bool,
     /// The run is finished and its report written.
     pub run_finished: bool,
-    /// Test episodes of the student counted so far: a restarted client runs the rest.
+    /// Test episodes of the student counted so far.
     pub episodes_in: u32,
     /// Test episodes of the teacher counted so far.
     pub teacher_episodes_in: u32,
@@ -160,6 +160,20 @@ struct Entry {
     /// The policy version and warmup flag of the last tick's answer, which a
     /// repeat of that tick gets again with it.
     last_answered: (u64, bool),
+    /// The stream that opened the session last: the one allowed to tick it.
+    stream: u64,
+}
+
+/// A session as an open finds it: where its client goes on from, and the
+/// stream that now drives it (see [`EnvSessions::tick_from`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct OpenedSession {
+    /// The id the session's transitions carry.
+    pub worker_id: String,
+    /// Its last tick (0 for a new session).
+    pub last_tick: u64,
+    /// The opening stream's number.
+    pub stream: u64,
 }
 
 /// How often a session's counters go to the recorder.
@@ -185,6 +199,8 @@ struct Inner {
     eval_episodes: Mutex<EvalEpisodes>,
     /// When a client last opened a session or sent a tick.
     last_heard: Mutex<Instant>,
+    /// Numbers the streams that open sessions.
+    streams: std::sync::atomic::AtomicU64,
 }
 
 impl EnvSessions {
@@ -224,6 +240,7 @@ impl EnvSessions {
                 eval: watch::Sender::new(EvalDue::default()),
                 eval_episodes: Mutex::new(EvalEpisodes::default()),
                 last_heard: Mutex::new(Instant::now()),
+                streams: std::sync::atomic::AtomicU64::new(0),
             }),
         })
     }
@@ -234,19 +251,28 @@ impl EnvSessions {
     }
 
     /// Opens the session `open` names, or finds it held (opened the same
-    /// way); returns its worker id and its last tick (0 for a new session),
-    /// where the client goes on from.
+    /// way), for a new stream: from now on only that stream's ticks are
+    /// taken ([`EnvSessions::tick_from`]), so a client that reconnects takes
+    /// its session back from the broken stream, and a second client under the
+    /// same name is told so instead of getting the first one's actions.
     ///
     /// # Errors
     /// As the ticks' session lookup ([`EnvSessions::tick`]).
-    pub async fn open(&self, open: &SessionOpen) -> Result<(String, u64)> {
+    pub async fn open(&self, open: &SessionOpen) -> Result<OpenedSession> {
         self.heard();
+        let stream = self
+            .inner
+            .streams
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+            + 1;
         let entry = self.entry(open)?;
-        let entry = entry.lock().await;
-        Ok((
-            entry.session.worker_id().to_string(),
-            entry.session.last_tick(),
-        ))
+        let mut entry = entry.lock().await;
+        entry.stream = stream;
+        Ok(OpenedSession {
+            worker_id: entry.session.worker_id().to_string(),
+            last_tick: entry.session.last_tick(),
+            stream,
+        })
     }
 
     /// Sets the evaluation the run waits for (from its recorder).
@@ -406,6 +432,7 @@ impl EnvSessions {
             counters: WorkerCounters::default(),
             last_report: None,
             last_answered: (0, false),
+            stream: 0,
         }));
         sessions.insert(
             open.name.clone(),
@@ -439,9 +466,42 @@ impl EnvSessions {
     /// As [`EnvSession::plan`] and the session lookup; the arbiter's errors
     /// (the tick is not applied and may be sent again).
     pub async fn tick(&self, open: &SessionOpen, tick: Tick) -> Result<TickReply> {
+        self.tick_checked(open, None, tick).await
+    }
+
+    /// [`EnvSessions::tick`] from the stream `stream` ([`OpenedSession::stream`]).
+    ///
+    /// # Errors
+    /// [`ServiceError::FailedPrecondition`] when another stream has opened the
+    /// session since (two clients under one name, or this one's reconnect
+    /// took it over); as [`EnvSessions::tick`].
+    pub async fn tick_from(
+        &self,
+        open: &SessionOpen,
+        stream: u64,
+        tick: Tick,
+    ) -> Result<TickReply> {
+        self.tick_checked(open, Some(stream), tick).await
+    }
+
+    async fn tick_checked(
+        &self,
+        open: &SessionOpen,
+        stream: Option<u64>,
+        tick: Tick,
+    ) -> Result<TickReply> {
         self.heard();
         let entry = self.entry(open)?;
         let mut entry = entry.lock().await;
+        if let Some(stream) = stream
+            && entry.stream != stream
+        {
+            return Err(ServiceError::FailedPrecondition(format!(
+                "session {:?} was opened again by another stream: one client per session \
+                 name (give a second client a name of its own)",
+                open.name
+            )));
+        }
         entry.last_used = Instant::now();
         let worker_id = entry.session.worker_id().to_string();
         let Some(policy) = self.first_policy().await else {
@@ -525,6 +585,9 @@ impl EnvSessions {
             publisher.send(publication).await.map_err(|_| gone())?;
             published.await.map_err(|_| gone())??;
         }
+        // The evaluation as it is now, not as the tick began: it may have
+        // changed while the tick waited for the arbiter and the publisher.
+        let eval = self.eval();
         Ok(TickReply {
             answer,
             output,

@@ -68,6 +68,10 @@ impl EvalEpisodes {
             EnvMode::Test => Kind::Student,
             EnvMode::Teacher => Kind::Teacher,
         };
+        if due.step != 0 && due.step < self.step {
+            // Read before a newer evaluation was set (a slow tick): not a new start.
+            return vec![-1; num_envs];
+        }
         if due.step != self.step {
             *self = Self {
                 step: due.step,
@@ -182,6 +186,9 @@ mod tests {
             e.assign(&next, &at("b-test", test, 2), &[], &[], t0),
             [0, 1]
         );
+        // A tick that read the older evaluation before this one was set changes nothing.
+        assert_eq!(e.assign(&d, &at("a-test", test, 1), &[], &[], t0), [-1]);
+        assert_eq!(e.assign(&next, &at("a-test", test, 1), &[], &[], t0), [-1]);
         assert_eq!(
             e.assign(&due(0, 0, 0), &at("b-test", test, 2), &[], &[], t0),
             [-1, -1]

@@ -22,7 +22,8 @@ pub use arbiter::{
     ArbiterHandle, ArbiterStatus, DecideOutcome, ExternalTeacherConfig, OUTSIDE_SHARE, ReplyFn,
 };
 pub use env_sessions::{
-    EnvSessions, EnvSessionsConfig, EvalDue, Publication, SessionOpen, StudentPolicy, TickReply,
+    EnvSessions, EnvSessionsConfig, EvalDue, OpenedSession, Publication, SessionOpen,
+    StudentPolicy, TickReply,
 };
 pub use journal::{AckJournal, JOURNAL_FILE, Replayed};
 pub use learner::{LearnerHandle, LearnerStatus, PushAck, limits as learner_limits};

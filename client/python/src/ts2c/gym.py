@@ -3,6 +3,7 @@ evaluations the run asks for, and a test-episode helper."""
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -218,6 +219,7 @@ def evaluate(
     cost_key: str = "cost",
     teacher: TeacherFn | None = None,
     credentials: Credentials | None = None,
+    wait: bool = False,
 ) -> None:
     """Runs the evaluation ``due`` asks for on ``eval_env``: the student's test
     episodes in session ``<name>-test``, then the teacher's in ``<name>-teacher``,
@@ -225,21 +227,48 @@ def evaluate(
     it has none left for it; episode ``k`` seeded ``seed + k``. Clients that
     evaluate side by side are given different episodes, so no seed counts
     twice; a client restarted in the middle of one runs it again (the
-    restart's reset cut it, and a cut episode is not scored), then the rest."""
+    restart's reset cut it, and a cut episode is not scored), then the rest.
+    With ``wait``, it returns only once the run has counted every episode of
+    each kind (other clients' included), asking again every ``EVAL_POLL_S``:
+    an episode held by a client that went silent is given out again after a
+    while, and this client runs it."""
     for mode, wanted in (("test", due.episodes), ("teacher", due.teacher_episodes)):
         if not wanted:
             continue
-        with Session(url, run_id, f"{name}-{mode}", mode=mode, credentials=credentials) as s:
-            while s.eval.step == due.step and s.eval_episode and s.eval_episode[0] >= 0:
-                k = s.eval_episode[0]
-                episodes(
-                    eval_env,
-                    s,
-                    1,
-                    seed=None if seed is None else seed + k,
-                    cost_key=cost_key,
-                    teacher=teacher if mode == "teacher" else None,
-                )
+        while True:
+            with Session(url, run_id, f"{name}-{mode}", mode=mode, credentials=credentials) as s:
+                while s.eval.step == due.step and s.eval_episode and s.eval_episode[0] >= 0:
+                    k = s.eval_episode[0]
+                    episodes(
+                        eval_env,
+                        s,
+                        1,
+                        seed=None if seed is None else seed + k,
+                        cost_key=cost_key,
+                        teacher=teacher if mode == "teacher" else None,
+                    )
+                now = s.eval
+            if not wait or now.step != due.step or _counted(now, mode) >= wanted:
+                break
+            time.sleep(EVAL_POLL_S)
+
+
+#: How often a client waiting for other clients' test episodes asks again (s).
+EVAL_POLL_S = 0.5
+#: How often a training client looks again for episodes of an evaluation that
+#: is still short of them (s): one held by a client that went silent is given
+#: out again after a while.
+EVAL_RETRY_S = 1.0
+
+
+def _counted(due: EvalDue, mode: str) -> int:
+    """The test episodes of the session kind ``mode`` the run has counted for ``due``."""
+    return due.episodes_in if mode == "test" else due.teacher_episodes_in
+
+
+def _short(due: EvalDue) -> bool:
+    """The run still waits for episodes of evaluation ``due``."""
+    return due.episodes_in < due.episodes or due.teacher_episodes_in < due.teacher_episodes
 
 
 def _eval_env_of(env):
@@ -276,14 +305,21 @@ def run(
     act = (lambda o: None) if teacher is None else teacher
     action: Action = session.reset(obs, teacher_action=act(obs))
     taken = 0
+    # When this client last ran its part of an evaluation (by the evaluation's step).
+    tried: dict[int, float] = {}
     while steps is None or taken < steps:
         due = session.eval
         if due.run_finished:
             done.finished = True
             break
-        if due.step and due.step not in done.evaluations:
+        if (
+            due.step
+            and (due.step not in tried or _short(due))
+            and time.monotonic() - tried.get(due.step, float("-inf")) >= EVAL_RETRY_S
+        ):
             if eval_env is None:
                 eval_env = _eval_env_of(env)
+            # The final evaluation is waited for: the run ends with it.
             evaluate(
                 eval_env,
                 url or session.url,
@@ -294,8 +330,11 @@ def run(
                 cost_key,
                 teacher,
                 session.credentials,
+                wait=due.final_eval,
             )
-            done.evaluations.append(due.step)
+            tried[due.step] = time.monotonic()
+            if due.step not in done.evaluations:
+                done.evaluations.append(due.step)
             if due.final_eval:
                 done.finished = True
                 break
