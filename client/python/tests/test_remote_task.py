@@ -125,7 +125,7 @@ class SeedReward(gym.Wrapper):
     def step(self, action):
         self.steps += 1
         if getattr(self, "dies", False) and self.steps == 5:
-            os._exit(3)  # in the middle of the evaluation's second episode
+            os._exit(3)  # five steps into the episode it dies in
         obs, _, terminated, truncated, info = self.env.step(action)
         return obs, self.offset, terminated, truncated, info
 
@@ -133,6 +133,20 @@ eval_env = SeedReward(gym.make("Pendulum-v1", max_episode_steps=20))
 done = ts2c.train(gym.make("Pendulum-v1"), url, run_id, name=name, eval_env=eval_env)
 print(json.dumps({"evaluations": done.evaluations, "finished": done.finished}), flush=True)
 """
+
+
+def eval_clients(server: Server, *modes_names: tuple[str, str]) -> list[subprocess.Popen]:
+    """EVAL_CRASH_CLIENT processes training ``server``'s run side by side, one
+    per ``(crash mode, session name)``."""
+    return [
+        subprocess.Popen(
+            [sys.executable, "-c", EVAL_CRASH_CLIENT, server.url, server.run_id, mode, name],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for mode, name in modes_names
+    ]
 
 
 def test_a_client_restarted_in_the_middle_of_an_evaluation_runs_only_its_rest(tmp_path):
@@ -162,15 +176,7 @@ def test_clients_evaluating_side_by_side_run_each_seed_once(tmp_path):
     server = Server(tmp_path, "py-remote-evalpair", {**SMALL, "total_steps": 1500}, config=CONFIG)
     clients: list[subprocess.Popen] = []
     try:
-        clients += [
-            subprocess.Popen(
-                [sys.executable, "-c", EVAL_CRASH_CLIENT, server.url, server.run_id, "no", f"pair{i}"],
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                text=True,
-            )
-            for i in range(2)
-        ]
+        clients += eval_clients(server, ("no", "pair0"), ("no", "pair1"))
         for c in clients:
             out, err = c.communicate(timeout=300)
             assert c.returncode == 0, err
@@ -192,18 +198,9 @@ def test_a_client_that_dies_for_good_in_an_evaluation_leaves_its_episode_to_the_
     # holding it: once it has been silent for 30 s (the server's HOLD_STALE) the
     # other client is given a further episode, and the run ends.
     server = Server(tmp_path, "py-remote-evaldead", {**SMALL, "total_steps": 1500}, config=CONFIG)
-    names_modes = [("dead", "crash-first"), ("alive", "no")]
     clients: list[subprocess.Popen] = []
     try:
-        clients += [
-            subprocess.Popen(
-                [sys.executable, "-c", EVAL_CRASH_CLIENT, server.url, server.run_id, mode, name],
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                text=True,
-            )
-            for name, mode in names_modes
-        ]
+        clients += eval_clients(server, ("crash-first", "dead"), ("no", "alive"))
         outs = [c.communicate(timeout=300) for c in clients]
         assert clients[0].returncode == 3, outs[0][1]
         assert clients[1].returncode == 0, outs[1][1]
