@@ -73,10 +73,18 @@ class Server:
         args = [binary or ts2c_binary(), "train", "--config", str(ROOT / config)]
         for key, value in settings.items():
             args += ["--set", f"{key}={value}"]
+        self._args, self._env, self._tls = args, {**os.environ, **(env or {})}, "security.tls_cert" in settings
+        self.proc = subprocess.Popen(args, stdout=self.log, stderr=subprocess.STDOUT, cwd=ROOT, env=self._env)
+        self._wait_ready(tls=self._tls)
+
+    def restart(self) -> None:
+        """Stops the run (SIGTERM: its learner checkpoints) and starts it again
+        with ``--resume`` on the same port, as an operator restarting a server."""
+        self._terminate()
         self.proc = subprocess.Popen(
-            args, stdout=self.log, stderr=subprocess.STDOUT, cwd=ROOT, env={**os.environ, **(env or {})}
+            [*self._args, "--resume"], stdout=self.log, stderr=subprocess.STDOUT, cwd=ROOT, env=self._env
         )
-        self._wait_ready(tls="security.tls_cert" in settings)
+        self._wait_ready(tls=self._tls)
 
     def _wait_ready(self, limit: float = 120.0, tls: bool = False) -> None:
         deadline = time.monotonic() + limit
@@ -136,6 +144,10 @@ class Server:
             raise RuntimeError(f"ts2c train still running after {limit} s:\n{self.output()}") from None
 
     def stop(self) -> None:
+        self._terminate()
+        self.log.close()
+
+    def _terminate(self) -> None:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
             try:
@@ -143,7 +155,6 @@ class Server:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-        self.log.close()
 
 
 @pytest.fixture(scope="module")

@@ -218,3 +218,30 @@ def test_a_client_that_dies_for_good_in_an_evaluation_leaves_its_episode_to_the_
         return {round(20 * (sum(range(n + 1)) - k) / n, 6) for k in range(n + 1)}
 
     assert len(got) == 2 and got[0] in means(2) and got[1] in means(3), got
+
+
+def test_a_server_restarted_in_the_middle_of_a_run_leaves_its_client_going(tmp_path):
+    # The run is stopped (SIGTERM) and resumed on the same port while its client
+    # trains: the client reconnects, finds the session gone (the new process
+    # holds none), resets its env and goes on, and the run ends with its rows.
+    server = Server(tmp_path, "py-remote-restart", {**SMALL, "checkpoint_every": 500}, config=CONFIG)
+    clients: list[subprocess.Popen] = []
+    try:
+        clients += eval_clients(server, ("no", "restart"))
+        deadline = time.monotonic() + 120
+        while server.stats().env_steps < 1500 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        server.restart()
+        out, err = clients[0].communicate(timeout=300)
+        assert clients[0].returncode == 0, err
+        assert json.loads(out.strip().splitlines()[-1])["finished"]
+        assert server.wait(120) == 0, server.output()
+    finally:
+        for c in clients:
+            if c.poll() is None:
+                c.kill()
+        server.stop()
+    got = rows(server.run_dir)
+    assert [int(r["step"]) // 1000 for r in got] == [1, 2, 3], got
+    # Episode k returns 20 k: every evaluation ran seeds 0..n-1 once.
+    assert [round(float(r["test_reward"]), 6) for r in got] == [10.0, 10.0, 20.0], got

@@ -48,6 +48,13 @@ class OutOfOrder(Ts2cError):
     code = grpc.StatusCode.ABORTED
 
 
+class SessionLost(OutOfOrder):
+    """The server holds the session at an earlier tick than this client's (it
+    restarted, say with ``ts2c train --resume``, or dropped the session after it
+    idled): the actions it gave for the envs' current states are gone. Reset
+    the envs (their episodes are cut) and go on; :func:`ts2c.run` does so."""
+
+
 class ResourceExhausted(Ts2cError):
     """Too large a request, or too many sessions open."""
 

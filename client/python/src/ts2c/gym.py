@@ -10,6 +10,7 @@ from typing import Callable
 import numpy as np
 
 from .credentials import Credentials
+from .errors import SessionLost
 from .policy import Policy
 from .session import Action, EvalDue, Session
 
@@ -239,14 +240,19 @@ def evaluate(
             with Session(url, run_id, f"{name}-{mode}", mode=mode, credentials=credentials) as s:
                 while s.eval.step == due.step and s.eval_episode and s.eval_episode[0] >= 0:
                     k = s.eval_episode[0]
-                    episodes(
-                        eval_env,
-                        s,
-                        1,
-                        seed=None if seed is None else seed + k,
-                        cost_key=cost_key,
-                        teacher=teacher if mode == "teacher" else None,
-                    )
+                    try:
+                        episodes(
+                            eval_env,
+                            s,
+                            1,
+                            seed=None if seed is None else seed + k,
+                            cost_key=cost_key,
+                            teacher=teacher if mode == "teacher" else None,
+                        )
+                    except SessionLost:
+                        # The server restarted: the reopened session says which
+                        # episode to run now (this one is cut, not scored).
+                        continue
                 now = s.eval
             if not wait or now.step != due.step or _counted(now, mode) >= wanted:
                 break
@@ -344,17 +350,24 @@ def run(
         length += 1
         takeovers += int(action.takeover)
         cost = float(info.get(cost_key, 0.0))
-        if terminated or truncated:
-            done.returns.append(ret)
-            done.lengths.append(length)
-            done.takeover_rates.append(takeovers / length)
+        try:
+            if terminated or truncated:
+                done.returns.append(ret)
+                done.lengths.append(length)
+                done.takeover_rates.append(takeovers / length)
+                ret, length, takeovers = 0.0, 0, 0
+                first, _ = env.reset()
+                next_action = session.step(
+                    obs, reward, terminated, truncated, cost=cost, reset_obs=first, teacher_action=act(first)
+                )
+            else:
+                next_action = session.step(obs, reward, terminated, truncated, cost=cost, teacher_action=act(obs))
+        except SessionLost:
+            # The server restarted (or dropped the idle session): the episode is
+            # cut there, and a new one starts from a reset.
             ret, length, takeovers = 0.0, 0, 0
-            first, _ = env.reset()
-            next_action = session.step(
-                obs, reward, terminated, truncated, cost=cost, reset_obs=first, teacher_action=act(first)
-            )
-        else:
-            next_action = session.step(obs, reward, terminated, truncated, cost=cost, teacher_action=act(obs))
+            obs, _ = env.reset()
+            next_action = session.reset(obs, teacher_action=act(obs))
         if next_action is None:
             raise RuntimeError("the server gave no action for a state that needs one")
         action = next_action

@@ -22,7 +22,7 @@ import grpc
 import numpy as np
 
 from .credentials import Credentials, make_channel
-from .errors import Ts2cError, Unavailable, from_rpc_error
+from .errors import OutOfOrder, SessionLost, Ts2cError, Unavailable, from_rpc_error
 from .v1 import ts2c_pb2 as pb
 from .v1 import ts2c_pb2_grpc as pb_grpc
 
@@ -227,10 +227,9 @@ class Session:
 
     def tick(self, reports: Sequence[Report]) -> list[Action | None]:
         """One tick of some or all envs; one answer per report, in order."""
-        request = pb.EnvRequest(
-            tick=pb.EnvTick(tick=self.last_tick + 1, envs=[r.to_pb() for r in reports])
-        )
-        reply = self._call(lambda: self._send(request))
+        number = self.last_tick + 1
+        request = pb.EnvRequest(tick=pb.EnvTick(tick=number, envs=[r.to_pb() for r in reports]))
+        reply = self._call(lambda: self._send(self._checked(request, number)))
         self.last_tick = reply.tick
         self.policy_version = reply.policy_version
         self.warmup = reply.warmup
@@ -295,6 +294,23 @@ class Session:
         self.eval = EvalDue.from_pb(opened.eval)
         self.eval_episode = tuple(opened.eval_episode)
         return opened
+
+    def _checked(self, request: pb.EnvRequest, number: int) -> pb.EnvRequest:
+        """``request`` (tick ``number``) if the server's session can take it
+        after a reopen: at tick ``number - 1`` (not applied yet) or ``number``
+        (applied, answered again)."""
+        if self.last_tick < number - 1:
+            raise SessionLost(
+                f"the server holds session {self.name!r} at tick {self.last_tick}, not "
+                f"{number - 1}: it restarted or dropped the session; reset the envs "
+                "(their episodes are cut) and go on"
+            )
+        if self.last_tick > number:
+            raise OutOfOrder(
+                f"session {self.name!r} is at tick {self.last_tick}, past this client's "
+                f"{number}: another client drives it"
+            )
+        return request
 
     def _send(self, request: pb.EnvRequest) -> pb.EnvReply:
         if self._stream is None:
