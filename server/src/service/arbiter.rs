@@ -6,7 +6,7 @@ use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, oneshot};
 
@@ -61,24 +61,28 @@ pub struct ExternalTeacherConfig {
     pub fallback: Option<Vec<f32>>,
 }
 
-/// Where a decision goes: a callback run on the arbiter thread, or a caller
-/// waiting on a oneshot, which may have given up (timed out) before its turn.
+/// Where a decision goes: a callback run on the arbiter thread (a zenoh
+/// query's, whose asker waits until `expires` and then asks again), or a
+/// caller waiting on a oneshot; either may have given up before its turn.
 enum Reply {
-    Call(ReplyFn),
+    Call { reply: ReplyFn, expires: Instant },
     Waiting(oneshot::Sender<Result<DecideOutcome>>),
 }
 
 impl Reply {
     /// Its caller stopped waiting: the decision would go nowhere, and making it
     /// would count a state twice when the caller asks again (a tick refused as
-    /// late is sent again), so it is not made.
+    /// late is sent again, a sim worker's query past its timeout too), so it is not made.
     fn abandoned(&self) -> bool {
-        matches!(self, Self::Waiting(tx) if tx.is_closed())
+        match self {
+            Self::Call { expires, .. } => Instant::now() >= *expires,
+            Self::Waiting(tx) => tx.is_closed(),
+        }
     }
 
     fn send(self, outcome: Result<DecideOutcome>) {
         match self {
-            Self::Call(f) => f(outcome),
+            Self::Call { reply, .. } => reply(outcome),
             Self::Waiting(tx) => {
                 let _ = tx.send(outcome);
             }
@@ -273,6 +277,8 @@ impl ArbiterHandle {
     /// this way). A full queue ([`ServiceError::ResourceExhausted`]) and a
     /// stopped arbiter call `reply` at once with the error. A batch that needs
     /// the external teacher goes through [`ArbiterHandle::decide`] on a task.
+    /// One still queued after this handle's timeout is dropped undecided (its
+    /// asker, waiting as long, has given up and asks again), as a gone caller's is.
     pub fn decide_then(&self, q: DecideQuery, reply: ReplyFn) {
         if self.asks_external(&q) {
             let handle = self.clone();
@@ -290,7 +296,12 @@ impl ArbiterHandle {
             }
             return;
         }
-        let job = Job::Decide(Box::new(q), Reply::Call(reply), Lane::Run);
+        // The asker (a sim worker's zenoh query) waits as long as this handle's callers.
+        let reply = Reply::Call {
+            reply,
+            expires: Instant::now() + self.timeout,
+        };
+        let job = Job::Decide(Box::new(q), reply, Lane::Run);
         let refused = match self.tx.try_send(job) {
             Ok(()) => return,
             Err(mpsc::error::TrySendError::Full(job)) => (
@@ -510,12 +521,18 @@ mod tests {
         )
         .unwrap();
         let (jobs, queue) = mpsc::channel(8);
-        // The first caller timed out (its receiver is gone); the second waits.
+        // The first caller timed out (its receiver is gone), and so did the
+        // second (a zenoh query past its asker's timeout); the third waits.
         let (gone, _) = oneshot::channel();
         let (waiting, answer) = oneshot::channel();
         let (counters_tx, counters) = oneshot::channel();
+        let expired = Reply::Call {
+            reply: Box::new(|_| panic!("an expired query is not answered")),
+            expires: Instant::now(),
+        };
         for job in [
             Job::Decide(Box::new(query()), Reply::Waiting(gone), Lane::Run),
+            Job::Decide(Box::new(query()), expired, Lane::Run),
             Job::Decide(Box::new(query()), Reply::Waiting(waiting), Lane::Run),
             Job::Counters(counters_tx),
         ] {
