@@ -303,7 +303,9 @@ def run(
     teacher, sent with each state. When the run asks for an evaluation (a
     remote task), its test episodes run on ``eval_env`` (default: a copy of
     ``env`` from its spec) through sessions at ``url`` (default: the
-    session's), seeded from ``eval_seed``."""
+    session's), seeded from ``eval_seed``. A reconnect that finds the session
+    gone (:class:`SessionLost`: the server restarted) cuts the episode there
+    and starts a new one from a reset."""
     low, high = _bounds(env)
     done = Episodes()
     ret, length, takeovers = 0.0, 0, 0
