@@ -250,3 +250,41 @@ def test_decisions_late_beyond_the_retries_raise_deadline_exceeded():
         assert len(env.streams) == 3, "the first try and two reopens"
     finally:
         srv.stop(0)
+
+
+class _OlderEnv(pb_grpc.EnvServicer):
+    """An Env peer as a ts2c server from before `EnvReply.eval_episode`: it asks
+    for an evaluation of 3 test episodes, 1 of them counted, and numbers none;
+    it records the test episodes' resets."""
+
+    def __init__(self):
+        self.due = pb.EvalDue(step=1000, episodes=3, episodes_in=1)
+        self.resets = 0
+
+    def Run(self, requests, context):
+        for req in requests:
+            if req.WhichOneof("body") == "open":
+                yield pb.EnvReply(worker_id="env-older", tick=0, eval=self.due)
+                continue
+            self.resets += sum(e.reset for e in req.tick.envs)
+            yield pb.EnvReply(
+                tick=req.tick.tick,
+                eval=self.due,
+                envs=[
+                    pb.EnvAction(env_id=e.env_id, action=[] if e.terminated or e.truncated else [0.25])
+                    for e in req.tick.envs
+                ],
+            )
+
+
+def test_an_evaluation_against_a_server_that_numbers_no_episodes_runs_the_rest_of_its_count():
+    # Before the server gave out episode numbers, a client ran the episodes not
+    # yet counted; against such a server it still does, instead of waiting for numbers.
+    env = _OlderEnv()
+    srv, url = _serve(env)
+    try:
+        eval_env = gym.make("Pendulum-v1", max_episode_steps=5)
+        ts2c.evaluate(eval_env, url, "run", "older", ts2c.EvalDue(step=1000, episodes=3))
+        assert env.resets == 2, "the 2 episodes of 3 not counted yet"
+    finally:
+        srv.stop(0)

@@ -238,6 +238,14 @@ def evaluate(
             continue
         while True:
             with Session(url, run_id, f"{name}-{mode}", mode=mode, credentials=credentials) as s:
+                if not s.eval_episode:
+                    # A server that gives out no episodes (one older than
+                    # EnvReply.eval_episode): the rest from its count, as then.
+                    done = min(_counted(s.eval, mode), wanted)
+                    first = None if seed is None else seed + done
+                    act = teacher if mode == "teacher" else None
+                    episodes(eval_env, s, wanted - done, seed=first, cost_key=cost_key, teacher=act)
+                    break
                 while s.eval.step == due.step and s.eval_episode and s.eval_episode[0] >= 0:
                     k = s.eval_episode[0]
                     try:
