@@ -5,13 +5,17 @@ client killed mid-episode and started again loses and duplicates nothing."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 
+import gymnasium as gym
+import ts2c
 from conftest import Server
 
 CONFIG = "deploy/configs/gympendulum-ts2c.toml"
@@ -135,18 +139,38 @@ print(json.dumps({"evaluations": done.evaluations, "finished": done.finished}), 
 """
 
 
-def eval_clients(server: Server, *modes_names: tuple[str, str]) -> list[subprocess.Popen]:
+@contextlib.contextmanager
+def eval_clients(server: Server, *modes_names: tuple[str, str]) -> Iterator[list[subprocess.Popen]]:
     """EVAL_CRASH_CLIENT processes training ``server``'s run side by side, one
-    per ``(crash mode, session name)``."""
-    return [
-        subprocess.Popen(
-            [sys.executable, "-c", EVAL_CRASH_CLIENT, server.url, server.run_id, mode, name],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        for mode, name in modes_names
-    ]
+    per ``(crash mode, session name)``; on the way out, those still running
+    are killed and the server is stopped."""
+    clients: list[subprocess.Popen] = []
+    try:
+        for mode, name in modes_names:
+            clients.append(
+                subprocess.Popen(
+                    [sys.executable, "-c", EVAL_CRASH_CLIENT, server.url, server.run_id, mode, name],
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+            )
+        yield clients
+    finally:
+        for c in clients:
+            if c.poll() is None:
+                c.kill()
+        server.stop()
+
+
+def assert_each_seed_counted_once(server: Server) -> None:
+    """Episode k of EVAL_CRASH_CLIENT returns 20 k (20 steps of reward k): rows
+    of 2 then 3 episodes from seeds 0..n-1 once each read 10.0 and 20.0, and
+    the teacher's 3 episodes 20.0."""
+    got = rows(server.run_dir)
+    assert [round(float(r["test_reward"]), 6) for r in got] == [10.0, 20.0], got
+    report = json.loads((server.run_dir / "report.json").read_text())
+    assert report["teacher"]["reward"] == 20.0, report["teacher"]
 
 
 def test_a_client_restarted_in_the_middle_of_an_evaluation_runs_only_its_rest(tmp_path):
@@ -161,12 +185,9 @@ def test_a_client_restarted_in_the_middle_of_an_evaluation_runs_only_its_rest(tm
         assert server.wait(120) == 0, server.output()
     finally:
         server.stop()
-    # Episode k returns 20 k (20 steps of reward k): the evaluation the first client
-    # died in counts seeds 0 (that client's) and 1 (the second's), not seed 0 twice.
-    got = rows(server.run_dir)
-    assert [round(float(r["test_reward"]), 6) for r in got] == [10.0, 20.0], got
-    report = json.loads((server.run_dir / "report.json").read_text())
-    assert report["teacher"]["reward"] == 20.0, report["teacher"]
+    # The evaluation the first client died in counts seeds 0 (that client's)
+    # and 1 (the second's), not seed 0 twice.
+    assert_each_seed_counted_once(server)
 
 
 def test_clients_evaluating_side_by_side_run_each_seed_once(tmp_path):
@@ -174,23 +195,13 @@ def test_clients_evaluating_side_by_side_run_each_seed_once(tmp_path):
     # server gives them different episodes, so the rows are those of seeds 0..n-1
     # as from one client (both running from the first seed made them 0.0).
     server = Server(tmp_path, "py-remote-evalpair", {**SMALL, "total_steps": 1500}, config=CONFIG)
-    clients: list[subprocess.Popen] = []
-    try:
-        clients += eval_clients(server, ("no", "pair0"), ("no", "pair1"))
+    with eval_clients(server, ("no", "pair0"), ("no", "pair1")) as clients:
         for c in clients:
             out, err = c.communicate(timeout=300)
             assert c.returncode == 0, err
             assert json.loads(out.strip().splitlines()[-1])["finished"]
         assert server.wait(120) == 0, server.output()
-    finally:
-        for c in clients:
-            if c.poll() is None:
-                c.kill()
-        server.stop()
-    got = rows(server.run_dir)
-    assert [round(float(r["test_reward"]), 6) for r in got] == [10.0, 20.0], got
-    report = json.loads((server.run_dir / "report.json").read_text())
-    assert report["teacher"]["reward"] == 20.0, report["teacher"]
+    assert_each_seed_counted_once(server)
 
 
 def test_a_client_that_dies_for_good_in_an_evaluation_leaves_its_episode_to_the_others(tmp_path):
@@ -198,19 +209,12 @@ def test_a_client_that_dies_for_good_in_an_evaluation_leaves_its_episode_to_the_
     # holding it: once it has been silent for 30 s (the server's HOLD_STALE) the
     # other client is given a further episode, and the run ends.
     server = Server(tmp_path, "py-remote-evaldead", {**SMALL, "total_steps": 1500}, config=CONFIG)
-    clients: list[subprocess.Popen] = []
-    try:
-        clients += eval_clients(server, ("crash-first", "dead"), ("no", "alive"))
+    with eval_clients(server, ("crash-first", "dead"), ("no", "alive")) as clients:
         outs = [c.communicate(timeout=300) for c in clients]
         assert clients[0].returncode == 3, outs[0][1]
         assert clients[1].returncode == 0, outs[1][1]
         assert json.loads(outs[1][0].strip().splitlines()[-1])["finished"]
         assert server.wait(120) == 0, server.output()
-    finally:
-        for c in clients:
-            if c.poll() is None:
-                c.kill()
-        server.stop()
     got = [round(float(r["test_reward"]), 6) for r in rows(server.run_dir)]
     # Each row is the mean of n episodes (2, then 3 at the end) of seeds 0..n,
     # the one the dead client held left out where it died (episode k returns 20 k).
@@ -225,23 +229,52 @@ def test_a_server_restarted_in_the_middle_of_a_run_leaves_its_client_going(tmp_p
     # trains: the client reconnects, finds the session gone (the new process
     # holds none), resets its env and goes on, and the run ends with its rows.
     server = Server(tmp_path, "py-remote-restart", {**SMALL, "checkpoint_every": 500}, config=CONFIG)
-    clients: list[subprocess.Popen] = []
-    try:
-        clients += eval_clients(server, ("no", "restart"))
+    with eval_clients(server, ("no", "restart")) as (client,):
         deadline = time.monotonic() + 120
         while server.stats().env_steps < 1500 and time.monotonic() < deadline:
             time.sleep(0.2)
         server.restart()
-        out, err = clients[0].communicate(timeout=300)
-        assert clients[0].returncode == 0, err
+        out, err = client.communicate(timeout=300)
+        assert client.returncode == 0, err
         assert json.loads(out.strip().splitlines()[-1])["finished"]
         assert server.wait(120) == 0, server.output()
-    finally:
-        for c in clients:
-            if c.poll() is None:
-                c.kill()
-        server.stop()
     got = rows(server.run_dir)
     assert [int(r["step"]) // 1000 for r in got] == [1, 2, 3], got
     # Episode k returns 20 k: every evaluation ran seeds 0..n-1 once.
     assert [round(float(r["test_reward"]), 6) for r in got] == [10.0, 10.0, 20.0], got
+
+
+def test_steps_a_client_sends_past_the_budget_without_evaluating_train_nothing(tmp_path):
+    # A user's own Session loop that runs no test episodes: the learner stops
+    # updating at the budget (its policy stays the budget's) while the steps
+    # sent on are stored; the server says what the run waits for, and the
+    # final evaluation, once run, ends it.
+    server = Server(tmp_path, "py-remote-noeval", {**SMALL, "eval_every": 1_000_000}, config=CONFIG)
+    try:
+        env = gym.make("Pendulum-v1")
+        low, high = env.action_space.low, env.action_space.high
+        with ts2c.Session(server.url, server.run_id, "noeval") as s:
+            obs, _ = env.reset(seed=3)
+            action = s.reset(obs)
+            while s.last_tick < 4500:
+                obs, reward, terminated, truncated, _ = env.step(action.scaled(low, high))
+                action = s.step(obs, float(reward), terminated, truncated)
+                if action is None:
+                    obs, _ = env.reset()
+                    action = s.reset(obs)
+            due = s.eval
+        stats = server.stats()
+        assert due.final_eval and stats.env_steps > 4000, (due, stats)
+        # The budget's updates: (3000 - learning_starts 300) at one per step.
+        assert stats.updates == 2700, stats
+        deadline = time.monotonic() + 60
+        waiting = "the run waits for the remote envs' evaluation"
+        while waiting not in server.output() and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert waiting in server.output(), server.output()
+        ts2c.evaluate(env, server.url, server.run_id, "noeval", due, seed=1_000_000, wait=True)
+        assert server.wait(120) == 0, server.output()
+    finally:
+        server.stop()
+    report = json.loads((server.run_dir / "report.json").read_text())
+    assert report["updates"] == 2700 and report["env_steps"] > 4000, report

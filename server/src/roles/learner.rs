@@ -49,6 +49,11 @@ pub struct LearnerConfig {
     pub max_push: usize,
     /// Seed of the student and of sampling. Default 0.
     pub seed: u64,
+    /// The run's budget of env steps: the updates it calls for are the last,
+    /// so that the policy stays the budget's while clients that go on stepping
+    /// (remote ones, until their final evaluation) store more. `None` (the
+    /// default): every stored step calls for its updates.
+    pub budget_steps: Option<u64>,
 }
 
 impl LearnerConfig {
@@ -76,6 +81,7 @@ impl Default for LearnerConfig {
             sync_every: 100,
             max_push: 4096,
             seed: 0,
+            budget_steps: None,
         }
     }
 }
@@ -308,13 +314,17 @@ impl Learner {
         Ok(())
     }
 
-    /// Updates owed to keep the update-to-data ratio.
+    /// Updates owed to keep the update-to-data ratio, up to those of the budget.
     pub fn updates_owed(&self) -> u64 {
         if self.store.is_empty() {
             return 0;
         }
+        let steps = self
+            .config
+            .budget_steps
+            .map_or(self.counters.accepted, |b| self.counters.accepted.min(b));
         self.config
-            .updates_for(self.counters.accepted)
+            .updates_for(steps)
             .saturating_sub(self.counters.updates)
     }
 
@@ -503,6 +513,32 @@ mod tests {
             teacher_action: vec![0.5],
             ..OwnedTransition::default()
         }
+    }
+
+    #[test]
+    fn steps_stored_past_the_budget_call_for_no_updates() {
+        let mut learner = Learner::new(LearnerConfig {
+            budget_steps: Some(10),
+            ..small_learner(4, 100).config().clone()
+        })
+        .unwrap();
+        learner.push((0..8).map(one_step).collect()).unwrap();
+        assert_eq!(
+            learner.updates_owed(),
+            4,
+            "8 stored, 4 past learning_starts"
+        );
+        learner.push((8..16).map(one_step).collect()).unwrap();
+        while learner.updates_owed() > 0 {
+            learner.update().unwrap();
+        }
+        let c = learner.counters();
+        assert_eq!(
+            (c.accepted, c.updates),
+            (16, 6),
+            "stored, but updates stop at the budget's 10 - 4"
+        );
+        assert!(!learner.too_far_ahead(), "acks flow past the budget");
     }
 
     #[test]

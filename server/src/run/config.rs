@@ -472,6 +472,7 @@ impl TrainConfig {
             max_ahead: self.max_ahead,
             sync_every: self.sync_every,
             seed: self.seed,
+            budget_steps: Some(self.expected_steps()),
             ..LearnerConfig::default()
         })
     }

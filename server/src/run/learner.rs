@@ -128,8 +128,9 @@ struct LearnerTick {
     published: u64,
     next_checkpoint: u64,
     finished: bool,
-    /// The updates the run's expected steps call for: done once made (clients
-    /// that go on stepping, as remote ones do, owe more that do not count).
+    /// The updates the run's expected steps call for: done once made (steps
+    /// stored past the budget, as remote clients' until their final
+    /// evaluation, call for none: [`crate::roles::learner::LearnerConfig::budget_steps`]).
     updates_needed: u64,
     checkpoint_dir: std::path::PathBuf,
     /// Worker slots that stopped storing.

@@ -137,6 +137,10 @@ struct PendingEval {
     student: Vec<EpisodeStats>,
     teacher: Vec<EpisodeStats>,
     asked_at: Instant,
+    /// When it was asked first or last counted an episode.
+    news_at: Instant,
+    /// When the wait was last reported.
+    warned_at: Option<Instant>,
 }
 
 impl PendingEval {
@@ -155,7 +159,62 @@ impl PendingEval {
             ..self.due
         }
     }
+
+    /// Says, now and then, that the run waits for this evaluation while none
+    /// of its test episodes comes in (clients that run none would otherwise
+    /// leave a run waiting in silence).
+    fn warn_if_silent(&mut self, stats: &pb::LearnerStats) {
+        let silent = self.news_at.elapsed();
+        if silent < EVAL_SILENT_WARNING
+            || self
+                .warned_at
+                .is_some_and(|t| t.elapsed() < EVAL_WAIT_REPEAT)
+        {
+            return;
+        }
+        self.warned_at = Some(Instant::now());
+        let teacher = if self.due.teacher_episodes > 0 {
+            format!(
+                " and {} of {} of the teacher",
+                self.teacher.len(),
+                self.due.teacher_episodes
+            )
+        } else {
+            String::new()
+        };
+        let counted = format!(
+            "{} of {} test episodes{teacher} in, none for {} s",
+            self.student.len(),
+            self.due.episodes,
+            silent.as_secs()
+        );
+        let how = "clients run them with ts2c.evaluate (ts2c.train and ts2c.run do) or a \
+                   Session in mode \"test\"";
+        if stats.finished {
+            tracing::warn!(
+                step = self.due.step,
+                env_steps = stats.env_steps,
+                updates = stats.updates,
+                "the learner has finished: its updates stopped at the budget's {}; the run \
+                 waits for the remote envs' evaluation at step {}: {counted}; {how}",
+                stats.updates,
+                self.due.step
+            );
+        } else {
+            tracing::warn!(
+                step = self.due.step,
+                "the evaluation at step {} waits for the remote envs: {counted}; training \
+                 goes on and the row comes once they are in; {how}",
+                self.due.step
+            );
+        }
+    }
 }
+
+/// A pending remote evaluation none of whose episodes came in for this long is reported.
+const EVAL_SILENT_WARNING: Duration = Duration::from_secs(15);
+/// How often a silent evaluation is reported again.
+const EVAL_WAIT_REPEAT: Duration = Duration::from_secs(60);
 
 /// How often a pending evaluation is asked for again (for env hosts that
 /// joined after it was first asked).
@@ -285,6 +344,7 @@ impl<'a> Recorder<'a> {
                         };
                         if got.len() < wanted as usize {
                             got.push(e);
+                            p.news_at = Instant::now();
                             return true;
                         }
                     }
@@ -388,7 +448,12 @@ impl<'a> Recorder<'a> {
                 student: Vec::new(),
                 teacher: Vec::new(),
                 asked_at: Instant::now() - EVAL_REPEAT,
+                news_at: Instant::now(),
+                warned_at: None,
             });
+        }
+        if let Some(p) = &mut self.pending {
+            p.warn_if_silent(&stats);
         }
         if self
             .pending
