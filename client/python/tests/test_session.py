@@ -141,6 +141,28 @@ def test_a_second_client_under_a_sessions_name_is_told_apart_from_the_first(serv
             second.close()
 
 
+def test_the_command_line_says_to_name_each_client_when_two_share_a_name(server, python):
+    args = [python, "-m", "ts2c", "train", "Pendulum-v1", "--url", server.url, "--run", server.run_id]
+    args += ["--name", "cli-twice", "--steps", "1000000"]
+    clients = [subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)]
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not any(
+            w.startswith("cli-twice-") and n >= 50 for w, n in server.stats().stored_by_worker.items()
+        ):
+            time.sleep(0.1)
+        clients.append(subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        _, err = clients[0].communicate(timeout=60)
+        assert clients[0].returncode == 1, err
+        assert "opened again by another stream" in err, err
+        assert "start each client with a --name of its own" in err, err
+    finally:
+        for c in clients:
+            if c.poll() is None:
+                c.kill()
+                c.wait()
+
+
 def test_test_sessions_act_deterministically_and_store_nothing(server):
     with ts2c.Session(server.url, server.run_id, "gym-eval", mode="test") as s:
         a = s.reset([1.0, 0.0, 0.0])

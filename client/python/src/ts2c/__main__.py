@@ -10,7 +10,7 @@ import argparse
 import json
 import sys
 
-from .errors import Ts2cError
+from .errors import FailedPrecondition, Ts2cError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -95,6 +95,12 @@ def main(argv: list[str] | None = None) -> int:
         )
     except Ts2cError as e:
         print(f"ts2c: {e}", file=sys.stderr)
+        if isinstance(e, FailedPrecondition) and "opened again by another stream" in e.message:
+            print(
+                f"ts2c: another client opened session {args.name!r} of this run: start each client "
+                "with a --name of its own",
+                file=sys.stderr,
+            )
         return 1
     summary = {
         "episodes": len(done.returns),
