@@ -32,6 +32,15 @@ def ts2c_binary() -> str:
     pytest.skip("no ts2c binary: build it (cargo build -p ts2c) or set TS2C_BIN")
 
 
+def kill_running(procs: list[subprocess.Popen]) -> None:
+    """Kills and reaps the processes of ``procs`` that are still running (a
+    test's clients, on its way out)."""
+    for p in procs:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

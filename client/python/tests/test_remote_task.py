@@ -16,7 +16,7 @@ from collections.abc import Iterator
 
 import gymnasium as gym
 import ts2c
-from conftest import Server
+from conftest import Server, kill_running
 
 CONFIG = "deploy/configs/gympendulum-ts2c.toml"
 SMALL = {
@@ -157,9 +157,7 @@ def eval_clients(server: Server, *modes_names: tuple[str, str]) -> Iterator[list
             )
         yield clients
     finally:
-        for c in clients:
-            if c.poll() is None:
-                c.kill()
+        kill_running(clients)
         server.stop()
 
 

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import ts2c
+from conftest import kill_running
 from ts2c.v1 import ts2c_pb2 as pb
 from ts2c.v1 import ts2c_pb2_grpc as pb_grpc
 
@@ -157,10 +158,7 @@ def test_the_command_line_says_to_name_each_client_when_two_share_a_name(server,
         assert "opened again by another stream" in err, err
         assert "start each client with a --name of its own" in err, err
     finally:
-        for c in clients:
-            if c.poll() is None:
-                c.kill()
-                c.wait()
+        kill_running(clients)
 
 
 def test_test_sessions_act_deterministically_and_store_nothing(server):
