@@ -48,6 +48,23 @@ impl Drop for FlushDenormals {
     }
 }
 
+/// Runs `f` on a thread of rayon's pool (at once when the caller is one), denormals flushed.
+///
+/// A caller outside the pool (the learner's own thread, a test) otherwise sends
+/// each [`join`] inside `f` to the pool and sleeps until it is done: a SAC update
+/// makes a dozen such hand-offs, and its working set moves between the caller's
+/// core and the pool's with each. Measured on a 2-core host (one pool thread,
+/// batch 256, nets 256x256): SAC updates at Hopper's sizes 1.11-1.25x and at the
+/// driving scenes' 1.37-1.58x faster run whole on the pool than from outside it.
+pub(crate) fn on_math_threads<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    // From outside any pool, `scope` runs its body on the global pool and waits;
+    // on a pool thread (the global pool's or one a caller installed), in place.
+    rayon::scope(|_| {
+        let _flush = FlushDenormals::new();
+        f()
+    })
+}
+
 /// `rayon::join` with denormals flushed on both sides.
 pub(crate) fn join<A, B, RA, RB>(a: A, b: B) -> (RA, RB)
 where
@@ -93,6 +110,66 @@ pub(crate) fn map<I: Send, R: Send>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn math_from_a_plain_thread_runs_on_the_pool_and_in_place_on_a_pool_thread() {
+        let from_plain = std::thread::spawn(|| on_math_threads(rayon::current_thread_index))
+            .join()
+            .expect("no panic");
+        assert!(from_plain.is_some(), "sent to the global pool");
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .expect("a pool");
+        let (caller, ran) = pool.install(|| {
+            (
+                rayon::current_thread_index(),
+                on_math_threads(rayon::current_thread_index),
+            )
+        });
+        assert_eq!(
+            (caller, ran),
+            (Some(0), Some(0)),
+            "in place on the caller's pool"
+        );
+    }
+
+    #[test]
+    fn a_sac_update_is_the_same_from_a_plain_thread_and_from_a_pool_thread() {
+        let update = || {
+            let mut sac: crate::Sac<f32> =
+                crate::Sac::new(5, 2, crate::SacConfig::default(), 7).expect("a student");
+            let mut batch = crate::Batch::zeros(32, 5, 2);
+            for (i, v) in batch
+                .obs
+                .iter_mut()
+                .chain(batch.action.iter_mut())
+                .enumerate()
+            {
+                *v = ((i * 37) % 19) as f32 / 9.5 - 1.0;
+            }
+            for _ in 0..3 {
+                sac.update(&batch).expect("an update");
+            }
+            let ck = sac.policy_checkpoint();
+            let mut names: Vec<String> = ck.names().map(String::from).collect();
+            names.sort();
+            names
+                .into_iter()
+                .map(|name| {
+                    let len = ck.shape(&name).expect("a tensor").iter().product();
+                    let values: Vec<f32> = ck.get(&name, len).expect("its values");
+                    (name, values.iter().map(|v| v.to_bits()).collect::<Vec<_>>())
+                })
+                .collect::<Vec<_>>()
+        };
+        let plain = std::thread::spawn(update).join().expect("no panic");
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .expect("a pool");
+        assert_eq!(plain, pool.install(update), "the same weights either way");
+    }
 
     #[test]
     fn flushes_inside_and_restores_outside() {

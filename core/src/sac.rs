@@ -529,7 +529,13 @@ impl<T: Real> Sac<T> {
         noise_next: &[T],
     ) -> Result<SacStats> {
         self.check_batch(batch, noise_pi, noise_next)?;
-        let _flush = crate::parallel::FlushDenormals::new();
+        Ok(crate::parallel::on_math_threads(|| {
+            self.step(batch, noise_pi, noise_next)
+        }))
+    }
+
+    /// The update of [`Sac::update_with_noise`] on checked inputs.
+    fn step(&mut self, batch: &Batch<T>, noise_pi: &[T], noise_next: &[T]) -> SacStats {
         // 1. Sample a ~ pi(.|s) and a' ~ pi(.|s') on two threads.
         let (actor, pi, next) = (&self.actor, &mut self.pi, &mut self.next);
         crate::parallel::join(
@@ -580,7 +586,7 @@ impl<T: Real> Sac<T> {
             .map(|v| v.to_f64_lossy())
             .sum::<f64>()
             / batch.size as f64;
-        Ok(SacStats {
+        SacStats {
             critic_loss: critic.loss,
             actor_loss: actor_loss_value,
             alpha_loss: alpha_loss_value,
@@ -590,7 +596,7 @@ impl<T: Real> Sac<T> {
             conservative_gap: critic.conservative_gap,
             cost_critic_loss,
             lambda: self.egpo.as_ref().map_or(0.0, |e| e.pid.lambda),
-        })
+        }
     }
 
     fn check_batch(&self, batch: &Batch<T>, noise_pi: &[T], noise_next: &[T]) -> Result<()> {
