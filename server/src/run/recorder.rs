@@ -640,7 +640,7 @@ impl<'a> Recorder<'a> {
             } else {
                 0.0
             },
-            train_cost: self.episodes.iter().map(|e| e.cost).sum(),
+            train_cost: self.last.cost_warmup + self.last.cost_after_warmup,
             train_cost_warmup: self.last.cost_warmup,
             train_cost_after_warmup: self.last.cost_after_warmup,
             decisions,

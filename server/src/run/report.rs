@@ -31,8 +31,9 @@ pub struct RunReport {
     pub steps_per_s_after_warmup: f64,
     /// Teacher takeovers after warmup over steps after warmup (every stored step).
     pub takeover_rate_after_warmup: f64,
-    /// Summed training cost of the finished episodes the recorder heard of
-    /// (a resumed run: those since the resume).
+    /// Training cost of every stored step: `train_cost_warmup` plus
+    /// `train_cost_after_warmup` for a guarded run (the learner's count, exact
+    /// across resumes), the rollouts' sum for PPO and BC.
     pub train_cost: f64,
     /// Training cost of the stored steps decided in warmup (the learner's count:
     /// every step once, across restarts and resumes).
