@@ -114,6 +114,18 @@ impl ServiceError {
         )
     }
 
+    /// A failure that may pass by itself (a peer not there yet or paused, a full
+    /// queue, a dropped link): worth trying again after a wait, unlike bad input or a bug.
+    pub fn is_transient(&self) -> bool {
+        matches!(
+            self,
+            Self::Unavailable(_)
+                | Self::Transport(_)
+                | Self::DeadlineExceeded(_)
+                | Self::ResourceExhausted(_)
+        )
+    }
+
     /// `CODE: message`, the text of a zenoh error reply.
     pub fn to_reply(&self) -> String {
         let code = self.code();

@@ -504,7 +504,7 @@ pub(crate) fn worker(args: &WorkerArgs) -> anyhow::Result<()> {
             learner: None,
         };
         serve_metrics(&session, &cfg, sources, &stopped, "worker").await?;
-        let task = assembly::start_worker(&session, &cfg, index);
+        let task = assembly::start_worker(&session, &cfg, index, None);
         let abort = task.abort_handle();
         let done = tokio::select! {
             r = joined(task) => r.context("worker")?,

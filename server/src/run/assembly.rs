@@ -166,14 +166,89 @@ fn replay_journal(
     Ok(again)
 }
 
-/// Starts worker `index` of `cfg` on `session`; it runs its share of the steps.
+/// Starts worker `index` of `cfg` on `session`; it runs its share of the steps,
+/// started again after a transient failure ([`WORKER_RESTARTS`]: a started-again
+/// worker takes only the rest of its slot's share). `failed`, when given, hears
+/// the error it stops with in the end, so that a run does not wait for it.
 pub fn start_worker(
     session: &zenoh::Session,
     cfg: &TrainConfig,
     index: usize,
+    failed: Option<mpsc::Sender<String>>,
 ) -> RoleTask<WorkerCounters> {
     let (session, cfg) = (session.clone(), cfg.clone());
-    tokio::spawn(async move { super::worker::run_worker(&session, &cfg, index).await })
+    tokio::spawn(async move {
+        let role = format!("worker {index}");
+        let result = restarted(&role, WORKER_RESTARTS, || {
+            super::worker::run_worker(&session, &cfg, index)
+        })
+        .await;
+        if let (Err(e), Some(failed)) = (&result, failed) {
+            let _ = failed.send(format!("{role}: {e}")).await;
+        }
+        result
+    })
+}
+
+/// How a role that failed with a transient error is started again: after
+/// `first_wait`, doubling up to `max_wait`, and at most `max` times within
+/// `window` (failures further apart than that are separate incidents).
+#[derive(Clone, Copy, Debug)]
+pub struct Restarts {
+    /// Restarts allowed within `window`.
+    pub max: usize,
+    /// The span over which restarts are counted.
+    pub window: Duration,
+    /// The wait before the first restart of an incident.
+    pub first_wait: Duration,
+    /// The longest wait between restarts.
+    pub max_wait: Duration,
+}
+
+/// A worker's restarts: a few within ten minutes, from one second to half a minute apart.
+pub const WORKER_RESTARTS: Restarts = Restarts {
+    max: 5,
+    window: Duration::from_secs(600),
+    first_wait: Duration::from_secs(1),
+    max_wait: Duration::from_secs(30),
+};
+
+/// Runs the role `start` makes until it ends, starting it again on a transient
+/// error as `policy` allows; returns its result, or the error it last failed with.
+///
+/// # Errors
+/// The role's error when it is not transient, or when `policy`'s restarts are spent.
+pub async fn restarted<T, F, Fut>(role: &str, policy: Restarts, mut start: F) -> Result<T>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T>>,
+{
+    let mut recent: std::collections::VecDeque<tokio::time::Instant> = Default::default();
+    let mut wait = policy.first_wait;
+    loop {
+        let error = match start().await {
+            Err(e) if e.is_transient() => e,
+            done => return done,
+        };
+        let now = tokio::time::Instant::now();
+        while recent
+            .front()
+            .is_some_and(|t| now.duration_since(*t) > policy.window)
+        {
+            recent.pop_front();
+        }
+        if recent.is_empty() {
+            wait = policy.first_wait;
+        }
+        if recent.len() >= policy.max {
+            tracing::error!(%error, restarts = recent.len(), "{role} failed again; giving up");
+            return Err(error);
+        }
+        recent.push_back(now);
+        tracing::warn!(%error, retry_in = ?wait, "{role} failed; starting it again");
+        tokio::time::sleep(wait).await;
+        wait = (wait * 2).min(policy.max_wait);
+    }
 }
 
 /// Serves `services` over gRPC on `addr` until `stop`, with the TLS and token
@@ -334,5 +409,87 @@ pub async fn joined<T>(task: RoleTask<T>) -> Result<Option<T>> {
         Ok(r) => r.map(Some),
         Err(e) if e.is_cancelled() => Ok(None),
         Err(e) => Err(ServiceError::Internal(format!("role task: {e}"))),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    use super::*;
+
+    const QUICK: Restarts = Restarts {
+        max: 2,
+        window: Duration::from_secs(60),
+        first_wait: Duration::from_millis(1),
+        max_wait: Duration::from_millis(4),
+    };
+
+    /// A role that fails with `errors[k]` on its k-th start and succeeds after.
+    async fn run(
+        policy: Restarts,
+        errors: Vec<ServiceError>,
+        lasts: Duration,
+    ) -> (Result<usize>, usize) {
+        let starts = AtomicUsize::new(0);
+        let errors = Mutex::new(errors.into_iter());
+        let result = restarted("test role", policy, || async {
+            let k = starts.fetch_add(1, Ordering::SeqCst);
+            tokio::time::sleep(lasts).await;
+            match errors.lock().expect("not poisoned").next() {
+                Some(e) => Err(e),
+                None => Ok(k),
+            }
+        })
+        .await;
+        (result, starts.load(Ordering::SeqCst))
+    }
+
+    fn unavailable() -> ServiceError {
+        ServiceError::Unavailable("no arbiter answered".into())
+    }
+
+    #[tokio::test]
+    async fn a_role_failing_transiently_is_started_again_until_it_ends() {
+        let (result, starts) = run(QUICK, vec![unavailable(), unavailable()], Duration::ZERO).await;
+        assert_eq!((result.expect("it ends well"), starts), (2, 3));
+    }
+
+    #[tokio::test]
+    async fn bad_input_or_a_bug_is_not_retried() {
+        let bug = ServiceError::InvalidArgument("a refused batch".into());
+        let (result, starts) = run(QUICK, vec![bug, unavailable()], Duration::ZERO).await;
+        assert!(
+            matches!(result, Err(ServiceError::InvalidArgument(_))),
+            "{result:?}"
+        );
+        assert_eq!(starts, 1);
+    }
+
+    #[tokio::test]
+    async fn restarts_within_the_window_are_limited() {
+        let (result, starts) = run(
+            QUICK,
+            (0..5).map(|_| unavailable()).collect(),
+            Duration::ZERO,
+        )
+        .await;
+        assert!(
+            matches!(result, Err(ServiceError::Unavailable(_))),
+            "{result:?}"
+        );
+        assert_eq!(starts, 3, "the first start and two restarts");
+    }
+
+    #[tokio::test]
+    async fn failures_further_apart_than_the_window_are_separate_incidents() {
+        let spaced = Restarts {
+            window: Duration::from_millis(5),
+            ..QUICK
+        };
+        // Each incarnation runs 20 ms before it fails: longer than the window.
+        let errors = (0..5).map(|_| unavailable()).collect();
+        let (result, starts) = run(spaced, errors, Duration::from_millis(20)).await;
+        assert_eq!((result.expect("it ends well"), starts), (5, 6));
     }
 }

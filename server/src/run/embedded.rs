@@ -94,9 +94,13 @@ pub async fn train(
         )));
         web = Some(task);
     }
+    // A worker that stops with an error (after its restarts) stops the run: its
+    // slot would otherwise wait for it for ever.
+    let (worker_failed, mut worker_failures) = tokio::sync::mpsc::channel(cfg.workers.max(1));
     let workers: Vec<_> = (0..cfg.workers)
-        .map(|i| assembly::start_worker(&session, cfg, i))
+        .map(|i| assembly::start_worker(&session, cfg, i, Some(worker_failed.clone())))
         .collect();
+    drop(worker_failed);
     // The learner's loop ends only when told to: if it ends first, it failed (a full
     // disk, a failed update), and the run stops with its error instead of waiting.
     let mut learner_task = learner.task;
@@ -107,6 +111,9 @@ pub async fn train(
             learner_failed = true;
             Err(e)
         }
+        Some(e) = worker_failures.recv() => Err(ServiceError::Unavailable(format!(
+            "the run stops: {e}"
+        ))),
         () = shutdown => Err(ServiceError::Unavailable(format!(
             "interrupted; the learner checkpoints into {}",
             cfg.learner_checkpoint_dir().display()

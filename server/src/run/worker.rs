@@ -25,6 +25,9 @@ use crate::zenoh::{DecideClient, Keys};
 /// A worker reports its counters every this many steps of its batch.
 const REPORT_EVERY_STEPS: u64 = 50;
 
+/// Tries of one decision before a worker gives up, however long they took.
+const DECIDE_TRIES: u32 = 5;
+
 /// Runs worker number `index` of `cfg` over `session` for its share of the
 /// run's steps: waits for the learner's policy and the arbiter, then per step
 /// proposes, decides, steps and publishes; ends by completing its last
@@ -248,20 +251,22 @@ impl<'a> WorkerRun<'a> {
     }
 
     /// Decides `query`, retrying with backoff (100 ms doubling to 5 s, for at
-    /// most [`PEER_WAIT`]) while no arbiter answers or its queue is full: a
-    /// restarted or busy arbiter does not stop the worker.
+    /// most [`PEER_WAIT`] and at least [`DECIDE_TRIES`] tries) while no arbiter
+    /// answers or its queue is full: a restarted or busy arbiter does not stop
+    /// the worker, nor does a pause of the process longer than the wait (a
+    /// stopped process, a suspended machine: the try under way when it resumes
+    /// has timed out, and the arbiter may be back by the next).
     async fn decide(&self, query: &DecideQuery) -> Result<DecideOutcome> {
         let req = wire::decide::request(&self.cfg.name, &self.source, query);
         let deadline = Instant::now() + PEER_WAIT;
         let mut wait = Duration::from_millis(100);
+        let mut tries = 0;
         loop {
+            tries += 1;
             match self.decide.decide(&req).await {
-                Err(
-                    e @ (ServiceError::Unavailable(_)
-                    | ServiceError::Transport(_)
-                    | ServiceError::DeadlineExceeded(_)
-                    | ServiceError::ResourceExhausted(_)),
-                ) if Instant::now() < deadline => {
+                Err(e)
+                    if e.is_transient() && (tries < DECIDE_TRIES || Instant::now() < deadline) =>
+                {
                     tracing::warn!(error = %e, retry_in = ?wait, "no decision; retrying");
                     tokio::time::sleep(wait).await;
                     wait = (wait * 2).min(Duration::from_secs(5));
