@@ -115,7 +115,9 @@ impl ServiceError {
     }
 
     /// A failure that may pass by itself (a peer not there yet or paused, a full
-    /// queue, a dropped link): worth trying again after a wait, unlike bad input or a bug.
+    /// queue, a dropped link): worth trying again after a wait, unlike bad input or
+    /// a bug here. A peer's own INTERNAL reply reads as [`ServiceError::Transport`]
+    /// ([`ServiceError::from_reply`]), so it is tried again too, a bounded number of times.
     pub fn is_transient(&self) -> bool {
         matches!(
             self,

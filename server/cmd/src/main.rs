@@ -65,7 +65,7 @@ fn run() -> anyhow::Result<ExitCode> {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_writer(std::io::stderr)
         .init();
-    // The math threads (the learner's and the ensemble's joins, RAYON_NUM_THREADS
+    // The math threads (the learner's updates and the ensemble's members, RAYON_NUM_THREADS
     // of them) under a name of their own: unnamed, they take the name of the role
     // that first used the pool, and a profile books the learner's updates to it.
     let math = rayon::ThreadPoolBuilder::new().thread_name(|i| format!("ts2c-math-{i}"));

@@ -168,8 +168,9 @@ fn replay_journal(
 
 /// Starts worker `index` of `cfg` on `session`; it runs its share of the steps,
 /// started again after a transient failure ([`WORKER_RESTARTS`]: a started-again
-/// worker takes only the rest of its slot's share). `failed`, when given, hears
-/// the error it stops with in the end, so that a run does not wait for it.
+/// worker takes only the rest of its slot's share). Its slot stays held across
+/// the restarts, so no spare takes it in between. `failed`, when given, hears the
+/// error (or panic) it stops with in the end, so that a run does not wait for it.
 pub fn start_worker(
     session: &zenoh::Session,
     cfg: &TrainConfig,
@@ -177,38 +178,62 @@ pub fn start_worker(
     failed: Option<mpsc::Sender<String>>,
 ) -> RoleTask<WorkerCounters> {
     let (session, cfg) = (session.clone(), cfg.clone());
-    tokio::spawn(async move {
-        let role = format!("worker {index}");
-        let result = restarted(&role, WORKER_RESTARTS, || {
+    let supervised = async move {
+        // Held while the worker runs: the learner sees the slot taken (and free when we die).
+        let _slot = super::slots::hold_slot(&session, &cfg, index).await?;
+        restarted(&format!("worker {index}"), WORKER_RESTARTS, || {
             super::worker::run_worker(&session, &cfg, index)
         })
-        .await;
+        .await
+    };
+    tokio::spawn(async move {
+        // On a task of its own so that a panic comes back here as an error; aborting
+        // this task aborts that one too.
+        let inner = tokio::spawn(supervised);
+        let _abort = AbortOnDrop(inner.abort_handle());
+        let result = match inner.await {
+            Ok(result) => result,
+            Err(e) => Err(ServiceError::Internal(format!("its task: {e}"))),
+        };
         if let (Err(e), Some(failed)) = (&result, failed) {
-            let _ = failed.send(format!("{role}: {e}")).await;
+            let _ = failed.send(format!("worker {index}: {e}")).await;
         }
         result
     })
 }
 
+/// Aborts a task when dropped (its owner was aborted or is done with it).
+struct AbortOnDrop(tokio::task::AbortHandle);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
 /// How a role that failed with a transient error is started again: after
-/// `first_wait`, doubling up to `max_wait`, and at most `max` times within
-/// `window` (failures further apart than that are separate incidents).
+/// `first_wait`, doubling up to `max_wait`, at most `max` times in a row; an
+/// incarnation that ran `healthy` or longer before it failed starts the count
+/// (and the wait) afresh, so one incident in a long run does not use up another's.
 #[derive(Clone, Copy, Debug)]
 pub struct Restarts {
-    /// Restarts allowed within `window`.
+    /// Restarts in a row allowed.
     pub max: usize,
-    /// The span over which restarts are counted.
-    pub window: Duration,
+    /// How long an incarnation must have run for its failure to start a new count.
+    pub healthy: Duration,
     /// The wait before the first restart of an incident.
     pub first_wait: Duration,
     /// The longest wait between restarts.
     pub max_wait: Duration,
 }
 
-/// A worker's restarts: a few within ten minutes, from one second to half a minute apart.
+/// A worker's restarts: five in a row, from one second to half a minute apart.
+/// A worker that finds no peer fails after about two minutes (`PEER_WAIT`), so
+/// `healthy` is longer than that: such failures count, and the worker gives up
+/// after about 12 minutes.
 pub const WORKER_RESTARTS: Restarts = Restarts {
     max: 5,
-    window: Duration::from_secs(600),
+    healthy: Duration::from_secs(300),
     first_wait: Duration::from_secs(1),
     max_wait: Duration::from_secs(30),
 };
@@ -223,28 +248,23 @@ where
     F: FnMut() -> Fut,
     Fut: std::future::Future<Output = Result<T>>,
 {
-    let mut recent: std::collections::VecDeque<tokio::time::Instant> = Default::default();
+    let mut restarts = 0;
     let mut wait = policy.first_wait;
     loop {
+        let started = tokio::time::Instant::now();
         let error = match start().await {
             Err(e) if e.is_transient() => e,
             done => return done,
         };
-        let now = tokio::time::Instant::now();
-        while recent
-            .front()
-            .is_some_and(|t| now.duration_since(*t) > policy.window)
-        {
-            recent.pop_front();
-        }
-        if recent.is_empty() {
+        if started.elapsed() >= policy.healthy {
+            restarts = 0;
             wait = policy.first_wait;
         }
-        if recent.len() >= policy.max {
-            tracing::error!(%error, restarts = recent.len(), "{role} failed again; giving up");
+        if restarts >= policy.max {
+            tracing::error!(%error, restarts, "{role} failed again; giving up");
             return Err(error);
         }
-        recent.push_back(now);
+        restarts += 1;
         tracing::warn!(%error, retry_in = ?wait, "{role} failed; starting it again");
         tokio::time::sleep(wait).await;
         wait = (wait * 2).min(policy.max_wait);
@@ -420,7 +440,7 @@ mod tests {
 
     const QUICK: Restarts = Restarts {
         max: 2,
-        window: Duration::from_secs(60),
+        healthy: Duration::from_secs(60),
         first_wait: Duration::from_millis(1),
         max_wait: Duration::from_millis(4),
     };
@@ -467,7 +487,7 @@ mod tests {
     }
 
     #[tokio::test]
-    async fn restarts_within_the_window_are_limited() {
+    async fn restarts_in_a_row_are_limited() {
         let (result, starts) = run(
             QUICK,
             (0..5).map(|_| unavailable()).collect(),
@@ -482,14 +502,14 @@ mod tests {
     }
 
     #[tokio::test]
-    async fn failures_further_apart_than_the_window_are_separate_incidents() {
-        let spaced = Restarts {
-            window: Duration::from_millis(5),
+    async fn a_failure_after_a_healthy_run_starts_the_count_afresh() {
+        let patient = Restarts {
+            healthy: Duration::from_millis(5),
             ..QUICK
         };
-        // Each incarnation runs 20 ms before it fails: longer than the window.
+        // Each incarnation runs 20 ms before it fails: longer than `healthy`.
         let errors = (0..5).map(|_| unavailable()).collect();
-        let (result, starts) = run(spaced, errors, Duration::from_millis(20)).await;
+        let (result, starts) = run(patient, errors, Duration::from_millis(20)).await;
         assert_eq!((result.expect("it ends well"), starts), (5, 6));
     }
 }

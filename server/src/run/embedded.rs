@@ -94,11 +94,13 @@ pub async fn train(
         )));
         web = Some(task);
     }
-    // A worker that stops with an error (after its restarts) stops the run: its
-    // slot would otherwise wait for it for ever.
+    // A worker that stops with an error (after its restarts) stops a run that waits
+    // for missing workers: its slot would wait for it for ever. A run that finishes
+    // without them (`on_missing_worker = "finish"`) goes on to its report.
+    let waits = cfg.on_missing_worker == super::config::MissingWorker::Wait;
     let (worker_failed, mut worker_failures) = tokio::sync::mpsc::channel(cfg.workers.max(1));
     let workers: Vec<_> = (0..cfg.workers)
-        .map(|i| assembly::start_worker(&session, cfg, i, Some(worker_failed.clone())))
+        .map(|i| assembly::start_worker(&session, cfg, i, waits.then(|| worker_failed.clone())))
         .collect();
     drop(worker_failed);
     // The learner's loop ends only when told to: if it ends first, it failed (a full

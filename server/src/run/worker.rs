@@ -29,7 +29,8 @@ const REPORT_EVERY_STEPS: u64 = 50;
 const DECIDE_TRIES: u32 = 5;
 
 /// Runs worker number `index` of `cfg` over `session` for its share of the
-/// run's steps: waits for the learner's policy and the arbiter, then per step
+/// run's steps (the caller holds the slot's token): waits for the learner's
+/// policy and the arbiter, then per step
 /// proposes, decides, steps and publishes; ends by completing its last
 /// transitions and waiting until every batch is acknowledged.
 ///
@@ -46,8 +47,6 @@ pub async fn run_worker(
     cfg: &TrainConfig,
     index: usize,
 ) -> Result<WorkerCounters> {
-    // Held while the worker runs: the learner sees the slot taken (and free when we die).
-    let _slot = super::slots::hold_slot(session, cfg, index).await?;
     let mut run = WorkerRun::start(session, cfg, index).await?;
     // A restarted worker (a resumed run, a crash) takes only the rest of its slot's share.
     let stored = run.stored_from_slot(index).await?;
@@ -250,8 +249,9 @@ impl<'a> WorkerRun<'a> {
         Ok(self.counters)
     }
 
-    /// Decides `query`, retrying with backoff (100 ms doubling to 5 s, for at
-    /// most [`PEER_WAIT`] and at least [`DECIDE_TRIES`] tries) while no arbiter
+    /// Decides `query`, retrying with backoff (100 ms doubling to 5 s, until
+    /// [`PEER_WAIT`] has passed and [`DECIDE_TRIES`] tries were made; a try waits
+    /// at most `ARBITER_TIMEOUT` for its answer) while no arbiter
     /// answers or its queue is full: a restarted or busy arbiter does not stop
     /// the worker, nor does a pause of the process longer than the wait (a
     /// stopped process, a suspended machine: the try under way when it resumes
