@@ -3,7 +3,7 @@
 //! `safetensors` package.
 
 use std::borrow::Cow;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use safetensors::tensor::{Dtype, View};
@@ -204,9 +204,13 @@ impl Checkpoint {
     /// # Errors
     /// [`Error::Format`] on a serialisation failure.
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
         let tensors = self.tensors.iter().map(|(k, t)| (k.as_str(), t));
-        safetensors::serialize(tensors, Some(meta)).map_err(|e| Error::Format(e.to_string()))
+        let plain =
+            safetensors::serialize(tensors, None).map_err(|e| Error::Format(e.to_string()))?;
+        if self.metadata.is_empty() {
+            return Ok(plain);
+        }
+        with_sorted_metadata(&plain, &self.metadata)
     }
 
     /// Parses safetensors bytes.
@@ -223,10 +227,7 @@ impl Checkpoint {
     /// [`Error::Io`] when the file cannot be written; [`Error::Format`] on a serialisation failure.
     pub fn save(&self, path: &Path) -> Result<()> {
         let tmp = path.with_extension("tmp");
-        let meta: HashMap<String, String> = self.metadata.clone().into_iter().collect();
-        let tensors = self.tensors.iter().map(|(k, t)| (k.as_str(), t));
-        safetensors::serialize_to_file(tensors, Some(meta), &tmp)
-            .map_err(|e| write_error(&tmp, e))?;
+        std::fs::write(&tmp, self.to_bytes()?).map_err(|e| Error::io(&tmp, e))?;
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
     }
 
@@ -315,11 +316,104 @@ impl Checkpoint {
     }
 }
 
+/// Splices `metadata`, in key order, into the header of safetensors bytes written
+/// without any, as the header's first entry.
+///
+/// The safetensors crate takes metadata as a `HashMap` and writes it in that
+/// map's per-process random order, so two identical checkpoints differed in
+/// their bytes (the tensors' entries it already orders by dtype and name).
+/// Tensor offsets count from the end of the header, so only the header changes.
+fn with_sorted_metadata(plain: &[u8], metadata: &BTreeMap<String, String>) -> Result<Vec<u8>> {
+    let malformed = || Error::Format("safetensors header of unexpected form".to_string());
+    let len_bytes: [u8; 8] = plain
+        .get(..8)
+        .and_then(|b| b.try_into().ok())
+        .ok_or_else(malformed)?;
+    let header_end = usize::try_from(u64::from_le_bytes(len_bytes))
+        .ok()
+        .and_then(|n| n.checked_add(8))
+        .filter(|&end| end <= plain.len())
+        .ok_or_else(malformed)?;
+    let header = std::str::from_utf8(&plain[8..header_end]).map_err(|_| malformed())?;
+    let entries = header.trim_end().strip_prefix('{').ok_or_else(malformed)?;
+    let metadata = serde_json::to_string(metadata).map_err(|e| Error::Format(e.to_string()))?;
+    let mut spliced = format!("{{\"__metadata__\":{metadata}");
+    if entries != "}" {
+        spliced.push(',');
+    }
+    spliced.push_str(entries);
+    // The format pads the header with spaces to 8 bytes, so the data stays aligned.
+    while spliced.len() % 8 != 0 {
+        spliced.push(' ');
+    }
+    let data = &plain[header_end..];
+    let mut bytes = Vec::with_capacity(8 + spliced.len() + data.len());
+    bytes.extend_from_slice(&(spliced.len() as u64).to_le_bytes());
+    bytes.extend_from_slice(spliced.as_bytes());
+    bytes.extend_from_slice(data);
+    Ok(bytes)
+}
+
 /// A failed safetensors write as the error it is: an I/O error (a full disk, a
 /// read-only directory) names the file as such; anything else is a format error.
 pub(crate) fn write_error(path: &Path, e: safetensors::SafeTensorError) -> Error {
     match e {
         safetensors::SafeTensorError::IoError(io) => Error::io(path, io),
         e => Error::Format(format!("writing {}: {e}", path.display())),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::HashMap;
+
+    fn with_metadata(keys: impl Iterator<Item = usize>) -> Checkpoint {
+        let mut ck = Checkpoint::default();
+        ck.put("w", &[2, 3], &[1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        ck.put("b", &[3], &[0.5f64, -0.5, 7.0]);
+        for k in keys {
+            ck.set_meta(format!("key{k:02}"), k * 7);
+        }
+        ck
+    }
+
+    #[test]
+    fn identical_checkpoints_serialise_to_identical_bytes() {
+        let forward = with_metadata(0..40).to_bytes().unwrap();
+        let backward = with_metadata((0..40).rev()).to_bytes().unwrap();
+        assert_eq!(forward, backward);
+        assert_eq!(with_metadata(0..40).to_bytes().unwrap(), forward);
+        let header_len = u64::from_le_bytes(forward[..8].try_into().unwrap()) as usize;
+        assert_eq!(header_len % 8, 0);
+        let header = std::str::from_utf8(&forward[8..8 + header_len]).unwrap();
+        assert!(header.starts_with(r#"{"__metadata__":{"key00":"0","key01":"7","#));
+    }
+
+    #[test]
+    fn sorted_metadata_reads_back_through_the_safetensors_crate() {
+        let ck = with_metadata(0..40);
+        let bytes = ck.to_bytes().unwrap();
+        assert_eq!(Checkpoint::from_bytes(&bytes).unwrap(), ck);
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        assert_eq!(header.metadata().as_ref().map(HashMap::len), Some(40));
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let w = st.tensor("w").unwrap();
+        assert_eq!(w.shape(), &[2, 3]);
+        assert_eq!(
+            w.data(),
+            bytemuck::cast_slice::<f32, u8>(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
+        );
+    }
+
+    #[test]
+    fn metadata_without_tensors_and_tensors_without_metadata_round_trip() {
+        let mut meta_only = Checkpoint::default();
+        meta_only.set_meta("format", "x");
+        let bytes = meta_only.to_bytes().unwrap();
+        assert_eq!(Checkpoint::from_bytes(&bytes).unwrap(), meta_only);
+        let tensors_only = with_metadata(0..0);
+        let bytes = tensors_only.to_bytes().unwrap();
+        assert_eq!(Checkpoint::from_bytes(&bytes).unwrap(), tensors_only);
     }
 }

@@ -151,24 +151,14 @@ mod tests {
             for _ in 0..3 {
                 sac.update(&batch).expect("an update");
             }
-            let ck = sac.policy_checkpoint();
-            let mut names: Vec<String> = ck.names().map(String::from).collect();
-            names.sort();
-            names
-                .into_iter()
-                .map(|name| {
-                    let len = ck.shape(&name).expect("a tensor").iter().product();
-                    let values: Vec<f32> = ck.get(&name, len).expect("its values");
-                    (name, values.iter().map(|v| v.to_bits()).collect::<Vec<_>>())
-                })
-                .collect::<Vec<_>>()
+            sac.policy_checkpoint().to_bytes().expect("its bytes")
         };
         let plain = std::thread::spawn(update).join().expect("no panic");
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(2)
             .build()
             .expect("a pool");
-        assert_eq!(plain, pool.install(update), "the same weights either way");
+        assert!(plain == pool.install(update), "the same weights either way");
     }
 
     #[test]
