@@ -48,8 +48,14 @@ pub async fn run_worker(
     index: usize,
 ) -> Result<WorkerCounters> {
     let mut run = WorkerRun::start(session, cfg, index).await?;
-    // A restarted worker (a resumed run, a crash) takes only the rest of its slot's share.
-    let stored = run.stored_from_slot(index).await?;
+    // A restarted worker (a resumed run, a crash) takes only the rest of its slot's share,
+    // and nothing of a run the learner has finished meanwhile.
+    let first = run.first_status().await?;
+    if first.finished {
+        tracing::info!("the learner has the run's steps already; stepping nothing");
+        return run.report_done().await;
+    }
+    let stored = stored_from_slot(&first.stored_by_worker, index);
     let budget = cfg.worker_steps().saturating_sub(stored);
     if stored > 0 {
         tracing::info!(
@@ -124,9 +130,9 @@ impl<'a> WorkerRun<'a> {
         })
     }
 
-    /// Transitions the learner holds from earlier workers of slot `index`
-    /// (ids `worker-<index>-<incarnation>`), from its first status.
-    async fn stored_from_slot(&self, index: usize) -> Result<u64> {
+    /// The learner's first status: what it holds from earlier workers of this
+    /// worker's slot (ids `worker-<index>-<incarnation>`), and whether it is done.
+    async fn first_status(&self) -> Result<pb::LearnerStats> {
         let sample = tokio::time::timeout(PEER_WAIT, self.status.recv_async())
             .await
             .map_err(|_| {
@@ -136,8 +142,7 @@ impl<'a> WorkerRun<'a> {
                 ))
             })?
             .map_err(|e| ServiceError::Transport(format!("learner status: {e}")))?;
-        let stats: pb::LearnerStats = decode(&sample, "LearnerStats")?;
-        Ok(stored_from_slot(&stats.stored_by_worker, index))
+        decode(&sample, "LearnerStats")
     }
 
     /// Why the learner's newest status stops this worker, if it does: the run
