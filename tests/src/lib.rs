@@ -236,16 +236,35 @@ impl RoleProcess {
     /// Waits at most `limit` for the process to exit; panics, showing its output, when it
     /// does not or when it fails. Returns its stdout.
     pub fn expect_success(&mut self, limit: Duration) -> String {
+        let status = self.wait_exit(limit);
+        let (out, err) = self.output();
+        assert!(
+            status.success(),
+            "ts2c {} exited with {status}\nstdout:\n{out}\nstderr:\n{err}",
+            self.name
+        );
+        out
+    }
+
+    /// Waits at most `limit` for the process to exit; panics, showing its output, when it
+    /// does not or when it succeeds. Returns its stderr.
+    pub fn expect_failure(&mut self, limit: Duration) -> String {
+        let status = self.wait_exit(limit);
+        let (out, err) = self.output();
+        assert!(
+            !status.success(),
+            "ts2c {} succeeded where it should fail\nstdout:\n{out}\nstderr:\n{err}",
+            self.name
+        );
+        err
+    }
+
+    /// Its exit status, within `limit` (killed and a panic, showing its output, beyond).
+    fn wait_exit(&mut self, limit: Duration) -> std::process::ExitStatus {
         let start = std::time::Instant::now();
         loop {
             if let Some(status) = self.child.try_wait().expect("waiting for a role") {
-                let (out, err) = self.output();
-                assert!(
-                    status.success(),
-                    "ts2c {} exited with {status}\nstdout:\n{out}\nstderr:\n{err}",
-                    self.name
-                );
-                return out;
+                return status;
             }
             if start.elapsed() > limit {
                 let _ = self.child.kill();

@@ -1,6 +1,7 @@
 //! `ts2c experiment FILE.toml`: runs an experiment's cells (each an ordinary
 //! `ts2c train --resume` in a child process, its log in the run directory),
-//! skipping finished ones and continuing stopped ones, and rewrites the
+//! skipping finished ones and continuing stopped ones (and those another sweep
+//! of the same file is running: two sweeps split the runs), and rewrites the
 //! summary after each; `ts2c experiment report DIR` rebuilds the summary and
 //! figures from the runs on disk.
 
@@ -13,6 +14,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use clap::{Args, Subcommand};
 use ts2c_server::experiment::{Cell, CellState, Experiment};
+use ts2c_server::run::dir_lock::{self, Held};
 use ts2c_server::run::report;
 
 use crate::cli;
@@ -247,10 +249,11 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
     let mut queue = todo.into_iter();
     let mut running: Vec<Running<'_>> = Vec::new();
     let mut failed: Vec<String> = Vec::new();
+    let mut elsewhere: Vec<String> = Vec::new();
     let mut signalled = false;
     loop {
         while !stop.load(Ordering::Relaxed) && running.len() < jobs {
-            let Some((cell, state)) = queue.next() else {
+            let Some((cell, _)) = queue.next() else {
                 break;
             };
             // Its twin may have finished since (another sweep beside this one).
@@ -259,7 +262,24 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
                 exp.write_summary().context("writing the summary")?;
                 continue;
             }
-            running.push(start(&exe, &exp, cell, &state, threads)?);
+            // Another sweep of this file runs it: leave it to that one.
+            if let Held::Elsewhere(holder) = dir_lock::try_hold(&exp.cell_lock_dir(cell), "sweep")?
+            {
+                eprintln!(
+                    "[ts2c experiment] {} is being run by {holder} (another sweep): passed over",
+                    cell.name
+                );
+                elsewhere.push(cell.name.clone());
+                continue;
+            }
+            // Where it stands now that it is this sweep's: one beside it may have finished it.
+            match cell.state()? {
+                CellState::Finished(r) => {
+                    speed.add(cell, &r);
+                    finished += 1;
+                }
+                state => running.push(start(&exe, &exp, cell, &state, threads)?),
+            }
         }
         if running.is_empty() {
             break;
@@ -332,11 +352,22 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
         bail!("{} runs failed: {}", failed.len(), failed.join(", "));
     }
     exp.write_summary().context("writing the summary")?;
-    eprintln!(
-        "[ts2c experiment] {}: all {total} runs finished; summary in {}",
-        exp.name,
-        exp.dir.join("summary.md").display()
-    );
+    if elsewhere.is_empty() {
+        eprintln!(
+            "[ts2c experiment] {}: all {total} runs finished; summary in {}",
+            exp.name,
+            exp.dir.join("summary.md").display()
+        );
+    } else {
+        eprintln!(
+            "[ts2c experiment] {}: {finished}/{total} runs finished, {} left to the sweep \
+             beside this one ({}); summary in {}",
+            exp.name,
+            elsewhere.len(),
+            elsewhere.join(", "),
+            exp.dir.join("summary.md").display()
+        );
+    }
     Ok(())
 }
 

@@ -5,7 +5,8 @@
 //! `ts2c experiment report` makes of the runs; a changed config is refused;
 //! another experiment sharing its runs takes those of the same config. A
 //! remote cell runs with its client (the Python package) beside it, and a
-//! client that crashes mid-episode is started again and goes on.
+//! client that crashes mid-episode is started again and goes on. Two sweeps of
+//! one file side by side split its runs, each run by one of them.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -250,6 +251,67 @@ fn a_killed_sweep_continues_without_rerunning_finished_runs() {
     let err = String::from_utf8_lossy(&changed.stderr);
     assert!(!changed.status.success());
     assert!(err.contains("total_steps (was 3000, now 3100)"), "{err}");
+}
+
+#[test]
+fn two_sweeps_of_one_file_split_its_runs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let file = write_file(tmp.path(), 600);
+    let sweep = || {
+        ts2c()
+            .arg("experiment")
+            .arg(&file)
+            .args(["--jobs", "1", "--threads", "1"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (a, b) = (sweep(), sweep());
+    let started = |child: std::process::Child| {
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr).to_string();
+        assert!(out.status.success(), "{err}");
+        let cells: Vec<String> = err
+            .lines()
+            .filter_map(|l| l.strip_prefix("[ts2c experiment] starting "))
+            .filter_map(|rest| rest.split_whitespace().next())
+            .map(String::from)
+            .collect();
+        (cells, err)
+    };
+    let ((mut from_a, err_a), (from_b, err_b)) = (started(a), started(b));
+    let mut all = from_a.clone();
+    all.extend(from_b.iter().cloned());
+    all.sort();
+    from_a.retain(|c| from_b.contains(c));
+    assert!(
+        from_a.is_empty(),
+        "run by both: {from_a:?}\n{err_a}\n{err_b}"
+    );
+    assert_eq!(
+        all,
+        [
+            "pendulum-sac-s0",
+            "pendulum-sac-s1",
+            "pendulum-ts2c-s0",
+            "pendulum-ts2c-s1"
+        ],
+        "every run by one of them:\n{err_a}\n{err_b}"
+    );
+    assert!(
+        format!("{err_a}{err_b}").contains("(another sweep): passed over"),
+        "{err_a}\n{err_b}"
+    );
+    let runs = tmp.path().join("tiny/runs");
+    for cell in &all {
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(runs.join(cell).join("report.json")).unwrap())
+                .unwrap();
+        assert_eq!(report["env_steps"], 600, "{cell}: {report}");
+    }
+    let summary = std::fs::read_to_string(tmp.path().join("tiny/summary.csv")).unwrap();
+    assert_eq!(summary.lines().filter(|l| l.contains(",end,")).count(), 2);
 }
 
 /// A free loopback port for a run's gRPC.

@@ -1,7 +1,8 @@
 //! The embedded Pendulum run as three processes (`ts2c learner`, `ts2c arbiter`,
 //! `ts2c worker`) joined over zenoh on loopback; a learner stopped by
 //! SIGTERM that checkpoints, is restarted, resumes, and loses nothing; a worker
-//! killed and restarted that runs only the rest of its share.
+//! killed and restarted that runs only the rest of its share; a second
+//! learner or arbiter of a running run refused.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -303,6 +304,51 @@ fn a_worker_killed_and_restarted_takes_only_the_rest_of_its_share() {
         "{stored} stored for 1600 steps (before the fix: the whole share again)"
     );
     assert_run_dir_complete(&tmp.path().join("runs").join("worker-restart"), 3);
+}
+
+#[test]
+fn a_second_learner_or_arbiter_of_a_running_run_is_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let config = write_config(tmp.path(), "twice", 1600);
+    let ep = endpoints();
+    let mut l = learner(&config, &ep, tmp.path(), "learner");
+    let mut a = arbiter(&config, &ep, tmp.path());
+    let checkpoints = tmp.path().join("runs/twice/checkpoints");
+    let holder = |role: &str| {
+        std::fs::read_to_string(checkpoints.join(role).join("lock"))
+            .unwrap_or_default()
+            .trim()
+            .to_string()
+    };
+    let began = Instant::now();
+    while holder("learner").is_empty() || holder("arbiter").is_empty() {
+        assert!(
+            began.elapsed() < Duration::from_secs(60),
+            "the roles never took their directories"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert_eq!(holder("learner"), l.child.id().to_string());
+    assert_eq!(holder("arbiter"), a.child.id().to_string());
+    let mut second_learner = learner(&config, &endpoints(), tmp.path(), "learner-2");
+    let err = second_learner.expect_failure(Duration::from_secs(60));
+    assert!(
+        err.contains(&format!("in use by process {} (its learner", l.child.id())),
+        "{err}"
+    );
+    let mut second_arbiter = RoleProcess::start(
+        env!("CARGO_BIN_EXE_ts2c"),
+        "arbiter-2",
+        &args("arbiter", &config, &["--listen", &endpoints().arbiter]),
+        tmp.path(),
+    );
+    let err = second_arbiter.expect_failure(Duration::from_secs(60));
+    assert!(
+        err.contains(&format!("in use by process {} (its arbiter", a.child.id())),
+        "{err}"
+    );
+    assert!(l.child.try_wait().unwrap().is_none(), "the learner runs on");
+    assert!(a.child.try_wait().unwrap().is_none(), "the arbiter runs on");
 }
 
 #[test]

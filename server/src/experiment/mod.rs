@@ -547,6 +547,15 @@ fn read_config(path: &Path) -> Result<TrainConfig> {
         .map_err(|e| invalid(format!("{}: {e}", path.display())))
 }
 
+impl Experiment {
+    /// The directory whose lock ([`crate::run::dir_lock`]) a sweep holds while it
+    /// runs `cell`, so that two sweeps of one file split its runs between them.
+    /// Outside the run directory, which a sweep clears to start a run again.
+    pub fn cell_lock_dir(&self, cell: &Cell) -> PathBuf {
+        self.dir.join("locks").join(&cell.name)
+    }
+}
+
 impl Cell {
     /// The cell's run directory.
     pub fn dir(&self) -> PathBuf {

@@ -12,6 +12,7 @@ use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 
 use super::config::{ARBITER_TIMEOUT, LEARNER_TIMEOUT, TrainConfig};
+use super::dir_lock;
 use super::learner::STORED_QUEUE;
 use super::recorder::{Progress, check_fresh_run_dir};
 use crate::error::{Result, ServiceError};
@@ -50,7 +51,8 @@ pub struct LearnerRole {
 /// starts its loop on `session`.
 ///
 /// # Errors
-/// Config and checkpoint errors; thread start failures.
+/// Config and checkpoint errors; a checkpoint directory another process holds;
+/// thread start failures.
 pub fn start_arbiter(
     session: &zenoh::Session,
     cfg: &TrainConfig,
@@ -60,6 +62,7 @@ pub fn start_arbiter(
 ) -> Result<ArbiterRole> {
     let mut arbiter = cfg.arbiter()?;
     let dir = cfg.arbiter_checkpoint_dir();
+    dir_lock::hold(&dir, "arbiter")?;
     checkpoint::check_writable(&dir)?;
     if resume && arbiter.restore_if_present(&dir)? {
         let c = arbiter.counters();
@@ -86,7 +89,8 @@ pub fn start_arbiter(
 /// starts its loop on `session`.
 ///
 /// # Errors
-/// Config and checkpoint errors; an occupied run directory; thread start failures.
+/// Config and checkpoint errors; an occupied run directory (one holding a run, or
+/// one another process's learner holds); thread start failures.
 pub fn start_learner(
     session: &zenoh::Session,
     cfg: &TrainConfig,
@@ -96,6 +100,7 @@ pub fn start_learner(
 ) -> Result<LearnerRole> {
     let mut learner = cfg.learner()?;
     let dir = cfg.learner_checkpoint_dir();
+    dir_lock::hold(&dir, "learner")?;
     checkpoint::check_writable(&dir)?;
     let restored = resume && learner.restore_if_present(&dir)?;
     let (mut journal, replayed) =

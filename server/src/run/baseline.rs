@@ -92,6 +92,7 @@ struct RunDir {
 impl RunDir {
     fn open(cfg: &TrainConfig, resume: bool) -> Result<Self> {
         let dir = cfg.run_dir();
+        super::dir_lock::hold(&dir.join("checkpoints"), "trainer")?;
         if !resume {
             check_fresh_run_dir(&dir)?;
         }

@@ -4,13 +4,15 @@
 //! that builds, restores, spawns and exposes each role, used by both the
 //! [`embedded`] run and the role processes; the [`recorder`] with its
 //! [`evaluate`]-ion and [`report`]; and the run [`config`] every role reads,
-//! from the TOML of [`config_file`].
+//! from the TOML of [`config_file`]; the [`dir_lock`] that keeps a run's
+//! directories to one process.
 
 pub mod arbiter;
 pub mod assembly;
 pub mod baseline;
 pub mod config;
 pub mod config_file;
+pub mod dir_lock;
 pub mod embedded;
 pub mod evaluate;
 pub mod learner;
