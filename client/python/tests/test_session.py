@@ -163,11 +163,19 @@ def test_the_command_line_says_to_name_each_client_when_two_share_a_name(server,
 
 def test_test_sessions_act_deterministically_and_store_nothing(server):
     with ts2c.Session(server.url, server.run_id, "gym-eval", mode="test") as s:
-        a = s.reset([1.0, 0.0, 0.0])
-        b = s.step([1.0, 0.0, 0.0], -1.0, False, False)
-        assert b is not None and not a.takeover and a.reason == "student"
+        # The learner may still be training on what earlier tests stored, and each
+        # answer comes from the newest policy: compare two answers of one version.
+        for _ in range(50):
+            a = s.reset([1.0, 0.0, 0.0])
+            version = s.policy_version
+            b = s.step([1.0, 0.0, 0.0], -1.0, False, False)
+            assert b is not None and not a.takeover and a.reason == "student"
+            one_version = s.policy_version == version
+            assert s.step([1.0, 0.0, 0.0], -1.0, True, False) is None
+            if one_version:
+                break
+        assert one_version, "a new policy at every step"
         np.testing.assert_allclose(a.action, b.action)
-        assert s.step([1.0, 0.0, 0.0], -1.0, True, False) is None
         time.sleep(0.3)
         assert server.stored(s.worker_id) == 0
     with pytest.raises(ValueError):
