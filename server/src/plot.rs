@@ -94,14 +94,29 @@ impl Figure {
         let width = PANEL_W * self.panels.len().max(1) as u32;
         let png = stem.with_extension("png");
         let svg = stem.with_extension("svg");
+        // Drawn into files of this process's own, then renamed: a reader (or a
+        // second sweep drawing the same figure) never sees one half drawn. The
+        // backends pick the format from the name's ending, so it stays last.
+        let pid = std::process::id();
+        let drawing = |path: &Path, ext: &str| {
+            let mut name = path.file_stem().unwrap_or_default().to_os_string();
+            name.push(format!(".{pid}.tmp.{ext}"));
+            path.with_file_name(name)
+        };
+        let (png_tmp, svg_tmp) = (drawing(&png, "png"), drawing(&svg, "svg"));
         {
-            let root = BitMapBackend::new(&png, (width, HEIGHT)).into_drawing_area();
+            let root = BitMapBackend::new(&png_tmp, (width, HEIGHT)).into_drawing_area();
             self.draw(&root).map_err(|e| draw_error(&png, e))?;
             root.present().map_err(|e| draw_error(&png, e))?;
         }
-        let root = SVGBackend::new(&svg, (width, HEIGHT)).into_drawing_area();
-        self.draw(&root).map_err(|e| draw_error(&svg, e))?;
-        root.present().map_err(|e| draw_error(&svg, e))?;
+        {
+            let root = SVGBackend::new(&svg_tmp, (width, HEIGHT)).into_drawing_area();
+            self.draw(&root).map_err(|e| draw_error(&svg, e))?;
+            root.present().map_err(|e| draw_error(&svg, e))?;
+        }
+        for (tmp, path) in [(&png_tmp, &png), (&svg_tmp, &svg)] {
+            std::fs::rename(tmp, path).map_err(|e| ServiceError::io(path, e))?;
+        }
         Ok(())
     }
 

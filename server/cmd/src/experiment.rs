@@ -227,7 +227,12 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
         bail!("{}", changed.join("\n"));
     }
     for (cell, state) in waiting {
-        if take_shared(&exp, cell)? {
+        // Copying a twin's outputs clears the run directory: only under the cell's
+        // lock, never under a sweep beside this one that is running it.
+        let lock = exp.cell_lock_dir(cell);
+        let shared = dir_lock::try_hold(&lock, "sweep")? == Held::Here && take_shared(&exp, cell)?;
+        dir_lock::release(&lock);
+        if shared {
             finished += 1;
         } else {
             todo.push((cell, state));
@@ -249,39 +254,34 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
     let mut queue = todo.into_iter();
     let mut running: Vec<Running<'_>> = Vec::new();
     let mut failed: Vec<String> = Vec::new();
-    let mut elsewhere: Vec<String> = Vec::new();
+    // Cells a sweep beside this one is running: tried again each round, until they
+    // are finished (by it) or free (it stopped: this one runs them).
+    let mut deferred: Vec<&Cell> = Vec::new();
+    let mut announced = std::collections::BTreeSet::new();
     let mut signalled = false;
     loop {
+        let mut held_elsewhere = Vec::new();
         while !stop.load(Ordering::Relaxed) && running.len() < jobs {
-            let Some((cell, _)) = queue.next() else {
+            let Some(cell) = deferred.pop().or_else(|| queue.next().map(|(c, _)| c)) else {
                 break;
             };
-            // Its twin may have finished since (another sweep beside this one).
-            if take_shared(&exp, cell)? {
-                finished += 1;
-                exp.write_summary().context("writing the summary")?;
-                continue;
-            }
-            // Another sweep of this file runs it: leave it to that one.
-            if let Held::Elsewhere(holder) = dir_lock::try_hold(&exp.cell_lock_dir(cell), "sweep")?
-            {
-                eprintln!(
-                    "[ts2c experiment] {} is being run by {holder} (another sweep): passed over",
-                    cell.name
-                );
-                elsewhere.push(cell.name.clone());
-                continue;
-            }
-            // Where it stands now that it is this sweep's: one beside it may have finished it.
-            match cell.state()? {
-                CellState::Finished(r) => {
-                    speed.add(cell, &r);
-                    finished += 1;
+            match claim(&exp, cell, &mut speed)? {
+                Claim::Finished => finished += 1,
+                Claim::Elsewhere(holder) => {
+                    if announced.insert(cell.name.clone()) {
+                        eprintln!(
+                            "[ts2c experiment] {} is being run by {holder} (a sweep beside this \
+                             one): waiting for it",
+                            cell.name
+                        );
+                    }
+                    held_elsewhere.push(cell);
                 }
-                state => running.push(start(&exe, &exp, cell, &state, threads)?),
+                Claim::Run(state) => running.push(start(&exe, &exp, cell, &state, threads)?),
             }
         }
-        if running.is_empty() {
+        deferred.extend(held_elsewhere);
+        if running.is_empty() && (deferred.is_empty() || stop.load(Ordering::Relaxed)) {
             break;
         }
         if stop.load(Ordering::Relaxed) && !signalled {
@@ -303,6 +303,8 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
             };
             let mut r = running.swap_remove(i);
             stop_client(&mut r);
+            // Its run has exited: a sweep beside this one may take the cell now.
+            dir_lock::release(&exp.cell_lock_dir(r.cell));
             match report::read_report_json(&r.cell.dir())? {
                 Some(rep) if status.success() => {
                     finished += 1;
@@ -345,30 +347,56 @@ fn sweep(args: &ExperimentArgs, file: &Path) -> anyhow::Result<()> {
             }
         }
     }
-    if signalled {
+    if signalled || stop.load(Ordering::Relaxed) {
         bail!("stopped by a signal: {finished}/{total} runs finished");
     }
     if !failed.is_empty() {
         bail!("{} runs failed: {}", failed.len(), failed.join(", "));
     }
     exp.write_summary().context("writing the summary")?;
-    if elsewhere.is_empty() {
-        eprintln!(
-            "[ts2c experiment] {}: all {total} runs finished; summary in {}",
-            exp.name,
-            exp.dir.join("summary.md").display()
-        );
-    } else {
-        eprintln!(
-            "[ts2c experiment] {}: {finished}/{total} runs finished, {} left to the sweep \
-             beside this one ({}); summary in {}",
-            exp.name,
-            elsewhere.len(),
-            elsewhere.join(", "),
-            exp.dir.join("summary.md").display()
-        );
-    }
+    eprintln!(
+        "[ts2c experiment] {}: all {total} runs finished; summary in {}",
+        exp.name,
+        exp.dir.join("summary.md").display()
+    );
     Ok(())
+}
+
+/// What a sweep may do with a cell it comes to.
+enum Claim {
+    /// It is finished: by a sweep beside this one, or shared from another experiment.
+    Finished,
+    /// A sweep beside this one is running it (the holder, for the message).
+    Elsewhere(String),
+    /// It is this sweep's to run, from where it stands.
+    Run(CellState),
+}
+
+/// Takes `cell` for this sweep unless it is finished or another sweep of the
+/// same file holds it; its state is read again once it is this sweep's.
+fn claim(exp: &Experiment, cell: &Cell, speed: &mut Speed) -> anyhow::Result<Claim> {
+    if let Ok(CellState::Finished(r)) = cell.state() {
+        speed.add(cell, &r);
+        return Ok(Claim::Finished);
+    }
+    let lock = exp.cell_lock_dir(cell);
+    if let Held::Elsewhere(holder) = dir_lock::try_hold(&lock, "sweep")? {
+        return Ok(Claim::Elsewhere(holder));
+    }
+    // Its twin may have finished since (another sweep beside this one).
+    if take_shared(exp, cell)? {
+        dir_lock::release(&lock);
+        exp.write_summary().context("writing the summary")?;
+        return Ok(Claim::Finished);
+    }
+    Ok(match cell.state()? {
+        CellState::Finished(r) => {
+            dir_lock::release(&lock);
+            speed.add(cell, &r);
+            Claim::Finished
+        }
+        state => Claim::Run(state),
+    })
 }
 
 /// Takes the outputs of a shared experiment's finished run of `cell`'s config,
@@ -509,6 +537,9 @@ fn start<'a>(
         .arg(&config)
         .arg("--resume")
         .env("RAYON_NUM_THREADS", threads.to_string());
+    if let Some(fd) = dir_lock::held_fd(&exp.cell_lock_dir(cell)) {
+        share_lock_with(&mut cmd, fd);
+    }
     let child =
         spawn_logged(cmd, &log_path).with_context(|| format!("starting {}", exe.display()))?;
     let client = spawn_client(exp, cell)?;
@@ -531,6 +562,25 @@ fn start<'a>(
         client_failed: false,
         started: Instant::now(),
     })
+}
+
+/// The run holds its cell's lock with the sweep ([`dir_lock::held_fd`]), so
+/// that the cell stays taken until the run has exited too: a sweep killed first
+/// leaves its run checkpointing on its SIGTERM, which a sweep started at once
+/// must not run beside.
+fn share_lock_with(cmd: &mut Command, fd: std::os::fd::RawFd) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: fcntl(F_SETFD) is async-signal-safe and changes only the child's
+    // own descriptor table (clearing close-on-exec), between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::fcntl(fd, libc::F_SETFD, 0) == 0 {
+                Ok(())
+            } else {
+                Err(std::io::Error::last_os_error())
+            }
+        });
+    }
 }
 
 /// A run gets SIGTERM when the experiment process dies, even by SIGKILL, so

@@ -75,6 +75,21 @@ fn a_killed_sweep_continues_without_rerunning_finished_runs() {
     });
     sweep.kill().unwrap();
     sweep.wait().unwrap();
+    // The run holds its cell's lock with the sweep: until it has stopped, no
+    // sweep started now may take the cell.
+    let lock = std::fs::File::open(tmp.path().join("tiny/locks/pendulum-sac-s0/lock")).unwrap();
+    let stopped = || {
+        std::fs::read_to_string(second.join("train.log"))
+            .is_ok_and(|l| l.contains("interrupted") || l.contains("report:"))
+    };
+    match lock.try_lock() {
+        Err(std::fs::TryLockError::WouldBlock) => {}
+        other => assert!(
+            stopped(),
+            "the cell's lock was free while its run ran: {other:?}"
+        ),
+    }
+    drop(lock);
     // The run gets SIGTERM when the sweep dies: it checkpoints and stops.
     wait_for("the second run to stop", Duration::from_secs(60), || {
         std::fs::read_to_string(second.join("train.log"))
@@ -300,9 +315,12 @@ fn two_sweeps_of_one_file_split_its_runs() {
         "every run by one of them:\n{err_a}\n{err_b}"
     );
     assert!(
-        format!("{err_a}{err_b}").contains("(another sweep): passed over"),
+        format!("{err_a}{err_b}").contains("(a sweep beside this one): waiting for it"),
         "{err_a}\n{err_b}"
     );
+    for err in [&err_a, &err_b] {
+        assert!(err.contains("tiny: all 4 runs finished"), "{err}");
+    }
     let runs = tmp.path().join("tiny/runs");
     for cell in &all {
         let report: serde_json::Value =

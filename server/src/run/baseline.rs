@@ -92,7 +92,8 @@ struct RunDir {
 impl RunDir {
     fn open(cfg: &TrainConfig, resume: bool) -> Result<Self> {
         let dir = cfg.run_dir();
-        super::dir_lock::hold(&dir.join("checkpoints"), "trainer")?;
+        // The learner's directory, so that a guarded run of the same name excludes it too.
+        super::dir_lock::hold(&cfg.learner_checkpoint_dir(), "trainer")?;
         if !resume {
             check_fresh_run_dir(&dir)?;
         }

@@ -96,13 +96,40 @@ pub fn try_hold(dir: &Path, role: &str) -> Result<Held> {
             }));
         }
         // A file system without locks (some network mounts): go on unguarded, and say so.
-        Err(TryLockError::Error(e)) if e.kind() == std::io::ErrorKind::Unsupported => {
+        Err(TryLockError::Error(e))
+            if e.kind() == std::io::ErrorKind::Unsupported
+                || e.raw_os_error() == Some(libc::ENOLCK) =>
+        {
             tracing::warn!(dir = %dir.display(), "no file locks here: a second {role} would not be refused");
         }
         Err(TryLockError::Error(e)) => return Err(io(e)),
     }
     held.insert(key, file);
     Ok(Held::Here)
+}
+
+/// Gives up `dir`, taken by [`hold`] or [`try_hold`]: another process may take
+/// it once every process this one passed the lock to ([`held_fd`]) has exited.
+pub fn release(dir: &Path) {
+    let Ok(key) = dir.canonicalize() else {
+        return;
+    };
+    HELD.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .remove(&key);
+}
+
+/// The open file `dir`'s lock is on, when this process holds it: a child
+/// given it (cleared of close-on-exec) holds the lock with this process, so
+/// that it stays taken until both have exited.
+#[cfg(unix)]
+pub fn held_fd(dir: &Path) -> Option<std::os::fd::RawFd> {
+    use std::os::fd::AsRawFd;
+    let key = dir.canonicalize().ok()?;
+    HELD.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .get(&key)
+        .map(AsRawFd::as_raw_fd)
 }
 
 #[cfg(test)]
@@ -135,5 +162,22 @@ mod tests {
         );
         drop(other);
         hold(&dir, "arbiter").unwrap();
+    }
+
+    #[test]
+    fn a_released_directory_is_free_for_others() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("cell");
+        assert_eq!(try_hold(&dir, "sweep").unwrap(), Held::Here);
+        assert!(held_fd(&dir).is_some());
+        let other = File::open(dir.join(LOCK_FILE)).unwrap();
+        assert!(matches!(other.try_lock(), Err(TryLockError::WouldBlock)));
+        release(&dir);
+        assert!(held_fd(&dir).is_none());
+        other.try_lock().unwrap();
+        assert_eq!(
+            try_hold(&dir, "sweep").unwrap(),
+            Held::Elsewhere(format!("process {}", std::process::id()))
+        );
     }
 }
