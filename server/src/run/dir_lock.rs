@@ -6,8 +6,9 @@
 //! The lock is the kernel's (`flock` through [`std::fs::File::try_lock`]): it
 //! goes with the process however that ends, `kill -9` included, so a crash
 //! never leaves a stale lock behind. A process keeps what it locks until it
-//! exits, and locking a directory it holds already succeeds, so a run stopped
-//! and resumed inside one process (the tests do) is not refused by itself.
+//! exits or [`release`]s it, and locking a directory it holds already succeeds,
+//! so a run stopped and resumed inside one process (the tests do) is not
+//! refused by itself.
 
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions, TryLockError};
@@ -56,14 +57,8 @@ pub enum Held {
 /// # Errors
 /// [`ServiceError::Io`] when the directory or its lock file cannot be opened.
 pub fn try_hold(dir: &Path, role: &str) -> Result<Held> {
-    std::fs::create_dir_all(dir).map_err(|error| ServiceError::Io {
-        path: dir.to_path_buf(),
-        error,
-    })?;
-    let key = dir.canonicalize().map_err(|error| ServiceError::Io {
-        path: dir.to_path_buf(),
-        error,
-    })?;
+    std::fs::create_dir_all(dir).map_err(|e| ServiceError::io(dir, e))?;
+    let key = dir.canonicalize().map_err(|e| ServiceError::io(dir, e))?;
     let mut held = HELD
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
@@ -71,10 +66,7 @@ pub fn try_hold(dir: &Path, role: &str) -> Result<Held> {
         return Ok(Held::Here);
     }
     let path = dir.join(LOCK_FILE);
-    let io = |error| ServiceError::Io {
-        path: path.clone(),
-        error,
-    };
+    let io = |e| ServiceError::io(&path, e);
     let mut file = OpenOptions::new()
         .read(true)
         .write(true)
