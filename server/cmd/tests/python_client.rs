@@ -1,7 +1,8 @@
 //! The Python package's tests (`client/python/tests`, pytest) against this
-//! build's `ts2c`: gymnasium's Pendulum-v1 trained through `ts2c.Session`, a
-//! killed and restarted client, bad input, test sessions, the stubs against
-//! the schema. They need a Python with the package installed
+//! build's `ts2c`: gymnasium's Pendulum-v1 trained through `ts2c.Session`,
+//! MuJoCo's Hopper-v5 and Walker2d-v5 with their shipped teachers, a killed
+//! and restarted client, bad input, test sessions, the stubs against the
+//! schema. They need a Python with the package installed
 //! (`pip install ./client/python[test]`), named by `TS2C_PYTHON`; `.ci/run`
 //! makes that venv and sets `TS2C_REQUIRE_PYTHON=1`, so CI cannot skip them.
 
