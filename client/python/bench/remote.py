@@ -34,7 +34,7 @@ import conftest  # noqa: E402  (the tests' server harness)
 
 import ts2c  # noqa: E402
 
-CONFIG = "deploy/configs/hopper-sac.toml"
+CONFIG = "deploy/configs/remote-hopper-sac.toml"
 ZERO = np.zeros(3, dtype=np.float32)
 
 

@@ -39,7 +39,7 @@ SMALL = {
 @pytest.mark.parametrize("env_id", sorted(TASKS))
 def test_a_mujoco_task_trains_a_remote_ts2c_run_with_its_shipped_teacher(tmp_path, env_id):
     name = "py-" + env_id.split("-")[0].lower()
-    server = Server(tmp_path, name, {**SMALL, **TASKS[env_id]}, config="deploy/configs/hopper-ts2c.toml")
+    server = Server(tmp_path, name, {**SMALL, **TASKS[env_id]}, config="deploy/configs/remote-hopper-ts2c.toml")
     try:
         client = subprocess.run(
             [sys.executable, "-m", "ts2c", "train", env_id, "--url", server.url, "--run", server.run_id],

@@ -18,7 +18,7 @@ import gymnasium as gym
 import ts2c
 from conftest import Server, kill_running
 
-CONFIG = "deploy/configs/gympendulum-ts2c.toml"
+CONFIG = "deploy/configs/remote-pendulum-ts2c.toml"
 SMALL = {
     "total_steps": 3000,
     "warmup_steps": 500,

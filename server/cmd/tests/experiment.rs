@@ -384,7 +384,7 @@ client = "{python} {flaky} {marker} train Pendulum-v1 --url {{url}} --run {{run}
 
 [[methods]]
 name = "ts2c"
-config = "{c}/gympendulum-ts2c.toml"
+config = "{c}/remote-pendulum-ts2c.toml"
 "#,
         port = free_port(),
         python = Path::new(&python).display(),
