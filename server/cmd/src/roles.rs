@@ -361,6 +361,7 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
             ),
             None => None,
         };
+        let env_sessions = env.clone();
         let services = Services {
             env,
             ..Services::arbiter(arbiter.handle.clone())
@@ -379,13 +380,30 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
         );
         // The loop ends by itself when the learner reports the run finished.
         let mut task = arbiter.task;
+        let mut signalled = false;
         let served = tokio::select! {
             r = &mut task => r,
             () = cli::shutdown_signal() => {
+                signalled = true;
                 stop_all.stop();
                 task.await
             }
         };
+        // A remote task's final evaluation comes through `Env.Run` after the
+        // learner's last update: serve it until the run's report is written.
+        if let Some(sessions) = env_sessions
+            && cfg.task == ts2c_server::run::Task::Remote
+            && !signalled
+            && matches!(served, Ok(Ok(())))
+        {
+            eprintln!(
+                "[ts2c arbiter] the learner has finished; Env.Run serves the run's last evaluation"
+            );
+            tokio::select! {
+                () = sessions.serve_to_the_end() => {}
+                () = cli::shutdown_signal() => {}
+            }
+        }
         stop_all.stop();
         served
             .map_err(|e| anyhow::anyhow!("arbiter task: {e}"))?

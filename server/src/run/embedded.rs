@@ -19,10 +19,6 @@ use crate::zenoh::open_session;
 const WORKER_STOP_WAIT: Duration = Duration::from_secs(30);
 /// How long the end of a run waits for its web page to write its recordings.
 const WEB_FINISH: Duration = Duration::from_secs(10);
-/// Remote clients are taken to have stopped once none has stepped for this long...
-const CLIENTS_QUIET: Duration = Duration::from_secs(1);
-/// ...and are waited for this long at most once the run is finished.
-const CLIENTS_LINGER: Duration = Duration::from_secs(10);
 
 /// Runs all roles in this process until the learner has `total_steps` and has
 /// trained on them, writing the run directory, or until `shutdown` resolves
@@ -128,7 +124,7 @@ pub async fn train(
             run_finished: true,
             ..EvalDue::default()
         });
-        env.until_quiet(CLIENTS_QUIET, CLIENTS_LINGER).await;
+        env.serve_to_the_end().await;
     }
     stop_all.stop();
     let learner_task = (!learner_failed).then_some(learner_task);

@@ -27,6 +27,11 @@ use crate::roles::env_session::{
 };
 use crate::roles::worker::WorkerCounters;
 
+/// A finished run's clients are taken to have stopped once none has stepped for this long...
+const CLIENTS_QUIET: Duration = Duration::from_secs(1);
+/// ...and are waited for this long at most.
+const CLIENTS_LINGER: Duration = Duration::from_secs(10);
+
 /// The student's policy the sessions propose with, as the learner published it.
 #[derive(Clone)]
 pub struct StudentPolicy {
@@ -308,11 +313,23 @@ impl EnvSessions {
         episodes.assign(due, open, stepped, ended, Instant::now())
     }
 
+    /// Serves a finished run's clients to its end: until its recorder says the
+    /// run is finished and its report written ([`EvalDue::run_finished`]: a
+    /// remote task's final evaluation comes from these clients after the
+    /// learner's last update), then until the clients have gone quiet (none
+    /// heard from for 1 s, 10 s at most), so that each one still
+    /// stepping is answered that the run has finished rather than finding the
+    /// server gone in the middle of a step.
+    pub async fn serve_to_the_end(&self) {
+        let mut due = self.inner.eval.subscribe();
+        // The sender lives in `self`: the wait ends only when the word comes.
+        let _ = due.wait_for(|d| d.run_finished).await;
+        self.until_quiet(CLIENTS_QUIET, CLIENTS_LINGER).await;
+    }
+
     /// Waits until no client has opened a session or sent a tick for
-    /// `quiet`, `limit` at most: after a run has finished, so that the clients
-    /// still stepping it are answered that it has (and stop) rather than
-    /// finding the server gone in the middle of a step.
-    pub async fn until_quiet(&self, quiet: Duration, limit: Duration) {
+    /// `quiet`, `limit` at most.
+    async fn until_quiet(&self, quiet: Duration, limit: Duration) {
         let deadline = Instant::now() + limit;
         loop {
             let heard = *self
