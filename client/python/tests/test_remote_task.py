@@ -30,6 +30,10 @@ SMALL = {
 }
 
 
+# The figures every run directory has (test reward, training cost, takeover rate).
+FIGURES = ["test_reward", "train_cost", "takeover_rate"]
+
+
 def run_python(*args: str) -> subprocess.CompletedProcess:
     """This Python run with ``args`` to its end (five minutes at most), its output kept."""
     return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=300)
@@ -65,7 +69,11 @@ def test_a_gymnasium_pendulum_trains_a_remote_run_and_runs_its_evaluations(tmp_p
     # The teacher's score comes from the client's teacher session (hosted policy).
     assert report["teacher"]["reward"] < 0 and report["student"]["reward"] < 0
     assert report["decisions"]["warmup"] >= 500, report["decisions"]
-    assert (server.run_dir / "report.md").exists()
+    # The run directory is a native run's: its resolved config, the report, and
+    # the figures of its evaluations.
+    for name in ["config.toml", "report.md"] + [f"{m}.{ext}" for m in FIGURES for ext in ("png", "svg")]:
+        assert (server.run_dir / name).stat().st_size > 0, name
+    assert 'task = "remote"' in (server.run_dir / "config.toml").read_text()
     assert (server.run_dir / "checkpoints" / "policy.safetensors").exists()
     # One policy per evaluation, for choosing a teacher saved early.
     snapshots = sorted((server.run_dir / "checkpoints").glob("policy-*.safetensors"))
