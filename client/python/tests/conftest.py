@@ -4,6 +4,7 @@ run directory; stopped with SIGTERM after the test."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -39,6 +40,23 @@ def kill_running(procs: list[subprocess.Popen]) -> None:
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+def train_with_the_cli(env_id: str, url: str, run_id: str, limit: float = 300.0, context: str = "") -> dict:
+    """Trains ``env_id`` on the remote run ``run_id`` with the package's command
+    line (`python -m ts2c train ENV --url --run`) to its end; the summary it
+    prints last, which must say the run finished. ``context`` (a server's log,
+    say) is shown when the client fails."""
+    client = subprocess.run(
+        [sys.executable, "-m", "ts2c", "train", env_id, "--url", url, "--run", run_id],
+        capture_output=True,
+        text=True,
+        timeout=limit,
+    )
+    assert client.returncode == 0, client.stderr + context
+    done = json.loads(client.stdout.strip().splitlines()[-1])
+    assert done["finished"], done
+    return done
 
 
 def free_port() -> int:

@@ -10,12 +10,10 @@ env's order and scale."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 
-from conftest import Server
+from conftest import Server, train_with_the_cli
 
 pytest.importorskip("mujoco", reason="the MuJoCo tests need gymnasium[mujoco] (the package's test extra)")
 
@@ -41,15 +39,7 @@ def test_a_mujoco_task_trains_a_remote_ts2c_run_with_its_shipped_teacher(tmp_pat
     name = "py-" + env_id.split("-")[0].lower()
     server = Server(tmp_path, name, {**SMALL, **TASKS[env_id]}, config="deploy/configs/remote-hopper-ts2c.toml")
     try:
-        client = subprocess.run(
-            [sys.executable, "-m", "ts2c", "train", env_id, "--url", server.url, "--run", server.run_id],
-            capture_output=True,
-            text=True,
-            timeout=600,
-        )
-        assert client.returncode == 0, client.stderr
-        done = json.loads(client.stdout.strip().splitlines()[-1])
-        assert done["finished"], done
+        done = train_with_the_cli(env_id, server.url, server.run_id, limit=600)
         assert server.wait(120) == 0, server.output()
     finally:
         server.stop()

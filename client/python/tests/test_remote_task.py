@@ -16,7 +16,7 @@ from collections.abc import Iterator
 
 import gymnasium as gym
 import ts2c
-from conftest import Server, kill_running
+from conftest import Server, kill_running, train_with_the_cli
 
 CONFIG = "deploy/configs/remote-pendulum-ts2c.toml"
 SMALL = {
@@ -48,10 +48,7 @@ def test_a_gymnasium_pendulum_trains_a_remote_run_and_runs_its_evaluations(tmp_p
     server = Server(tmp_path, "py-remote", SMALL, config=CONFIG)
     try:
         # The package's command line: `python -m ts2c train ENV --url --run`.
-        client = run_python("-m", "ts2c", "train", "Pendulum-v1", "--url", server.url, "--run", server.run_id)
-        assert client.returncode == 0, client.stderr
-        done = json.loads(client.stdout.strip().splitlines()[-1])
-        assert done["finished"], done
+        done = train_with_the_cli("Pendulum-v1", server.url, server.run_id)
         assert server.wait(120) == 0, server.output()
     finally:
         server.stop()

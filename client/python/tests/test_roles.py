@@ -10,10 +10,9 @@ from __future__ import annotations
 import csv
 import json
 import subprocess
-import sys
 from pathlib import Path
 
-from conftest import ROOT, free_port, kill_running, ts2c_binary
+from conftest import ROOT, free_port, kill_running, train_with_the_cli, ts2c_binary
 
 CONFIG = "deploy/configs/remote-pendulum-ts2c.toml"
 SMALL = {
@@ -54,15 +53,7 @@ def test_a_remote_task_runs_as_learner_and_arbiter_processes_to_its_end(tmp_path
     )
     try:
         # The client retries until the arbiter serves and the first policy is out.
-        client = subprocess.run(
-            [sys.executable, "-m", "ts2c", "train", "Pendulum-v1", "--url", grpc, "--run", name],
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )
-        assert client.returncode == 0, client.stderr + arbiter_log.read_text()
-        done = json.loads(client.stdout.strip().splitlines()[-1])
-        assert done["finished"], done
+        done = train_with_the_cli("Pendulum-v1", grpc, name, context=arbiter_log.read_text())
         assert learner.wait(120) == 0, learner_log.read_text()
         assert arbiter.wait(120) == 0, arbiter_log.read_text()
     finally:
