@@ -354,6 +354,52 @@ fn with_sorted_metadata(plain: &[u8], metadata: &BTreeMap<String, String>) -> Re
     Ok(bytes)
 }
 
+/// Rewrites, in place, the metadata of a safetensors file that the crate wrote
+/// with some (`serialize_to_file`, which streams and so cannot take the splice of
+/// [`with_sorted_metadata`]) so that its entries stand in key order.
+///
+/// The crate writes `__metadata__` as the header's first entry, compact, in its
+/// `HashMap`'s per-process random order; the same entries in key order take the
+/// same bytes, so only those bytes are written again, and the data stays put.
+pub(crate) fn sort_metadata_in_file(path: &Path) -> Result<()> {
+    use std::io::Read;
+    use std::os::unix::fs::FileExt;
+
+    const PREFIX: &[u8] = b"{\"__metadata__\":";
+    let malformed = || {
+        Error::Format(format!(
+            "{}: safetensors header of unexpected form",
+            path.display()
+        ))
+    };
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(path)
+        .map_err(|e| Error::io(path, e))?;
+    let mut len_bytes = [0u8; 8];
+    file.read_exact(&mut len_bytes)
+        .map_err(|e| Error::io(path, e))?;
+    let header_len = usize::try_from(u64::from_le_bytes(len_bytes)).map_err(|_| malformed())?;
+    let mut header = vec![0u8; header_len];
+    file.read_exact(&mut header)
+        .map_err(|e| Error::io(path, e))?;
+    let object = header.strip_prefix(PREFIX).ok_or_else(malformed)?;
+    let mut entries =
+        serde_json::Deserializer::from_slice(object).into_iter::<BTreeMap<String, String>>();
+    let metadata = entries
+        .next()
+        .ok_or_else(malformed)?
+        .map_err(|_| malformed())?;
+    let written = &object[..entries.byte_offset()];
+    let sorted = serde_json::to_vec(&metadata).map_err(|e| Error::Format(e.to_string()))?;
+    if sorted.len() != written.len() {
+        return Err(malformed());
+    }
+    file.write_all_at(&sorted, (8 + PREFIX.len()) as u64)
+        .map_err(|e| Error::io(path, e))
+}
+
 /// A failed safetensors write as the error it is: an I/O error (a full disk, a
 /// read-only directory) names the file as such; anything else is a format error.
 pub(crate) fn write_error(path: &Path, e: safetensors::SafeTensorError) -> Error {

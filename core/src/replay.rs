@@ -314,6 +314,8 @@ impl<T: Real> ReplayStore<T> {
         let tmp = path.with_extension("tmp");
         safetensors::serialize_to_file(columns.iter().map(|c| (c.name, c)), Some(meta), &tmp)
             .map_err(|e| crate::checkpoint::write_error(&tmp, e))?;
+        // The same transitions make the same file, as checkpoints do.
+        crate::checkpoint::sort_metadata_in_file(&tmp)?;
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
     }
 

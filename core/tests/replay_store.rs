@@ -156,6 +156,35 @@ fn rejects_bad_transitions_and_stays_clean() {
 }
 
 #[test]
+fn the_same_transitions_save_to_the_same_bytes() {
+    // The safetensors crate writes metadata in a `HashMap`'s random order, a
+    // new one per save: eight saves agree only when the order is fixed.
+    let dir = tempfile::tempdir().unwrap();
+    let mut store = ReplayStore::new(2, 1, 6).unwrap();
+    for i in 0..9 {
+        push(&mut store, i);
+    }
+    let saved: Vec<Vec<u8>> = (0..8)
+        .map(|k| {
+            let path = dir.path().join(format!("replay-{k}.safetensors"));
+            store.save(&path).unwrap();
+            std::fs::read(&path).unwrap()
+        })
+        .collect();
+    assert!(saved.iter().all(|bytes| bytes == &saved[0]));
+    let header_len = u64::from_le_bytes(saved[0][..8].try_into().unwrap()) as usize;
+    let header = std::str::from_utf8(&saved[0][8..8 + header_len]).unwrap();
+    assert!(
+        header.starts_with(
+            r#"{"__metadata__":{"act_dim":"1","format":"ts2c-replay-v1","obs_dim":"2","pushed":"9"},"#
+        ),
+        "{header}"
+    );
+    let back: ReplayStore<f32> = ReplayStore::from_bytes(&saved[0], 6, "the first save").unwrap();
+    assert_eq!((back.len(), back.pushed()), (6, 9));
+}
+
+#[test]
 fn save_and_restore_round_trip() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("replay.safetensors");
