@@ -362,8 +362,7 @@ fn with_sorted_metadata(plain: &[u8], metadata: &BTreeMap<String, String>) -> Re
 /// `HashMap`'s per-process random order; the same entries in key order take the
 /// same bytes, so only those bytes are written again, and the data stays put.
 pub(crate) fn sort_metadata_in_file(path: &Path) -> Result<()> {
-    use std::io::Read;
-    use std::os::unix::fs::FileExt;
+    use std::io::{Read, Seek, SeekFrom, Write};
 
     const PREFIX: &[u8] = b"{\"__metadata__\":";
     let malformed = || {
@@ -377,11 +376,15 @@ pub(crate) fn sort_metadata_in_file(path: &Path) -> Result<()> {
         .write(true)
         .open(path)
         .map_err(|e| Error::io(path, e))?;
+    let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
     let mut len_bytes = [0u8; 8];
     file.read_exact(&mut len_bytes)
         .map_err(|e| Error::io(path, e))?;
-    let header_len = usize::try_from(u64::from_le_bytes(len_bytes)).map_err(|_| malformed())?;
-    let mut header = vec![0u8; header_len];
+    let header_len = u64::from_le_bytes(len_bytes);
+    if header_len > file_len.saturating_sub(8) {
+        return Err(malformed());
+    }
+    let mut header = vec![0u8; usize::try_from(header_len).map_err(|_| malformed())?];
     file.read_exact(&mut header)
         .map_err(|e| Error::io(path, e))?;
     let object = header.strip_prefix(PREFIX).ok_or_else(malformed)?;
@@ -396,7 +399,8 @@ pub(crate) fn sort_metadata_in_file(path: &Path) -> Result<()> {
     if sorted.len() != written.len() {
         return Err(malformed());
     }
-    file.write_all_at(&sorted, (8 + PREFIX.len()) as u64)
+    file.seek(SeekFrom::Start((8 + PREFIX.len()) as u64))
+        .and_then(|_| file.write_all(&sorted))
         .map_err(|e| Error::io(path, e))
 }
 

@@ -315,7 +315,10 @@ impl<T: Real> ReplayStore<T> {
         safetensors::serialize_to_file(columns.iter().map(|c| (c.name, c)), Some(meta), &tmp)
             .map_err(|e| crate::checkpoint::write_error(&tmp, e))?;
         // The same transitions make the same file, as checkpoints do.
-        crate::checkpoint::sort_metadata_in_file(&tmp)?;
+        if let Err(e) = crate::checkpoint::sort_metadata_in_file(&tmp) {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(e);
+        }
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
     }
 

@@ -3,7 +3,8 @@
 //! `takeover(s')` come out as a sim worker's would; a reconnect that repeats
 //! the last tick gets the same answer, and a second stream under a session's
 //! name takes it over; sessions are bounded; test sessions act
-//! deterministically and store nothing.
+//! deterministically and store nothing; a finished run is served to its end
+//! and no longer.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -432,4 +433,36 @@ async fn a_second_stream_under_a_sessions_name_takes_it_over_and_the_first_is_to
         .await
         .unwrap();
     assert_eq!(next.answer.tick, 2);
+}
+
+#[tokio::test]
+async fn serving_to_the_end_waits_for_the_runs_word_or_for_its_learner_to_be_gone() {
+    // A bound far above what either ending takes, so that a hang fails the test.
+    const ENDS_WITHIN: Duration = Duration::from_secs(30);
+    let s = sessions(4);
+    let (gone, learner_gone) = tokio::sync::oneshot::channel::<()>();
+    let serving = s.serve_to_the_end(async {
+        let _ = learner_gone.await;
+    });
+    tokio::pin!(serving);
+    // Neither the word nor the learner gone: the last evaluation may still come.
+    assert!(
+        tokio::time::timeout(Duration::from_millis(1500), &mut serving)
+            .await
+            .is_err()
+    );
+    // The learner gone without its report: nothing more will come.
+    gone.send(()).unwrap();
+    tokio::time::timeout(ENDS_WITHIN, &mut serving)
+        .await
+        .expect("serving ends once the learner is gone");
+    // The word given before anyone waits for it (an arbiter that joins late).
+    let s = sessions(4);
+    s.set_eval(EvalDue {
+        run_finished: true,
+        ..EvalDue::default()
+    });
+    tokio::time::timeout(ENDS_WITHIN, s.serve_to_the_end(std::future::pending()))
+        .await
+        .expect("serving ends once the run is finished");
 }

@@ -1,6 +1,6 @@
 //! Every example config in deploy/configs/ parses into a valid run config whose
-//! task and method match its file name (`<task>-<method>.toml`; a remote
-//! task's files are named after its gymnasium env), so the
+//! task and method match its file name (`<task>-<method>.toml`, and
+//! `remote-<env>-<method>.toml` for a remote task, after its gymnasium env), so the
 //! documented commands keep working and each file runs what it is named after.
 
 use ts2c_core::RuleConfig;
@@ -30,6 +30,17 @@ fn deploy_configs_parse_validate_and_match_their_names() {
         cfg.validate()
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         let (task, method) = stem.split_once('-').expect("<task>-<method>.toml");
+        let (task, method) = match task {
+            "remote" => {
+                let (env, method) = method.split_once('-').expect("remote-<env>-<method>.toml");
+                assert!(
+                    ["pendulum", "hopper"].contains(&env),
+                    "{stem}: a remote env of the experiments"
+                );
+                (task, method)
+            }
+            _ => (task, method),
+        };
         if method == "importance" {
             assert!(
                 cfg.teacher.ends_with(".safetensors"),
@@ -43,7 +54,7 @@ fn deploy_configs_parse_validate_and_match_their_names() {
                 "driving" => Task::Driving,
                 "pendulum" => Task::Pendulum,
                 // gymnasium's envs, stepped by a remote client.
-                "gympendulum" | "hopper" | "walker2d" => Task::Remote,
+                "remote" => Task::Remote,
                 other => panic!("unknown task {other}"),
             }
         );
@@ -108,12 +119,12 @@ fn deploy_configs_parse_validate_and_match_their_names() {
         })
         .chain(
             [
-                "gympendulum-sac",
-                "gympendulum-ts2c",
-                "hopper-egpo",
-                "hopper-importance",
-                "hopper-sac",
-                "hopper-ts2c",
+                "remote-pendulum-sac",
+                "remote-pendulum-ts2c",
+                "remote-hopper-egpo",
+                "remote-hopper-importance",
+                "remote-hopper-sac",
+                "remote-hopper-ts2c",
             ]
             .map(String::from),
         )

@@ -199,3 +199,33 @@ async fn a_remote_clients_steps_are_stored_once_each_across_reconnects_and_refus
     stop_all.stop();
     let _ = session.close().await;
 }
+
+/// A remote task's arbiter serves the last evaluation while its learner is
+/// heard, and takes a learner unheard for the silence for gone (it exited
+/// before its report): two peer sessions on loopback.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_learner_unheard_for_the_silence_is_taken_for_gone() {
+    const SILENCE: Duration = Duration::from_secs(2);
+    let (arbiter, learner) = ts2c_server::zenoh::open_loopback_pair().await.unwrap();
+    let gone = remote_envs::learner_silent(&arbiter, RUN, SILENCE)
+        .await
+        .unwrap();
+    tokio::pin!(gone);
+    let key = ts2c_server::zenoh::Keys::new(RUN).learner_status();
+    // Heard every 100 ms, as a learner publishes: for three silences, not gone.
+    for _ in 0..60 {
+        ts2c_server::zenoh::pubsub::publish(&learner, &key, &pb::LearnerStats::default())
+            .await
+            .unwrap();
+        assert!(
+            tokio::time::timeout(Duration::from_millis(100), &mut gone)
+                .await
+                .is_err(),
+            "taken for gone while heard"
+        );
+    }
+    // Unheard: gone after the silence (a far bound, so that a hang fails).
+    tokio::time::timeout(Duration::from_secs(30), &mut gone)
+        .await
+        .expect("a silent learner is taken for gone");
+}

@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import grpc
@@ -42,18 +43,24 @@ def kill_running(procs: list[subprocess.Popen]) -> None:
             p.wait()
 
 
-def train_with_the_cli(env_id: str, url: str, run_id: str, limit: float = 300.0, context: str = "") -> dict:
+def train_with_the_cli(
+    env_id: str, url: str, run_id: str, limit: float = 300.0, context: Callable[[], str] = str
+) -> dict:
     """Trains ``env_id`` on the remote run ``run_id`` with the package's command
     line (`python -m ts2c train ENV --url --run`) to its end; the summary it
     prints last, which must say the run finished. ``context`` (a server's log,
-    say) is shown when the client fails."""
-    client = subprocess.run(
-        [sys.executable, "-m", "ts2c", "train", env_id, "--url", url, "--run", run_id],
-        capture_output=True,
-        text=True,
-        timeout=limit,
-    )
-    assert client.returncode == 0, client.stderr + context
+    say, read when it is called) is shown when the client fails or overruns."""
+    try:
+        client = subprocess.run(
+            [sys.executable, "-m", "ts2c", "train", env_id, "--url", url, "--run", run_id],
+            capture_output=True,
+            text=True,
+            timeout=limit,
+        )
+    except subprocess.TimeoutExpired as e:
+        err = e.stderr.decode(errors="replace") if isinstance(e.stderr, bytes) else e.stderr or ""
+        raise AssertionError(f"the client ran past {limit} s:\n{err}\n{context()}") from e
+    assert client.returncode == 0, client.stderr + context()
     done = json.loads(client.stdout.strip().splitlines()[-1])
     assert done["finished"], done
     return done

@@ -53,7 +53,7 @@ def test_a_remote_task_runs_as_learner_and_arbiter_processes_to_its_end(tmp_path
     )
     try:
         # The client retries until the arbiter serves and the first policy is out.
-        done = train_with_the_cli("Pendulum-v1", grpc, name, context=arbiter_log.read_text())
+        done = train_with_the_cli("Pendulum-v1", grpc, name, context=arbiter_log.read_text)
         assert learner.wait(120) == 0, learner_log.read_text()
         assert arbiter.wait(120) == 0, arbiter_log.read_text()
     finally:

@@ -379,18 +379,22 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
             args.role.joined()
         );
         // The loop ends by itself when the learner reports the run finished.
+        // One signal listener for both waits below, so that a signal between them counts.
         let mut task = arbiter.task;
         let mut signalled = false;
+        let shutdown = cli::shutdown_signal();
+        tokio::pin!(shutdown);
         let served = tokio::select! {
             r = &mut task => r,
-            () = cli::shutdown_signal() => {
+            () = &mut shutdown => {
                 signalled = true;
                 stop_all.stop();
                 task.await
             }
         };
         // A remote task's final evaluation comes through `Env.Run` after the
-        // learner's last update: serve it until the run's report is written.
+        // learner's last update: serve it until the run's report is written,
+        // or until the learner is gone without one.
         if let Some(sessions) = env_sessions
             && cfg.task == ts2c_server::run::Task::Remote
             && !signalled
@@ -399,10 +403,20 @@ pub(crate) fn arbiter(args: &ArbiterArgs) -> anyhow::Result<()> {
             eprintln!(
                 "[ts2c arbiter] the learner has finished; Env.Run serves the run's last evaluation"
             );
+            let gone =
+                remote_envs::learner_silent(&session, &cfg.name, remote_envs::LEARNER_SILENCE)
+                    .await
+                    .context("following the learner")?;
             tokio::select! {
-                () = sessions.serve_to_the_end() => {}
-                () = cli::shutdown_signal() => {}
+                () = sessions.serve_to_the_end(gone) => {}
+                () = &mut shutdown => {}
             }
+            // The decisions of the clients' last steps are the arbiter's too.
+            arbiter
+                .handle
+                .checkpoint(&cfg.arbiter_checkpoint_dir())
+                .await
+                .context("the arbiter's last checkpoint")?;
         }
         stop_all.stop();
         served

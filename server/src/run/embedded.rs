@@ -124,7 +124,8 @@ pub async fn train(
             run_finished: true,
             ..EvalDue::default()
         });
-        env.serve_to_the_end().await;
+        // The recorder is this process's: its word is in already.
+        env.serve_to_the_end(std::future::pending()).await;
     }
     stop_all.stop();
     let learner_task = (!learner_failed).then_some(learner_task);

@@ -83,6 +83,29 @@ pub async fn start(
     Ok(sessions)
 }
 
+/// How long a learner may go unheard (it publishes its status every
+/// [`super::learner::STATUS_PERIOD`]) before a remote task's arbiter takes it for
+/// gone: generous, for a learner writing a large checkpoint.
+pub const LEARNER_SILENCE: Duration = Duration::from_secs(30);
+
+/// Resolves once the learner of `run_id` has not been heard for `silence` (it
+/// exited, or its link is down), for an arbiter that waits on it to end: a
+/// word it was to send will not come.
+///
+/// # Errors
+/// [`ServiceError::Transport`] when the subscription cannot be declared.
+pub async fn learner_silent(
+    session: &zenoh::Session,
+    run_id: &str,
+    silence: Duration,
+) -> Result<impl Future<Output = ()> + use<>> {
+    let status = subscribe_latest(session, &Keys::new(run_id).learner_status()).await?;
+    Ok(async move {
+        // Each status heard starts the silence again; a closed subscription is silence too.
+        while let Ok(Ok(_)) = tokio::time::timeout(silence, status.recv_async()).await {}
+    })
+}
+
 /// Fetches the learner's current policy, then hands every newer version it
 /// publishes to the sessions.
 async fn follow_policy(

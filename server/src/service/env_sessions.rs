@@ -316,14 +316,20 @@ impl EnvSessions {
     /// Serves a finished run's clients to its end: until its recorder says the
     /// run is finished and its report written ([`EvalDue::run_finished`]: a
     /// remote task's final evaluation comes from these clients after the
-    /// learner's last update), then until the clients have gone quiet (none
-    /// heard from for 1 s, 10 s at most), so that each one still
+    /// learner's last update) or `gone` resolves (the recorder's process is
+    /// gone, so the word will never come), then until the clients have gone
+    /// quiet (none heard from for 1 s, 10 s at most), so that each one still
     /// stepping is answered that the run has finished rather than finding the
     /// server gone in the middle of a step.
-    pub async fn serve_to_the_end(&self) {
+    pub async fn serve_to_the_end(&self, gone: impl Future<Output = ()>) {
         let mut due = self.inner.eval.subscribe();
-        // The sender lives in `self`: the wait ends only when the word comes.
-        let _ = due.wait_for(|d| d.run_finished).await;
+        tokio::select! {
+            // The sender lives in `self`: this wait ends only when the word comes.
+            _ = due.wait_for(|d| d.run_finished) => {}
+            () = gone => tracing::warn!(
+                "the learner went before the run's report; Env.Run stops serving"
+            ),
+        }
         self.until_quiet(CLIENTS_QUIET, CLIENTS_LINGER).await;
     }
 
