@@ -329,12 +329,10 @@ fn with_sorted_metadata(plain: &[u8], metadata: &BTreeMap<String, String>) -> Re
         .get(..8)
         .and_then(|b| b.try_into().ok())
         .ok_or_else(malformed)?;
-    let header_end = usize::try_from(u64::from_le_bytes(len_bytes))
-        .ok()
-        .and_then(|n| n.checked_add(8))
-        .filter(|&end| end <= plain.len())
+    let end = header_end(len_bytes, plain.len() as u64)
+        .and_then(|end| usize::try_from(end).ok())
         .ok_or_else(malformed)?;
-    let header = std::str::from_utf8(&plain[8..header_end]).map_err(|_| malformed())?;
+    let header = std::str::from_utf8(&plain[8..end]).map_err(|_| malformed())?;
     let entries = header.trim_end().strip_prefix('{').ok_or_else(malformed)?;
     let metadata = serde_json::to_string(metadata).map_err(|e| Error::Format(e.to_string()))?;
     let mut spliced = format!("{{\"__metadata__\":{metadata}");
@@ -346,7 +344,7 @@ fn with_sorted_metadata(plain: &[u8], metadata: &BTreeMap<String, String>) -> Re
     while spliced.len() % 8 != 0 {
         spliced.push(' ');
     }
-    let data = &plain[header_end..];
+    let data = &plain[end..];
     let mut bytes = Vec::with_capacity(8 + spliced.len() + data.len());
     bytes.extend_from_slice(&(spliced.len() as u64).to_le_bytes());
     bytes.extend_from_slice(spliced.as_bytes());
@@ -380,11 +378,10 @@ pub(crate) fn sort_metadata_in_file(path: &Path) -> Result<()> {
     let mut len_bytes = [0u8; 8];
     file.read_exact(&mut len_bytes)
         .map_err(|e| Error::io(path, e))?;
-    let header_len = u64::from_le_bytes(len_bytes);
-    if header_len > file_len.saturating_sub(8) {
-        return Err(malformed());
-    }
-    let mut header = vec![0u8; usize::try_from(header_len).map_err(|_| malformed())?];
+    let header_len = header_end(len_bytes, file_len)
+        .and_then(|end| usize::try_from(end - 8).ok())
+        .ok_or_else(malformed)?;
+    let mut header = vec![0u8; header_len];
     file.read_exact(&mut header)
         .map_err(|e| Error::io(path, e))?;
     let object = header.strip_prefix(PREFIX).ok_or_else(malformed)?;
@@ -402,6 +399,15 @@ pub(crate) fn sort_metadata_in_file(path: &Path) -> Result<()> {
     file.seek(SeekFrom::Start((8 + PREFIX.len()) as u64))
         .and_then(|_| file.write_all(&sorted))
         .map_err(|e| Error::io(path, e))
+}
+
+/// Where the header of a safetensors file of `total` bytes ends (its 8 length
+/// bytes, `len_bytes`, then the header), or `None` when that length does not fit
+/// in the file: both readers of a header take its length from outside the process.
+fn header_end(len_bytes: [u8; 8], total: u64) -> Option<u64> {
+    u64::from_le_bytes(len_bytes)
+        .checked_add(8)
+        .filter(|&end| end <= total)
 }
 
 /// A failed safetensors write as the error it is: an I/O error (a full disk, a
@@ -465,5 +471,27 @@ mod tests {
         let tensors_only = with_metadata(0..0);
         let bytes = tensors_only.to_bytes().unwrap();
         assert_eq!(Checkpoint::from_bytes(&bytes).unwrap(), tensors_only);
+    }
+
+    #[test]
+    fn a_header_length_past_the_end_of_the_file_is_refused() {
+        let len = |n: u64| n.to_le_bytes();
+        assert_eq!(header_end(len(16), 24), Some(24));
+        assert_eq!(header_end(len(16), 40), Some(24));
+        assert_eq!(header_end(len(17), 24), None);
+        assert_eq!(header_end(len(u64::MAX), u64::MAX), None);
+        assert_eq!(header_end(len(u64::MAX - 7), u64::MAX), None);
+
+        let bytes = with_metadata(0..3).to_bytes().unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("cut.safetensors");
+        std::fs::write(&path, &bytes[..bytes.len() / 4]).unwrap();
+        assert!(matches!(
+            sort_metadata_in_file(&path),
+            Err(Error::Format(_))
+        ));
+        std::fs::write(&path, &bytes).unwrap();
+        sort_metadata_in_file(&path).unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), bytes);
     }
 }
