@@ -166,7 +166,7 @@ pub const SHARED_FROM: &str = "shared_from.txt";
 /// The outputs of a finished run that a shared cell takes: its config is the
 /// cell's own, written anew; checkpoints, replay and logs stay where they are.
 fn is_run_output(name: &str) -> bool {
-    matches!(name, "metrics.csv" | "report.json" | "report.md")
+    matches!(name, "metrics.csv" | report::REPORT_JSON | "report.md")
         || name.ends_with(".png")
         || name.ends_with(".svg")
 }
@@ -630,15 +630,15 @@ impl Cell {
             let entry = entry.map_err(|e| ServiceError::io(from, e))?;
             let name = entry.file_name();
             let Some(text) = name.to_str() else { continue };
-            if is_run_output(text) && text != "report.json" && entry.path().is_file() {
+            if is_run_output(text) && text != report::REPORT_JSON && entry.path().is_file() {
                 std::fs::copy(entry.path(), dir.join(&name))
                     .map_err(|e| ServiceError::io(entry.path(), e))?;
             }
         }
         // Last, and whole or not at all: its presence marks the cell finished.
-        let (src, tmp) = (from.join("report.json"), dir.join("report.json.new"));
-        std::fs::copy(&src, &tmp).map_err(|e| ServiceError::io(&src, e))?;
-        std::fs::rename(&tmp, dir.join("report.json")).map_err(|e| ServiceError::io(&tmp, e))?;
+        let src = from.join(report::REPORT_JSON);
+        let bytes = std::fs::read(&src).map_err(|e| ServiceError::io(&src, e))?;
+        report::write_whole(&dir.join(report::REPORT_JSON), bytes)?;
         Ok(report)
     }
 

@@ -347,12 +347,12 @@ impl Experiment {
         std::fs::create_dir_all(&self.dir).map_err(|e| ServiceError::io(&self.dir, e))?;
         let rows = self.summary()?;
         let csv = self.dir.join("summary.csv");
-        write_whole(&csv, &csv_text(&rows))?;
+        report::write_whole(&csv, csv_text(&rows))?;
         let groups = self.groups()?;
         let mut written = vec![csv];
         written.extend(self.write_figures(&groups)?);
         let md = self.dir.join("summary.md");
-        write_whole(&md, &self.markdown(&groups, &written))?;
+        report::write_whole(&md, self.markdown(&groups, &written))?;
         written.push(md);
         Ok(written)
     }
@@ -616,19 +616,6 @@ pub fn csv_text(rows: &[SummaryRow]) -> String {
 /// [`ServiceError::Io`].
 pub fn read_csv(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).map_err(|e| ServiceError::io(path, e))
-}
-
-/// Writes `text` to `path` through a temporary file of this process's own, so
-/// that a reader, or a second sweep of the same experiment writing the summary
-/// at the same moment, never sees a file cut short.
-fn write_whole(path: &Path, text: &str) -> Result<()> {
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy())
-        .unwrap_or_default();
-    let tmp = path.with_file_name(format!("{name}.{}.tmp", std::process::id()));
-    std::fs::write(&tmp, text).map_err(|e| ServiceError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| ServiceError::io(path, e))
 }
 
 #[cfg(test)]

@@ -351,12 +351,26 @@ pub const REPORT_JSON: &str = "report.json";
 /// # Errors
 /// [`ServiceError::Io`].
 pub fn write_report_json(dir: &Path, r: &RunReport) -> Result<()> {
-    let path = dir.join(REPORT_JSON);
-    let tmp = dir.join(format!("{REPORT_JSON}.tmp"));
     let text = serde_json::to_string_pretty(r)
         .map_err(|e| ServiceError::InvalidArgument(e.to_string()))?;
-    std::fs::write(&tmp, text).map_err(|e| ServiceError::io(&tmp, e))?;
-    std::fs::rename(&tmp, &path).map_err(|e| ServiceError::io(&path, e))
+    write_whole(&dir.join(REPORT_JSON), text)
+}
+
+/// Writes `bytes` to `path` through a temporary file of this process's own, so
+/// that a reader, or a second sweep writing the same file at the same moment,
+/// never sees it cut short: a run's report marks it finished, and an
+/// experiment's summary is rebuilt by every sweep of it.
+///
+/// # Errors
+/// [`ServiceError::Io`].
+pub fn write_whole(path: &Path, bytes: impl AsRef<[u8]>) -> Result<()> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy())
+        .unwrap_or_default();
+    let tmp = path.with_file_name(format!("{name}.{}.tmp", std::process::id()));
+    std::fs::write(&tmp, bytes).map_err(|e| ServiceError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| ServiceError::io(path, e))
 }
 
 /// Reads a finished run's [`REPORT_JSON`]; `None` when the run has not finished.
