@@ -243,3 +243,80 @@ fn malformed_queries_are_rejected() {
         .is_err()
     );
 }
+
+/// A batch is decided as its states would be one by one: the arbiter decides a
+/// worker's envs together, the analysis of a run (`ts2c teacher values`) one state
+/// at a time, and the two must agree.
+#[test]
+fn a_batch_is_decided_as_its_states_one_by_one() {
+    use rand::{Rng, SeedableRng};
+    let (obs_dim, act_dim, batch) = (7, 2, 9);
+    let config = EnsembleConfig {
+        members: 5,
+        hidden: vec![32, 32],
+        ..EnsembleConfig::default()
+    };
+    let mut ens = QEnsemble::<f32>::new(obs_dim, act_dim, config, 3).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let mut draw = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+    let (obs, student, teacher) = (
+        draw(batch * obs_dim),
+        draw(batch * act_dim),
+        draw(batch * act_dim),
+    );
+    // Thresholds at the batch's medians, so both branches and the student's occur.
+    let mut probe = RuleConfig::ts2c().build::<f32>().unwrap();
+    let mut all = Vec::new();
+    let whole = DecisionQuery {
+        batch,
+        obs: &obs,
+        student_action: &student,
+        teacher_action: &teacher,
+        student_samples: None,
+        teacher_samples: None,
+        teacher_gaussian: None,
+    };
+    probe.decide(&mut ens, &whole, &mut all).unwrap();
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let config = RuleConfig::Ts2c {
+        eps1: median(all.iter().map(|d| d.mean_dq.unwrap()).collect()),
+        eps2: median(all.iter().map(|d| d.q_student_var.unwrap()).collect()),
+        samples: 0,
+    };
+    let mut rule = config.build::<f32>().unwrap();
+    rule.decide(&mut ens, &whole, &mut all).unwrap();
+    let mut one = Vec::new();
+    for (i, b) in all.iter().enumerate() {
+        let (o, a) = (
+            i * obs_dim..(i + 1) * obs_dim,
+            i * act_dim..(i + 1) * act_dim,
+        );
+        let single = DecisionQuery {
+            batch: 1,
+            obs: &obs[o],
+            student_action: &student[a.clone()],
+            teacher_action: &teacher[a],
+            ..whole
+        };
+        rule.decide(&mut ens, &single, &mut one).unwrap();
+        let s = &one[0];
+        assert_eq!(b.branch, s.branch, "state {i}");
+        for (x, y) in [
+            (b.mean_dq, s.mean_dq),
+            (b.q_student_var, s.q_student_var),
+            (b.q_teacher_mean, s.q_teacher_mean),
+        ] {
+            let (x, y) = (x.unwrap(), y.unwrap());
+            assert!(
+                (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+                "state {i}: {x} vs {y}"
+            );
+        }
+    }
+    let branches: std::collections::BTreeSet<_> =
+        all.iter().map(|d| format!("{:?}", d.branch)).collect();
+    assert!(branches.len() >= 2, "{branches:?}");
+}

@@ -39,7 +39,8 @@ enum TeacherCommand {
 #[derive(Args)]
 struct ValuesArgs {
     /// A finished run's directory (its `config.toml`, `checkpoints/arbiter/` and
-    /// `checkpoints/policy.safetensors`).
+    /// `checkpoints/policy.safetensors`; with `checkpoints/learner/`'s replay, where
+    /// its training takeovers fell too).
     #[arg(long)]
     run: PathBuf,
     /// The student's policy instead of the run's final one.
@@ -212,7 +213,7 @@ fn values(args: &ValuesArgs) -> anyhow::Result<()> {
         .seeds
         .clone()
         .unwrap_or_else(|| ts2c_server::run::evaluate::test_seeds(cfg.task, 10));
-    let check = ts2c_server::run::value_check::check_values(
+    let mut check = ts2c_server::run::value_check::check_values(
         &cfg,
         &mut arbiter,
         &student,
@@ -220,6 +221,20 @@ fn values(args: &ValuesArgs) -> anyhow::Result<()> {
         args.horizon,
         args.seed,
     )?;
+    let replay_path = args
+        .run
+        .join("checkpoints")
+        .join("learner")
+        .join(ts2c_server::roles::learner::Learner::STORE_FILE);
+    if replay_path.exists() {
+        let replay = ts2c_core::ReplayStore::<f32>::load(&replay_path, cfg.replay_capacity)
+            .with_context(|| format!("reading the run's replay {}", replay_path.display()))?;
+        check.training = Some(ts2c_server::run::value_check::training_takeovers(
+            &replay,
+            cfg.warmup_steps,
+            ts2c_sim::driving::obs::EGO_SPEED,
+        )?);
+    }
     print_json(&check, args.json)
 }
 

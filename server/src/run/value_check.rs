@@ -13,6 +13,11 @@
 //!   and where in the episode (by phase of 100 steps, and by tenth of the
 //!   route done) takeovers and costs fall.
 //!
+//! And, from the run's own replay, where its training takeovers fell: with the
+//! ego stopped or moving, and by episode step ([`TrainingTakeovers`]): a
+//! takeover rate of training is paid on the states training reached, which
+//! held-out episodes need not reach.
+//!
 //! The teacher's episodes run past the test horizon by the `B` steps after
 //! which `gamma^B` is below 1%, so the rewards left out of a `G_t` within the
 //! horizon weigh at most 1% of the largest discounted return, `max|r| / (1 -
@@ -27,7 +32,9 @@ use std::ops::Range;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use ts2c_core::intervention::Branch;
-use ts2c_core::{EnsembleValues, PolicyCache, QEnsemble, SquashedGaussian};
+use ts2c_core::{
+    EnsembleValues, PolicyCache, QEnsemble, ReplayStore, SquashedGaussian, Transition,
+};
 use ts2c_sim::driving::{DrivingConfig, DrivingEnv, OBS_DIM, RuleTeacher, Teacher};
 use ts2c_sim::{BatchedEnv, StepBatch};
 
@@ -191,6 +198,156 @@ pub struct ValueCheck {
     pub teacher_drives: TeacherDrives,
     /// The shared-control episodes.
     pub shared_control: SharedControl,
+    /// The run's own transitions after warmup, when its replay is at hand.
+    pub training: Option<TrainingTakeovers>,
+}
+
+/// Forward speed, over the top speed, below which the ego counts as stopped:
+/// standing at the start, held up in traffic, or stuck against something.
+pub const STOPPED_SPEED: f32 = 0.02;
+
+/// Where a run's takeovers after warmup fell, from its replay: the same
+/// decisions its `takeover_rate_after_warmup` counts.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct TrainingTakeovers {
+    /// Transitions after warmup in the replay.
+    pub transitions: usize,
+    /// Share of them the teacher took over.
+    pub takeover: f64,
+    /// Share of them with the ego stopped ([`STOPPED_SPEED`]).
+    pub stopped: f64,
+    /// Takeover share on the stopped ones.
+    pub takeover_stopped: f64,
+    /// Takeover share on the others.
+    pub takeover_moving: f64,
+    /// By phase of [`PHASE_STEPS`] episode steps (an episode followed from its
+    /// first state through each transition's `s'`).
+    pub phases: Vec<TrainingPhase>,
+}
+
+/// One phase of [`TrainingTakeovers::phases`].
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct TrainingPhase {
+    /// First episode step of the phase.
+    pub from: u64,
+    /// Its end, excluded.
+    pub to: u64,
+    /// Transitions after warmup in it.
+    pub transitions: u64,
+    /// Share of them the teacher took over.
+    pub takeover: f64,
+    /// Share of them with the ego stopped.
+    pub stopped: f64,
+    /// Safety cost paid in it.
+    pub cost: f64,
+}
+
+/// Where the takeovers after the first `warmup_steps` transitions of `replay`
+/// fell; `speed_index` is the observation's forward speed over the top speed.
+///
+/// Each transition's episode step is found by following `s'` to the transition
+/// that starts from it (the stores keep no step: a worker's envs interleave),
+/// so a transition whose `s` no stored `s'` leads to begins an episode.
+///
+/// # Errors
+/// [`crate::error::ServiceError::InvalidArgument`] when `speed_index` is not
+/// within the observation.
+pub fn training_takeovers(
+    replay: &ReplayStore<f32>,
+    warmup_steps: u64,
+    speed_index: usize,
+) -> Result<TrainingTakeovers> {
+    if speed_index >= replay.obs_dim() {
+        return Err(bad(format!(
+            "speed index {speed_index} is outside the replay's {}-value observation",
+            replay.obs_dim()
+        )));
+    }
+    let n = replay.len();
+    let all: Vec<Transition<'_, f32>> = (0..n).filter_map(|i| replay.get(i)).collect();
+    let key = |obs: &[f32]| {
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        for v in obs {
+            std::hash::Hash::hash(&v.to_bits(), &mut h);
+        }
+        std::hash::Hasher::finish(&h)
+    };
+    let mut starting_from: std::collections::HashMap<u64, Vec<usize>> = Default::default();
+    for (i, t) in all.iter().enumerate() {
+        starting_from.entry(key(t.obs)).or_default().push(i);
+    }
+    let mut next = vec![None; n];
+    let mut has_pred = vec![false; n];
+    for (i, t) in all.iter().enumerate() {
+        if t.terminated || t.truncated {
+            continue;
+        }
+        // The next transition is stored after this one: the first later one
+        // from `s'` not yet taken (a car standing still repeats its state).
+        let found = starting_from.get(&key(t.next_obs)).and_then(|c| {
+            c.iter()
+                .copied()
+                .find(|&j| j > i && !has_pred[j] && all[j].obs == t.next_obs)
+        });
+        if let Some(j) = found {
+            next[i] = Some(j);
+            has_pred[j] = true;
+        }
+    }
+    let mut step = vec![0u64; n];
+    for start in (0..n).filter(|&i| !has_pred[i]) {
+        let (mut at, mut k) = (Some(start), 0u64);
+        while let Some(i) = at {
+            step[i] = k;
+            k += 1;
+            at = next[i];
+        }
+    }
+    // The store's oldest transition is the `pushed - len`-th pushed.
+    let first = replay.pushed().saturating_sub(n as u64);
+    let (mut total, mut taken, mut stopped, mut taken_stopped) = (0usize, 0usize, 0usize, 0usize);
+    let mut bins: Vec<(u64, u64, u64, f64)> = Vec::new();
+    for (i, t) in all.iter().enumerate() {
+        if first + (i as u64) < warmup_steps {
+            continue;
+        }
+        let is_stopped = t.obs[speed_index] < STOPPED_SPEED;
+        total += 1;
+        taken += usize::from(t.takeover);
+        stopped += usize::from(is_stopped);
+        taken_stopped += usize::from(t.takeover && is_stopped);
+        let b = (step[i] / u64::from(PHASE_STEPS)) as usize;
+        if bins.len() <= b {
+            bins.resize(b + 1, (0, 0, 0, 0.0));
+        }
+        let bin = &mut bins[b];
+        bin.0 += 1;
+        bin.1 += u64::from(t.takeover);
+        bin.2 += u64::from(is_stopped);
+        bin.3 += f64::from(t.cost);
+    }
+    let rate = |k: usize, of: usize| k as f64 / of.max(1) as f64;
+    let width = u64::from(PHASE_STEPS);
+    Ok(TrainingTakeovers {
+        transitions: total,
+        takeover: rate(taken, total),
+        stopped: rate(stopped, total),
+        takeover_stopped: rate(taken_stopped, stopped),
+        takeover_moving: rate(taken - taken_stopped, total - stopped),
+        phases: bins
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| b.0 > 0)
+            .map(|(i, &(k, tk, st, cost))| TrainingPhase {
+                from: i as u64 * width,
+                to: (i as u64 + 1) * width,
+                transitions: k,
+                takeover: rate(tk as usize, k as usize),
+                stopped: rate(st as usize, k as usize),
+                cost,
+            })
+            .collect(),
+    })
 }
 
 /// `G_t = r_t + gamma G_{t+1}`, with 0 after the last step.
@@ -410,6 +567,7 @@ pub fn check_values(
         members,
         teacher_drives: summarise_teacher(teacher_drives, eps1, eps2),
         shared_control,
+        training: None,
     })
 }
 
@@ -564,6 +722,78 @@ fn shared_episodes(p: &mut Players<'_>, seeds: Range<u64>, horizon: u32) -> Resu
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Two episodes of a worker's two envs, interleaved as they are stored: env
+    /// A stops at its step 100 and stays (its state repeats) and is taken over there; env B never stops
+    /// and is taken over on its even steps; the first 10 transitions are warmup.
+    #[test]
+    fn training_takeovers_follow_each_episode_through_its_next_states() {
+        let (a_len, b_len) = (150u32, 120u32);
+        // obs: [env, step, speed]; env B's speed is 0.5 throughout.
+        // A stands still from step 100: the same state over and over, the state B
+        // started from (a state a successor is not to be taken for).
+        let state = |env: u32, step: u32| {
+            if (env == 0 && step >= 100) || (env == 1 && step == 0) {
+                [0.0, 100.0, 0.0]
+            } else {
+                [env as f32, step as f32, 0.5]
+            }
+        };
+        let mut replay = ReplayStore::<f32>::new(3, 1, 1000).unwrap();
+        let mut order = Vec::new();
+        for step in 0..a_len.max(b_len) {
+            for (env, len) in [(0, a_len), (1, b_len)] {
+                if step < len {
+                    order.push((env, step, len));
+                }
+            }
+        }
+        for &(env, step, len) in &order {
+            let (obs, next) = (state(env, step), state(env, step + 1));
+            let takeover = if env == 0 { step >= 100 } else { step % 2 == 0 };
+            replay
+                .push(&Transition {
+                    obs: &obs,
+                    next_obs: &next,
+                    behavior_action: &[0.0],
+                    student_action: &[0.0],
+                    teacher_action: &[0.0],
+                    next_teacher_action: &[0.0],
+                    reward: 0.0,
+                    cost: if env == 0 && step == 120 { 1.0 } else { 0.0 },
+                    terminated: step + 1 == len,
+                    truncated: false,
+                    takeover,
+                    takeover_next: false,
+                    takeover_start: false,
+                    human_action: false,
+                    human_takeover: false,
+                })
+                .unwrap();
+        }
+        let t = training_takeovers(&replay, 10, 2).unwrap();
+        assert_eq!(t.transitions, order.len() - 10);
+        // Phase 0: steps 0-99 of both envs less the 10 warmup transitions (5 of
+        // each env: steps 0-4, B's even steps 0, 2, 4 among them).
+        let p0 = &t.phases[0];
+        assert_eq!((p0.from, p0.to, p0.transitions), (0, 100, 190));
+        assert!(
+            (p0.takeover - 47.0 / 190.0).abs() < 1e-12,
+            "{}",
+            p0.takeover
+        );
+        assert_eq!(p0.stopped, 0.0);
+        // Phase 1: A's steps 100-149 (stopped, taken over, one cost) and B's 100-119.
+        let p1 = &t.phases[1];
+        assert_eq!((p1.from, p1.transitions), (100, 70));
+        assert!((p1.takeover - 60.0 / 70.0).abs() < 1e-12);
+        assert!((p1.stopped - 50.0 / 70.0).abs() < 1e-12);
+        assert_eq!(p1.cost, 1.0);
+        assert_eq!(t.phases.len(), 2);
+        assert_eq!(t.takeover_stopped, 1.0);
+        assert!((t.takeover_moving - 57.0 / 210.0).abs() < 1e-12);
+        assert!(training_takeovers(&replay, 10, 3).is_err());
+    }
 
     #[test]
     fn returns_to_go_discount_each_later_reward_once() {
