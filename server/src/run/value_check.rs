@@ -242,6 +242,15 @@ pub struct TrainingPhase {
     pub cost: f64,
 }
 
+/// What one phase of [`TrainingTakeovers::phases`] has gathered.
+#[derive(Clone, Default)]
+struct StepTally {
+    transitions: usize,
+    takeovers: usize,
+    stopped: usize,
+    cost: f64,
+}
+
 /// Where the takeovers after the first `warmup_steps` transitions of `replay`
 /// fell; `speed_index` is the observation's forward speed over the top speed.
 ///
@@ -306,7 +315,7 @@ pub fn training_takeovers(
     // The store's oldest transition is the `pushed - len`-th pushed.
     let first = replay.pushed().saturating_sub(n as u64);
     let (mut total, mut taken, mut stopped, mut taken_stopped) = (0usize, 0usize, 0usize, 0usize);
-    let mut bins: Vec<(u64, u64, u64, f64)> = Vec::new();
+    let mut bins: Vec<StepTally> = Vec::new();
     for (i, t) in all.iter().enumerate() {
         if first + (i as u64) < warmup_steps {
             continue;
@@ -318,13 +327,13 @@ pub fn training_takeovers(
         taken_stopped += usize::from(t.takeover && is_stopped);
         let b = (step[i] / u64::from(PHASE_STEPS)) as usize;
         if bins.len() <= b {
-            bins.resize(b + 1, (0, 0, 0, 0.0));
+            bins.resize(b + 1, StepTally::default());
         }
         let bin = &mut bins[b];
-        bin.0 += 1;
-        bin.1 += u64::from(t.takeover);
-        bin.2 += u64::from(is_stopped);
-        bin.3 += f64::from(t.cost);
+        bin.transitions += 1;
+        bin.takeovers += usize::from(t.takeover);
+        bin.stopped += usize::from(is_stopped);
+        bin.cost += f64::from(t.cost);
     }
     let rate = |k: usize, of: usize| k as f64 / of.max(1) as f64;
     let width = u64::from(PHASE_STEPS);
@@ -337,14 +346,14 @@ pub fn training_takeovers(
         phases: bins
             .iter()
             .enumerate()
-            .filter(|(_, b)| b.0 > 0)
-            .map(|(i, &(k, tk, st, cost))| TrainingPhase {
+            .filter(|(_, b)| b.transitions > 0)
+            .map(|(i, b)| TrainingPhase {
                 from: i as u64 * width,
                 to: (i as u64 + 1) * width,
-                transitions: k,
-                takeover: rate(tk as usize, k as usize),
-                stopped: rate(st as usize, k as usize),
-                cost,
+                transitions: b.transitions as u64,
+                takeover: rate(b.takeovers, b.transitions),
+                stopped: rate(b.stopped, b.transitions),
+                cost: b.cost,
             })
             .collect(),
     })
