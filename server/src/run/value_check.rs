@@ -242,13 +242,26 @@ pub struct TrainingPhase {
     pub cost: f64,
 }
 
-/// What one phase of [`TrainingTakeovers::phases`] has gathered.
+/// What a span of training transitions has gathered: the whole run, or one
+/// phase of [`TrainingTakeovers::phases`].
 #[derive(Clone, Default)]
 struct StepTally {
     transitions: usize,
     takeovers: usize,
     stopped: usize,
+    takeovers_stopped: usize,
     cost: f64,
+}
+
+impl StepTally {
+    /// Counts one transition, taken over or not, with the ego stopped or not.
+    fn add(&mut self, takeover: bool, stopped: bool, cost: f32) {
+        self.transitions += 1;
+        self.takeovers += usize::from(takeover);
+        self.stopped += usize::from(stopped);
+        self.takeovers_stopped += usize::from(takeover && stopped);
+        self.cost += f64::from(cost);
+    }
 }
 
 /// Where the takeovers after the first `warmup_steps` transitions of `replay`
@@ -314,35 +327,31 @@ pub fn training_takeovers(
     }
     // The store's oldest transition is the `pushed - len`-th pushed.
     let first = replay.pushed().saturating_sub(n as u64);
-    let (mut total, mut taken, mut stopped, mut taken_stopped) = (0usize, 0usize, 0usize, 0usize);
+    let mut run = StepTally::default();
     let mut bins: Vec<StepTally> = Vec::new();
     for (i, t) in all.iter().enumerate() {
         if first + (i as u64) < warmup_steps {
             continue;
         }
         let is_stopped = t.obs[speed_index] < STOPPED_SPEED;
-        total += 1;
-        taken += usize::from(t.takeover);
-        stopped += usize::from(is_stopped);
-        taken_stopped += usize::from(t.takeover && is_stopped);
+        run.add(t.takeover, is_stopped, t.cost);
         let b = (step[i] / u64::from(PHASE_STEPS)) as usize;
         if bins.len() <= b {
             bins.resize(b + 1, StepTally::default());
         }
-        let bin = &mut bins[b];
-        bin.transitions += 1;
-        bin.takeovers += usize::from(t.takeover);
-        bin.stopped += usize::from(is_stopped);
-        bin.cost += f64::from(t.cost);
+        bins[b].add(t.takeover, is_stopped, t.cost);
     }
     let rate = |k: usize, of: usize| k as f64 / of.max(1) as f64;
     let width = u64::from(PHASE_STEPS);
     Ok(TrainingTakeovers {
-        transitions: total,
-        takeover: rate(taken, total),
-        stopped: rate(stopped, total),
-        takeover_stopped: rate(taken_stopped, stopped),
-        takeover_moving: rate(taken - taken_stopped, total - stopped),
+        transitions: run.transitions,
+        takeover: rate(run.takeovers, run.transitions),
+        stopped: rate(run.stopped, run.transitions),
+        takeover_stopped: rate(run.takeovers_stopped, run.stopped),
+        takeover_moving: rate(
+            run.takeovers - run.takeovers_stopped,
+            run.transitions - run.stopped,
+        ),
         phases: bins
             .iter()
             .enumerate()
