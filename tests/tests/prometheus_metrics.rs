@@ -2,34 +2,10 @@
 //! scraped over HTTP while the run goes on, it reports the arbiter's, the
 //! learner's and the worker's counters in Prometheus text, and they move.
 
-use std::io::{Read, Write};
 use std::time::{Duration, Instant};
 
 use ts2c_server::run::{TrainConfig, train};
-
-/// `GET /metrics` on `port`: the body, or `None` when nothing listens yet.
-fn scrape(port: u16) -> Option<String> {
-    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(10))).ok()?;
-    write!(
-        s,
-        "GET /metrics HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
-    )
-    .ok()?;
-    let mut text = String::new();
-    s.read_to_string(&mut text).ok()?;
-    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
-    Some(text.split_once("\r\n\r\n")?.1.to_string())
-}
-
-/// The value of the sample whose line starts with `prefix` (name and labels).
-fn value(text: &str, prefix: &str) -> f64 {
-    text.lines()
-        .find(|l| l.starts_with(prefix))
-        .and_then(|l| l.rsplit(' ').next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("no sample {prefix} in\n{text}"))
-}
+use ts2c_tests::{metric_value, scrape_metrics};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn metrics_are_scraped_from_a_running_run() {
@@ -43,12 +19,12 @@ async fn metrics_are_scraped_from_a_running_run() {
     let start = Instant::now();
     // Past warmup: the worker's first report is in and the student trains.
     let first = loop {
-        let text = tokio::task::spawn_blocking(move || scrape(port))
+        let text = tokio::task::spawn_blocking(move || scrape_metrics(port))
             .await
             .unwrap();
         if let Some(text) = text
             && text.contains("ts2c_worker_steps_total")
-            && value(&text, "ts2c_learner_updates_total") > 0.0
+            && metric_value(&text, "ts2c_learner_updates_total") > 0.0
         {
             break text;
         }
@@ -73,18 +49,19 @@ async fn metrics_are_scraped_from_a_running_run() {
     }
     assert!(first.contains("# TYPE ts2c_learner_stored_total counter"));
     assert!(first.contains("run=\"scraped\""));
-    assert!(value(&first, "ts2c_worker_decisions_total{branch=\"warmup\"") > 0.0);
+    assert!(metric_value(&first, "ts2c_worker_decisions_total{branch=\"warmup\"") > 0.0);
     assert!(
-        value(&first, "ts2c_arbiter_decided_total") >= value(&first, "ts2c_learner_stored_total")
+        metric_value(&first, "ts2c_arbiter_decided_total")
+            >= metric_value(&first, "ts2c_learner_stored_total")
     );
-    let stored = value(&first, "ts2c_learner_stored_total");
+    let stored = metric_value(&first, "ts2c_learner_stored_total");
     tokio::time::sleep(Duration::from_millis(1500)).await;
-    let later = tokio::task::spawn_blocking(move || scrape(port))
+    let later = tokio::task::spawn_blocking(move || scrape_metrics(port))
         .await
         .unwrap()
         .expect("still served");
     assert!(
-        value(&later, "ts2c_learner_stored_total") > stored,
+        metric_value(&later, "ts2c_learner_stored_total") > stored,
         "the counters move while the run goes on"
     );
     let report = run.await.unwrap().expect("run");

@@ -3,7 +3,8 @@
 //! (in process, over gRPC on loopback). Every step the client sends becomes
 //! exactly one stored transition, under the session's worker id; a client
 //! that reconnects and resends its last tick stores nothing twice; bad input
-//! ends the stream with a clear status and the session goes on when reopened.
+//! ends the stream with a clear status and the session goes on when reopened;
+//! the operators' `/metrics` counts the session's steps as a worker's.
 
 use std::time::Duration;
 
@@ -14,9 +15,10 @@ use ts2c_proto::v1 as pb;
 use ts2c_proto::v1::env_client::EnvClient;
 use ts2c_proto::v1::learner_client::LearnerClient;
 use ts2c_server::grpc::Services;
+use ts2c_server::run::prometheus::MetricsSources;
 use ts2c_server::run::{Task, TrainConfig, assembly, remote_envs};
 use ts2c_sim::{BatchedEnv, Pendulum, StepBatch};
-use ts2c_tests::{EnvStream, channel};
+use ts2c_tests::{EnvStream, channel, metric_value, scrape_metrics};
 
 const RUN: &str = "remote-env";
 const ENVS: usize = 2;
@@ -99,6 +101,16 @@ async fn a_remote_clients_steps_are_stored_once_each_across_reconnects_and_refus
     let (addr, _grpc) = assembly::start_grpc(([127, 0, 0, 1], 0).into(), services, &cfg, &stop)
         .await
         .unwrap();
+    // The operators' endpoint of this process: it hears the session's counters
+    // on zenoh as it hears a sim worker's.
+    let sources = MetricsSources {
+        run: RUN.into(),
+        arbiter: Some(arbiter.handle.clone()),
+        learner: Some(learner.handle.clone()),
+    };
+    let (metrics, _metrics_task) = assembly::start_metrics("127.0.0.1:0", &session, sources, &stop)
+        .await
+        .unwrap();
     let ch = channel(addr).await;
     let mut learner_client = LearnerClient::new(ch.clone());
 
@@ -174,7 +186,61 @@ async fn a_remote_clients_steps_are_stored_once_each_across_reconnects_and_refus
     assert_eq!(status.code(), tonic::Code::Aborted, "{status}");
     assert!(status.message().contains("send tick"), "{status}");
     let (mut stream, _) = EnvStream::open(ch.clone(), RUN, "gym-client", ENVS).await;
+    // Past the session's report interval (1 s), the next tick reports its counters.
+    tokio::time::sleep(Duration::from_millis(1100)).await;
     stream.tick(tick + 1, good).await.unwrap();
+
+    // On `/metrics` the session is a worker: every step it took once, as stored.
+    let steps = format!("ts2c_worker_steps_total{{worker=\"{worker_id}\",run=\"{RUN}\"}}");
+    let all_steps = expected + 2 * ENVS as u64;
+    let start = std::time::Instant::now();
+    let text = loop {
+        let port = metrics.port();
+        let text = tokio::task::spawn_blocking(move || scrape_metrics(port))
+            .await
+            .unwrap()
+            .expect("the metrics endpoint serves");
+        if text.lines().any(|l| l.starts_with(&steps))
+            && metric_value(&text, &steps) == all_steps as f64
+        {
+            break text;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "the session's {all_steps} steps not on /metrics:\n{text}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    while stored(&mut learner_client, &worker_id).await < all_steps
+        && start.elapsed() < Duration::from_secs(20)
+    {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(stored(&mut learner_client, &worker_id).await, all_steps);
+    let branch = |b: &str| {
+        format!(
+            "ts2c_worker_decisions_total{{branch=\"{b}\",worker=\"{worker_id}\",run=\"{RUN}\"}}"
+        )
+    };
+    assert!(metric_value(&text, &branch("warmup")) > 0.0, "{text}");
+    let decided: f64 = [
+        "warmup",
+        "student",
+        "value_gap",
+        "uncertainty",
+        "action_unlikely",
+        "value_range",
+        "always",
+        "fallback",
+        "human",
+    ]
+    .iter()
+    .map(|b| metric_value(&text, &branch(b)))
+    .sum();
+    assert!(
+        decided >= all_steps as f64,
+        "{decided} decisions for {all_steps} steps:\n{text}"
+    );
 
     // A session name that cannot name a worker is refused at the open.
     let (tx, requests) = mpsc::channel(1);

@@ -1,7 +1,8 @@
 //! The operators' view of a role: Prometheus text at `GET /metrics` on the
 //! address of `metrics` in the config (or a role's `--metrics`). Each scrape
 //! reads the counters of the role's own handles (arbiter, learner) and the
-//! latest counters of every worker of the run, which this process hears on
+//! latest counters of every worker of the run (remote env sessions among
+//! them, under their worker ids), which this process hears on
 //! `ts2c/<run>/metrics` like the recorder does; names in docs/operations.md.
 
 use std::collections::BTreeMap;
