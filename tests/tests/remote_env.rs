@@ -15,6 +15,7 @@ use ts2c_proto::v1 as pb;
 use ts2c_proto::v1::env_client::EnvClient;
 use ts2c_proto::v1::learner_client::LearnerClient;
 use ts2c_server::grpc::Services;
+use ts2c_server::roles::worker::DecisionCounts;
 use ts2c_server::run::prometheus::MetricsSources;
 use ts2c_server::run::{Task, TrainConfig, assembly, remote_envs};
 use ts2c_sim::{BatchedEnv, Pendulum, StepBatch};
@@ -49,6 +50,22 @@ fn step_envs(env: &mut Pendulum, reply: &pb::EnvReply, out: &mut StepBatch) -> V
             }
         })
         .collect()
+}
+
+/// The learner's stored count for `worker_id` once it reaches `want`, or after 20 s.
+async fn stored_waiting_for(
+    learner: &mut LearnerClient<tonic::transport::Channel>,
+    worker_id: &str,
+    want: u64,
+) -> u64 {
+    let start = std::time::Instant::now();
+    loop {
+        let n = stored(learner, worker_id).await;
+        if n >= want || start.elapsed() > Duration::from_secs(20) {
+            return n;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }
 
 async fn stored(learner: &mut LearnerClient<tonic::transport::Channel>, worker_id: &str) -> u64 {
@@ -144,13 +161,10 @@ async fn a_remote_clients_steps_are_stored_once_each_across_reconnects_and_refus
     assert!(!reply.warmup);
     // Each step is complete once its s' is decided, in the tick that reports it.
     let expected = 250 * ENVS as u64;
-    let start = std::time::Instant::now();
-    while stored(&mut learner_client, &worker_id).await < expected
-        && start.elapsed() < Duration::from_secs(20)
-    {
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    assert_eq!(stored(&mut learner_client, &worker_id).await, expected);
+    assert_eq!(
+        stored_waiting_for(&mut learner_client, &worker_id, expected).await,
+        expected
+    );
 
     // The client loses its stream after sending a tick; it reopens and resends it.
     tick += 1;
@@ -211,32 +225,21 @@ async fn a_remote_clients_steps_are_stored_once_each_across_reconnects_and_refus
         );
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
-    while stored(&mut learner_client, &worker_id).await < all_steps
-        && start.elapsed() < Duration::from_secs(20)
-    {
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    assert_eq!(stored(&mut learner_client, &worker_id).await, all_steps);
+    assert_eq!(
+        stored_waiting_for(&mut learner_client, &worker_id, all_steps).await,
+        all_steps
+    );
     let branch = |b: &str| {
         format!(
             "ts2c_worker_decisions_total{{branch=\"{b}\",worker=\"{worker_id}\",run=\"{RUN}\"}}"
         )
     };
     assert!(metric_value(&text, &branch("warmup")) > 0.0, "{text}");
-    let decided: f64 = [
-        "warmup",
-        "student",
-        "value_gap",
-        "uncertainty",
-        "action_unlikely",
-        "value_range",
-        "always",
-        "fallback",
-        "human",
-    ]
-    .iter()
-    .map(|b| metric_value(&text, &branch(b)))
-    .sum();
+    let decided: f64 = DecisionCounts::default()
+        .named()
+        .iter()
+        .map(|(b, _)| metric_value(&text, &branch(b)))
+        .sum();
     assert!(
         decided >= all_steps as f64,
         "{decided} decisions for {all_steps} steps:\n{text}"
